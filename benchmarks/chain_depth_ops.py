@@ -1,0 +1,62 @@
+"""Which MJX stage carries the depth regression: time each stage on a bare hinge chain.
+
+Usage: python benchmarks/chain_depth_ops.py DEPTH [DEPTH ...]
+Prints one JSON line per (depth, stage) with the jitted stage's compile and run time.
+"""
+
+import json
+import subprocess
+import sys
+import time
+
+import jax
+import mujoco
+from mujoco import mjx
+from mujoco.mjx._src import smooth, passive, forward, constraint, solver
+
+
+def chain(n: int) -> str:
+    body = "".join(
+        '<body pos="0 0 -0.1"><joint axis="0 1 0" damping="1"/>'
+        '<geom type="capsule" fromto="0 0 0 0 0 -0.1" size="0.01" contype="0" conaffinity="0"/>'
+        for _ in range(n)
+    )
+    return f"<mujoco><worldbody>{body}{'</body>' * n}</worldbody></mujoco>"
+
+
+STAGES = {
+    "kinematics": smooth.kinematics,
+    "com_pos": smooth.com_pos,
+    "com_vel": smooth.com_vel,
+    "crb": smooth.crb,
+    "factor_m": smooth.factor_m,
+    "rne": smooth.rne,
+    "passive": passive.passive,
+    "step": mjx.step,
+}
+
+
+def main() -> None:
+    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    for depth in [int(a) for a in sys.argv[1:]]:
+        m = mujoco.MjModel.from_xml_string(chain(depth))
+        mx = mjx.put_model(m)
+        d = mjx.forward(mx, mjx.make_data(mx)) if depth < 8 else mjx.make_data(mx)
+        for name, fn in STAGES.items():
+            f = jax.jit(fn)
+            t0 = time.perf_counter()
+            out = f(mx, d)
+            jax.block_until_ready(out)
+            compile_s = time.perf_counter() - t0
+            t0 = time.perf_counter()
+            out = f(mx, d)
+            jax.block_until_ready(out)
+            run_ms = (time.perf_counter() - t0) * 1e3
+            print(json.dumps({"benchmark": "chain_depth_ops", "metric": "stage_ms", "value": round(run_ms, 3),
+                              "unit": "ms", "compile_s": round(compile_s, 2), "stage": name, "depth": depth,
+                              "device": str(jax.devices()[0].platform), "jax": jax.__version__, "commit": commit}),
+                  flush=True)
+
+
+if __name__ == "__main__":
+    main()

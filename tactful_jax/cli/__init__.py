@@ -1,0 +1,1 @@
+"""Command-line interface (`tactful ...`): the only layer that reads flags, files and environment."""

@@ -1,0 +1,91 @@
+"""The TACTFUL dynamic reward schedule.
+
+r_t = alpha(t) r_contact + beta(t) r_explore - lambda(t) r_recon with
+  r_contact = new points / N_max, r_explore = new voxels / V_max, r_recon = Chamfer / Chamfer_max,
+  alpha(t) = a_min + (a_max - a_min) t / T, beta(t) = b_max - (b_max - b_min) t / T,
+  lambda(t) = l_min + (l_max - l_min) t / T.
+
+`RewardWeights` is a pytree of arrays: ablations and sweeps `vmap` over it without recompiling.
+Switching a term off is a 0/1 weight (`use_contact` etc.), not a Python branch.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+
+@struct.dataclass
+class RewardWeights:
+    """Dynamic reward parameters (all traced leaves). Defaults are the paper's."""
+
+    alpha_min: jax.Array | float = 0.1
+    alpha_max: jax.Array | float = 0.5
+    beta_min: jax.Array | float = 0.1
+    beta_max: jax.Array | float = 0.7
+    lambda_min: jax.Array | float = 0.2
+    lambda_max: jax.Array | float = 0.6
+    n_max: jax.Array | float = 1062.0
+    """Contact normaliser N_max: most new points one step can give (one per taxel)."""
+    v_max: jax.Array | float = 1.0
+    """Explore normaliser V_max. The paper's text says 'voxels in the grid'; with one end-effector
+    centre per step at most one voxel is new, so the task sets it from its grid (see envs)."""
+    chamfer_max_m: jax.Array | float = 0.1
+    """Chamfer normaliser (m); Chamfer above it saturates r_recon at 1 (no reconstruction yet)."""
+    use_contact: jax.Array | float = 1.0
+    use_explore: jax.Array | float = 1.0
+    use_recon: jax.Array | float = 1.0
+
+
+@struct.dataclass
+class RewardTerms:
+    """Every term of one step's reward, for logging."""
+
+    total: jax.Array
+    contact: jax.Array  # r_contact (unweighted)
+    explore: jax.Array  # r_explore (unweighted)
+    recon: jax.Array  # r_recon (unweighted, >= 0; subtracted)
+    alpha: jax.Array
+    beta: jax.Array
+    lam: jax.Array
+
+
+def reward_schedule(weights: RewardWeights, t: jax.Array, horizon: int | jax.Array):
+    """(alpha, beta, lambda) at step t of horizon T (paper eq. for the linear schedule)."""
+    frac = jnp.asarray(t, jnp.float32) / jnp.asarray(horizon, jnp.float32)
+    alpha = weights.alpha_min + (weights.alpha_max - weights.alpha_min) * frac
+    beta = weights.beta_max - (weights.beta_max - weights.beta_min) * frac
+    lam = weights.lambda_min + (weights.lambda_max - weights.lambda_min) * frac
+    return alpha, beta, lam
+
+
+def tactile_reward(
+    weights: RewardWeights,
+    t: jax.Array,
+    horizon: int | jax.Array,
+    new_points: jax.Array,
+    new_voxels: jax.Array,
+    chamfer_m: jax.Array,
+) -> RewardTerms:
+    """One step's reward.
+
+    Args:
+      weights: reward parameters (pytree).
+      t: step index in the episode, 0..T.
+      horizon: T.
+      new_points: novel tactile points this step.
+      new_voxels: voxels entered for the first time this step.
+      chamfer_m: Chamfer-L2 of the current reconstruction to the target (m); `inf` (no
+        reconstruction yet) saturates r_recon at 1.
+    """
+    alpha, beta, lam = reward_schedule(weights, t, horizon)
+    contact = jnp.asarray(new_points, jnp.float32) / weights.n_max
+    explore = jnp.asarray(new_voxels, jnp.float32) / weights.v_max
+    recon = jnp.minimum(jnp.asarray(chamfer_m, jnp.float32), weights.chamfer_max_m) / weights.chamfer_max_m
+    total = (
+        weights.use_contact * alpha * contact
+        + weights.use_explore * beta * explore
+        - weights.use_recon * lam * recon
+    )
+    return RewardTerms(total=total, contact=contact, explore=explore, recon=recon, alpha=alpha, beta=beta, lam=lam)
