@@ -32,5 +32,5 @@ def write_assets(out: Path, names=objects.OBJECT_NAMES, progress=print) -> None:
     for name in names:
         progress(f"object {name}: mesh, collision pieces, surface sample, SDF grid")
         mesh, pieces = objects.build_object(name)
-        (out / "objects" / f"{name}.xml").write_text(objects.object_xml(name, pieces))
+        (out / "objects" / f"{name}.xml").write_text(objects.object_xml(name, pieces, mesh.volume))
         np.savez_compressed(out / "objects" / f"{name}.npz", **objects.object_arrays(name, mesh))

@@ -87,6 +87,10 @@ class SceneConfig:
     max_hand_rad: float = 0.1
     """Hand actuator target change per control step at |action| = 1."""
     ik_iterations: int = 3
+    max_contact_points: int = 64
+    """MJX keeps the this many deepest contacts per step (bounds the constraint solver's size)."""
+    max_geom_pairs: int = 24
+    """MJX narrow-phase tests at most this many nearest pairs per geom-type group (planes exempt)."""
 
     def __post_init__(self):
         object.__setattr__(self, "objects", check_object_names(self.objects))
@@ -186,14 +190,16 @@ def build_spec(config: SceneConfig) -> tuple[mujoco.MjSpec, list[str]]:
     spec.option.timestep = config.timestep_s
     spec.option.iterations = config.solver_iterations
     spec.option.ls_iterations = config.ls_iterations
+    for name, value in (("max_contact_points", config.max_contact_points), ("max_geom_pairs", config.max_geom_pairs)):
+        spec.add_numeric(name=name, data=[value])
     hand_bin, object_bin = _add_bin(spec, config.bin)
     body_names, hand_touch, object_touch = [], [], []
     for i, name in enumerate(config.objects):
         child = mujoco.MjSpec.from_file(str(mjcf_path("objects", f"{name}.xml")))
         frame = spec.worldbody.add_frame()
         prefix = f"obj{i}_"
-        frame.attach_body(child.body(name), prefix, "")
         geoms = [g.name for g in child.body(name).geoms]
+        frame.attach_body(child.body(name), prefix, "")
         pieces = [prefix + g for g in geoms if not g.endswith("_hull")]
         hulls = [prefix + g for g in geoms if g.endswith("_hull")] or pieces
         body_names.append(prefix + name)
@@ -201,8 +207,9 @@ def build_spec(config: SceneConfig) -> tuple[mujoco.MjSpec, list[str]]:
         object_touch.append(hulls)
     pair = lambda a, b: spec.add_pair(geomname1=a, geomname2=b, condim=3)  # noqa: E731
     for g in hand_lib.HAND_GEOMS:
-        for pieces in hand_touch:
-            for p in pieces:
+        # The palm cannot reach into a cup or a torus: it touches objects through their hulls.
+        for pieces, hulls in zip(hand_touch, object_touch, strict=True):
+            for p in hulls if g == "palm_g" else pieces:
                 pair(g, p)
         for b in hand_bin:
             pair(g, b)
@@ -362,3 +369,15 @@ def hand_joint_angles(scene: Scene, state: SimState) -> jax.Array:
 def ee_center(scene: Scene, state: SimState) -> jax.Array:
     """[3] world position of the end-effector centre (palm centre) as simulated."""
     return state.data.site_xpos[scene.ee_site_id]
+
+
+def object_positions(scene: Scene, state: SimState) -> jax.Array:
+    """[..., n_obj, 3] world positions of the objects' frames (footprint centre on their base)."""
+    adr = jnp.asarray(scene.object_qpos_adr)[:, None] + jnp.arange(3)
+    return state.data.qpos[..., adr]
+
+
+def object_quats(scene: Scene, state: SimState) -> jax.Array:
+    """[..., n_obj, 4] world orientations of the objects."""
+    adr = jnp.asarray(scene.object_qpos_adr)[:, None] + 3 + jnp.arange(4)
+    return state.data.qpos[..., adr]

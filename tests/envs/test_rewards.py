@@ -1,0 +1,45 @@
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from tactful_jax.envs import RewardWeights, reward_schedule, tactile_reward
+
+
+def test_schedule_matches_paper_at_0_half_and_end():
+    w = RewardWeights()
+    T = 2000
+    for t, expected in [(0, (0.1, 0.7, 0.2)), (1000, (0.3, 0.4, 0.4)), (2000, (0.5, 0.1, 0.6))]:
+        np.testing.assert_allclose(reward_schedule(w, t, T), expected, rtol=1e-6)
+
+
+def test_reward_terms_by_hand():
+    w = RewardWeights(n_max=100.0, v_max=2.0, chamfer_max_m=0.05)
+    r = tactile_reward(w, 1000, 2000, new_points=10, new_voxels=1, chamfer_m=0.02)
+    # alpha 0.3 * 0.1 + beta 0.4 * 0.5 - lambda 0.4 * 0.4
+    np.testing.assert_allclose(r.total, 0.3 * 0.1 + 0.4 * 0.5 - 0.4 * 0.4, rtol=1e-6)
+    np.testing.assert_allclose([r.contact, r.explore, r.recon], [0.1, 0.5, 0.4], rtol=1e-6)
+    # No reconstruction yet (inf) costs the full lambda.
+    np.testing.assert_allclose(tactile_reward(w, 0, 2000, 0, 0, jnp.inf).total, -0.2, rtol=1e-6)
+
+
+def test_ablations_vmap_over_weights_without_recompiling():
+    traces = []
+
+    def f(w):
+        traces.append(1)
+        return tactile_reward(w, 500, 2000, 5, 1, 0.03).total
+
+    # Reward pairs of the paper's Table II, as one vmapped batch of weights.
+    on = jnp.array([[1, 1, 1], [1, 1, 0], [1, 0, 1], [0, 1, 1]], jnp.float32)
+    ws = RewardWeights(use_contact=on[:, 0], use_explore=on[:, 1], use_recon=on[:, 2])
+    ws = jax.tree.map(lambda x: jnp.broadcast_to(jnp.asarray(x, jnp.float32), (4,)), ws)
+    out = np.asarray(jax.jit(jax.vmap(f))(ws))
+    full = tactile_reward(RewardWeights(), 500, 2000, 5, 1, 0.03)
+    expected = [
+        full.total,
+        full.alpha * full.contact + full.beta * full.explore,
+        full.alpha * full.contact - full.lam * full.recon,
+        full.beta * full.explore - full.lam * full.recon,
+    ]
+    np.testing.assert_allclose(out, expected, rtol=1e-6)
+    assert len(traces) == 1

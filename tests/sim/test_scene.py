@@ -1,0 +1,154 @@
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from tactful_jax import sim
+from tactful_jax.sim import hand, ur10e
+from tactful_jax.sim import object_positions
+
+BATCH = 4  # as in conftest.py
+
+
+@pytest.fixture(scope="module")
+def start(batched):
+    reset, _, _ = batched
+    return reset(jax.random.split(jax.random.PRNGKey(0), BATCH))
+
+
+def test_scene_counts(scene):
+    m = scene.mj_model
+    assert m.nmocap == 1 and m.nu == 6 and m.neq == 7  # 6 couplings + the hand weld
+    assert m.nq == 7 + 12 + 7 * scene.num_objects
+    assert [m.actuator(i).name for i in range(m.nu)] == list(hand.HAND_ACTUATORS)
+    # Shallow tree: world > palm > thumb_prox > thumb_mid > thumb_dist.
+    depth = np.zeros(m.nbody, int)
+    for b in range(1, m.nbody):
+        depth[b] = depth[m.body_parentid[b]] + 1
+    assert depth.max() == 4
+    assert m.npair > 0 and np.all(m.geom_contype == 0) and np.all(m.geom_conaffinity == 0)
+
+
+def test_resets_never_overlap_and_start_safe(scene):
+    reset = jax.jit(jax.vmap(lambda k: sim.reset(scene, k)))
+    states = reset(jax.random.split(jax.random.PRNGKey(1), 256))
+    pos = np.asarray(object_positions(scene, states))  # [B, n, 3]
+    r = scene.object_footprint_m
+    gap = scene.config.placement_gap_m
+    lo, hi = scene.config.bin.lower_m, scene.config.bin.upper_m
+    for i in range(scene.num_objects):
+        assert np.all(pos[:, i, :2] - r[i] >= lo[:2] - 1e-6) and np.all(pos[:, i, :2] + r[i] <= hi[:2] + 1e-6)
+        for j in range(i + 1, scene.num_objects):
+            d = np.linalg.norm(pos[:, i, :2] - pos[:, j, :2], axis=1)
+            assert np.all(d >= r[i] + r[j] + gap - 1e-6)
+    # Random placements really vary.
+    assert pos[:, 0, 0].std() > 0.05
+    # The whole hand starts above the bin walls, the arm inside its limits.
+    xpos = np.asarray(states.data.geom_xpos)
+    hand_geoms = [scene.mj_model.geom(g).id for g in hand.HAND_GEOMS]
+    assert xpos[:, hand_geoms, 2].min() > scene.config.bin.wall_height_m
+    q = np.asarray(states.arm_q)
+    assert np.all(q >= ur10e.JOINT_LOWER_RAD) and np.all(q <= ur10e.JOINT_UPPER_RAD)
+    # The IK start pose is reached: simulated palm at the arm's flange.
+    flange = np.asarray(jax.vmap(ur10e.flange_pose)(states.arm_q)[0])
+    np.testing.assert_allclose(np.asarray(states.data.xpos[:, scene.mj_model.body("palm").id]), flange, atol=1e-4)
+
+
+def test_reset_and_step_trees_identical_and_no_retrace(scene, batched, start):
+    _, step, traces = batched
+    zero = jnp.zeros((BATCH, 12))
+    s_reset = jax.eval_shape(lambda: start)
+    s_step = jax.eval_shape(step, start, zero)
+    assert jax.tree.structure(s_reset) == jax.tree.structure(s_step)
+    for a, b in zip(jax.tree.leaves(s_reset), jax.tree.leaves(s_step), strict=True):
+        assert a.shape == b.shape and a.dtype == b.dtype
+    s = step(start, zero)
+    s = step(s, zero + 0.1)
+    jax.block_until_ready(s)
+    assert traces["step"] == 1
+
+
+def test_objects_come_to_rest_inside_the_bin(scene, batched, start):
+    _, step, _ = batched
+    s = start
+    for _ in range(20):  # 1 s
+        s = step(s, jnp.zeros((BATCH, 12)))
+    pos0 = np.asarray(object_positions(scene, start))
+    pos = np.asarray(object_positions(scene, s))
+    assert np.isfinite(np.asarray(s.data.qpos)).all()
+    lo, hi = scene.config.bin.lower_m, scene.config.bin.upper_m
+    assert np.all(pos >= lo - 1e-3) and np.all(pos <= hi)
+    assert np.abs(pos - pos0).max() < 0.01  # placed at rest: they settle, not wander
+    assert np.abs(np.asarray(s.data.qvel)[:, 19:]).max() < 0.05  # object velocities ~ 0
+
+
+def test_commanded_delta_pose_reached_in_free_space(scene, batched, start):
+    _, step, _ = batched
+    action = jnp.zeros((BATCH, 12)).at[:, 0].set(0.5).at[:, 2].set(-0.5).at[:, 5].set(0.4)
+    s = start
+    p0 = np.asarray(jax.vmap(ur10e.flange_pose)(start.arm_q)[0])
+    for _ in range(5):
+        s = step(s, action)
+    for _ in range(10):  # settle
+        s = step(s, jnp.zeros((BATCH, 12)))
+    p_cmd, q_cmd = jax.vmap(ur10e.flange_pose)(s.arm_q)
+    # Arm (IK) reached the commanded displacement ...
+    np.testing.assert_allclose(np.asarray(p_cmd) - p0, np.tile([0.025, 0.0, -0.025], (BATCH, 1)), atol=2e-4)
+    # ... and the simulated hand tracks the arm's flange.
+    palm = scene.mj_model.body("palm").id
+    np.testing.assert_allclose(np.asarray(s.data.xpos[:, palm]), np.asarray(p_cmd), atol=2e-3)
+    dots = np.abs(np.sum(np.asarray(s.data.xquat[:, palm]) * np.asarray(q_cmd), axis=-1))
+    assert np.all(dots > np.cos(0.01 / 2))  # within 10 mrad
+
+
+def test_hand_targets_clipped_to_ranges_and_actions_counted(scene, batched, start):
+    _, step, _ = batched
+    s = start
+    for _ in range(30):
+        s = step(s, jnp.zeros((BATCH, 12)).at[:, 6:].set(3.0))
+    np.testing.assert_allclose(np.asarray(s.data.ctrl), np.tile(scene.actuator_upper, (BATCH, 1)), atol=1e-6)
+    assert np.all(np.asarray(s.clipped_actions) == 30 * 6)
+    # Fingers flexed, with the distal joints following the coupling.
+    q = np.asarray(jax.vmap(lambda st: sim.hand_joint_angles(scene, st))(s))
+    names = list(hand.HAND_JOINTS)
+    j1, j2 = q[:, names.index("index_j1")], q[:, names.index("index_j2")]
+    assert np.all(j1 > 1.0)
+    np.testing.assert_allclose(j2, hand.FINGER_COUPLING * j1, atol=0.03)
+
+
+def test_mjx_matches_mujoco_c_on_a_scripted_motion(scene, batched, start):
+    """30 control steps (300 physics steps): lowering, turning and closing the hand, objects resting."""
+    _, step, _ = batched
+    m = scene.mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:] = np.asarray(start.data.qpos[0], np.float64)
+    d.mocap_pos[:] = np.asarray(start.data.mocap_pos[0])
+    d.mocap_quat[:] = np.asarray(start.data.mocap_quat[0])
+    d.ctrl[:] = np.asarray(start.data.ctrl[0])
+    mujoco.mj_forward(m, d)
+    s = start
+    worst = 0.0
+    for t in range(30):
+        a = jnp.zeros((BATCH, 12)).at[:, 2].set(-0.6).at[:, 5].set(0.5 * np.sin(t / 5)).at[:, 6:].set(0.4)
+        s = step(s, a)
+        d.mocap_pos[:] = np.asarray(s.data.mocap_pos[0])
+        d.mocap_quat[:] = np.asarray(s.data.mocap_quat[0])
+        d.ctrl[:] = np.asarray(s.data.ctrl[0])
+        for _ in range(scene.config.substeps):
+            mujoco.mj_step(m, d)
+        worst = max(worst, np.abs(np.asarray(s.data.qpos[0]) - d.qpos).max())
+    assert worst < 2e-3, worst
+
+
+def test_bad_scene_configs_raise_clear_errors():
+    with pytest.raises(ValueError, match="unknown object name.*'mug'"):
+        sim.SceneConfig(objects=("cube", "mug"))
+    with pytest.raises(ValueError, match="empty"):
+        sim.SceneConfig(objects=())
+    with pytest.raises(ValueError, match="bin too small"):
+        sim.make_scene(sim.SceneConfig(objects=("cube",) * 5, bin=sim.BinSpec(inner_half_m=(0.1, 0.1))))
+    with pytest.raises(ValueError, match="multiple of timestep"):
+        sim.SceneConfig(timestep_s=0.004, control_dt_s=0.05)
+    with pytest.raises(ValueError, match="positive"):
+        sim.BinSpec(inner_half_m=(0.2, -0.1))
