@@ -54,7 +54,7 @@ def main() -> None:
             run_ms = (time.perf_counter() - t0) * 1e3
             print(json.dumps({"benchmark": "chain_depth_ops", "metric": "stage_ms", "value": round(run_ms, 3),
                               "unit": "ms", "compile_s": round(compile_s, 2), "stage": name, "depth": depth,
-                              "device": str(jax.devices()[0].platform), "jax": jax.__version__, "commit": commit}),
+                              "device": str(jax.devices()[0].platform), "jax": jax.__version__, "commit": os.environ.get("TACTFUL_COMMIT", commit)}),
                   flush=True)
 
 

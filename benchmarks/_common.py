@@ -1,0 +1,55 @@
+"""Shared helpers for benchmark scripts: JSON lines with the fields every result carries."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import time
+
+import jax
+
+
+def commit() -> str:
+    if os.environ.get("TACTFUL_COMMIT"):
+        return os.environ["TACTFUL_COMMIT"]
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def device_name() -> str:
+    d = jax.devices()[0]
+    return f"{d.platform}:{d.device_kind}"
+
+
+def emit(benchmark: str, metric: str, value: float, unit: str, out=None, **fields) -> dict:
+    row = {"benchmark": benchmark, "metric": metric, "value": value, "unit": unit, "device": device_name(),
+           "commit": commit(), "jax": jax.__version__, **fields}  # fmt: skip
+    line = json.dumps(row)
+    print(line, flush=True)
+    if out:
+        with open(out, "a") as f:
+            f.write(line + "\n")
+    return row
+
+
+def timed(fn, *args, repeats: int = 10):
+    """(compile+first-call seconds, median seconds per call after it, last output)."""
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    first = time.perf_counter() - t0
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    times.sort()
+    return first, times[len(times) // 2], out
+
+
+def peak_memory_gb() -> float | None:
+    stats = jax.devices()[0].memory_stats() or {}
+    peak = stats.get("peak_bytes_in_use")
+    return None if peak is None else peak / 2**30

@@ -1,0 +1,60 @@
+"""MJX bin-scene speed: batched compile time, physics and control steps per second, memory.
+
+Metrics: cpu_batched_compile_s, cpu_step_ms (CPU), physics_steps_per_s, control_steps_per_s,
+gpu_memory_gb (GPU). A control step is IK + `substeps` physics steps (20 Hz policy, 200 Hz physics).
+
+  python benchmarks/scene_speed.py --batch 16                 # CPU target: batch 16
+  python benchmarks/scene_speed.py --batch 1024 4096 8192     # GPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(__file__))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+from _common import emit, peak_memory_gb, timed  # noqa: E402
+from mujoco import mjx  # noqa: E402
+
+from tactful_jax import sim  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--batch", type=int, nargs="+", default=[16])
+    ap.add_argument("--repeats", type=int, default=10)
+    ap.add_argument("--out", default=None, help="append JSON lines to this file")
+    args = ap.parse_args()
+    scene = sim.make_scene(sim.SceneConfig())
+    on_cpu = jax.devices()[0].platform == "cpu"
+    flags = os.environ.get("XLA_FLAGS", "")
+    common = dict(objects=list(scene.config.objects), substeps=scene.config.substeps, xla_flags=flags,
+                  max_contact_points=scene.config.max_contact_points)  # fmt: skip
+    reset = jax.jit(jax.vmap(lambda k: sim.reset(scene, k)))
+    physics = jax.jit(jax.vmap(lambda d: mjx.step(scene.mjx_model, d)))
+    control = jax.jit(jax.vmap(lambda s, a: sim.step(scene, s, a)))
+    for b in args.batch:
+        states = reset(jax.random.split(jax.random.PRNGKey(0), b))
+        compile_s, step_s, _ = timed(physics, states.data, repeats=args.repeats)
+        if on_cpu:
+            emit("scene_speed", "cpu_batched_compile_s", round(compile_s, 2), "s", args.out, batch=b, **common)
+            emit("scene_speed", "cpu_step_ms", round(step_s * 1e3, 3), "ms", args.out, batch=b, **common)
+        emit("scene_speed", "physics_steps_per_s", round(b / step_s), "steps/s", args.out, batch=b,
+             method="mjx.step", **common)  # fmt: skip
+        action = jnp.zeros((b, 12)).at[:, 2].set(-0.3).at[:, 6:].set(0.2)
+        _, ctrl_s, out = timed(control, states, action, repeats=max(2, args.repeats // 3))
+        assert bool(jnp.isfinite(out.data.qpos).all()), "non-finite state"
+        emit("scene_speed", "control_steps_per_s", round(b / ctrl_s), "steps/s", args.out, batch=b, **common)
+        emit("scene_speed", "physics_steps_per_s", round(b * scene.config.substeps / ctrl_s), "steps/s", args.out,
+             batch=b, method="control_step", **common)  # fmt: skip
+        if not on_cpu:
+            emit("scene_speed", "gpu_memory_gb", round(peak_memory_gb() or float("nan"), 3), "GiB", args.out,
+                 batch=b, **common)  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
