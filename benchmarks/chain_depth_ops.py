@@ -5,6 +5,7 @@ Prints one JSON line per (depth, stage) with the jitted stage's compile and run 
 """
 
 import json
+import os
 import subprocess
 import sys
 import time

@@ -9,7 +9,7 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 python3 -c "import jax, mujoco; print('jax', jax.__version__, 'mujoco', mujoco.__version__, jax.devices())"
 for what in "${@:-scene geometry}"; do
   case $what in
-    depth) timeout 300 python3 benchmarks/chain_depth_ops.py 4 6 8 9 12 | tee -a "$OUT/chain_depth_gpu.jsonl" ;;
+    depth) timeout 150 python3 benchmarks/chain_depth_ops.py 4 6 9 12 | tee -a "$OUT/chain_depth_gpu.jsonl" ;;
     scene) timeout 420 python3 benchmarks/scene_speed.py --batch 1024 4096 8192 --repeats 10 --out "$OUT/scene_speed.jsonl" ;;
     geometry) timeout 240 python3 benchmarks/geometry_speed.py --batch 4096 --points 2048 --out "$OUT/geometry_speed.jsonl" ;;
   esac
