@@ -1,0 +1,118 @@
+"""`tactful`: one entry point for the project's jobs.
+
+  tactful demo            build the bin scene, step a small batch on this machine, print a summary
+  tactful build-assets    regenerate mjcf/ (objects, hand, taxel layout, arm, bin) from the builders
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+CPU_FLAG = "--xla_cpu_use_fusion_emitters=false"
+
+
+def _configure_jax(cache_dir: str | None) -> None:
+    """XLA flags and the compilation cache must be set before JAX starts (see README, CPU speed)."""
+    if CPU_FLAG not in os.environ.get("XLA_FLAGS", ""):
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + CPU_FLAG).strip()
+    import jax
+
+    if cache_dir:
+        jax.config.update("jax_compilation_cache_dir", cache_dir)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+
+
+def cmd_demo(args: argparse.Namespace) -> int:
+    _configure_jax(args.cache_dir)
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from tactful_jax import sim
+
+    config = sim.SceneConfig(objects=tuple(args.objects))
+    t0 = time.perf_counter()
+    scene = sim.make_scene(config)
+    reset = jax.jit(jax.vmap(lambda k: sim.reset(scene, k)))
+    step = jax.jit(jax.vmap(lambda s, a: sim.step(scene, s, a)))
+    states = reset(jax.random.split(jax.random.PRNGKey(args.seed), args.batch))
+    # Scripted motion: descend and close the hand, with a slow wrist turn.
+    action = jnp.zeros((args.batch, 12)).at[:, 2].set(-0.5).at[:, 5].set(0.3).at[:, 6:].set(0.3)
+    states = step(states, action)
+    jax.block_until_ready(states)
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    for _ in range(args.steps - 1):
+        states = step(states, action)
+    jax.block_until_ready(states)
+    run_s = time.perf_counter() - t0
+    qpos = np.asarray(states.data.qpos)
+    obj = np.asarray(sim.object_positions(scene, states))
+    ee = np.asarray(jax.vmap(lambda s: sim.ee_center(scene, s))(states))
+    summary = {
+        "device": str(jax.devices()[0]),
+        "objects": list(config.objects),
+        "batch": args.batch,
+        "control_steps": args.steps,
+        "physics_steps_per_control_step": config.substeps,
+        "compile_s": round(compile_s, 2),
+        "control_step_ms": round(run_s / max(args.steps - 1, 1) * 1e3, 2),
+        "physics_steps_per_s": round(args.batch * config.substeps * (args.steps - 1) / max(run_s, 1e-9)),
+        "finite": bool(np.isfinite(qpos).all()),
+        "ee_center_z_m": {"min": round(float(ee[:, 2].min()), 4), "max": round(float(ee[:, 2].max()), 4)},
+        "objects_inside_bin": bool(
+            np.all(obj[..., :2] >= config.bin.lower_m[:2]) and np.all(obj[..., :2] <= config.bin.upper_m[:2])
+        ),
+        "clipped_actions": int(np.asarray(states.clipped_actions).sum()),
+    }
+    print(json.dumps(summary, indent=2))
+    return 0 if summary["finite"] and summary["objects_inside_bin"] else 1
+
+
+def cmd_build_assets(args: argparse.Namespace) -> int:
+    from tactful_jax.cli.build_assets import write_assets
+
+    write_assets(Path(args.out))
+    print(f"wrote assets to {args.out}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from tactful_jax.sim.objects import OBJECT_NAMES, PAPER_OBJECTS
+
+    p = argparse.ArgumentParser(prog="tactful", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = p.add_subparsers(dest="command", required=True)
+    d = sub.add_parser("demo", help="build the scene, step a small batch, print a summary (the small default job)")
+    d.add_argument("--batch", type=int, default=16, help="parallel scenes (default 16)")
+    d.add_argument("--steps", type=int, default=20, help="control steps at 20 Hz (default 20)")
+    d.add_argument("--objects", nargs="+", default=list(PAPER_OBJECTS), metavar="NAME",
+                   help=f"library objects in the bin (default: the paper's three); any of {', '.join(OBJECT_NAMES)}")
+    d.add_argument("--seed", type=int, default=0)
+    d.add_argument("--cache-dir", default=str(Path.home() / ".cache" / "tactful_jax" / "jax"),
+                   help="JAX persistent compilation cache ('' to disable)")
+    d.set_defaults(fn=cmd_demo)
+    b = sub.add_parser("build-assets", help="regenerate mjcf/ from the Python builders")
+    b.add_argument("--out", default="mjcf", help="output folder (default: ./mjcf)")
+    b.set_defaults(fn=cmd_build_assets)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    if getattr(args, "batch", 1) < 1 or getattr(args, "steps", 2) < 2:
+        print("tactful: --batch must be >= 1 and --steps >= 2", file=sys.stderr)
+        return 2
+    try:
+        return args.fn(args)
+    except ValueError as e:  # bad input (unknown object, bin too small, ...): a clear message, no trace
+        print(f"tactful: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())
