@@ -1,0 +1,196 @@
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+import trimesh
+from mujoco import mjx
+
+from tactful_jax import sim
+from tactful_jax.geometry import quat_to_mat
+from tactful_jax.sim import hand, objects
+from tactful_jax.sim import taxels as tx
+from tactful_jax.sim.scene import FINGER_REACH_M, TOOL_DOWN_QUAT
+
+PRESS_DEPTHS_M = np.array([0.5, 1.0, 2.0, 3.0, 4.0]) * 1e-3
+
+
+@pytest.fixture(scope="module")
+def cube_scene():
+    return sim.make_scene(sim.SceneConfig(objects=("cube",)))
+
+
+@pytest.fixture(scope="module")
+def pressed(cube_scene):
+    """The straight index fingertip pressed onto the cube's top face, other fingers curled.
+
+    Returns the MuJoCo C data and the MJX data (batched over press depths) after 1 s of physics.
+    """
+    scene = cube_scene
+    m = scene.mj_model
+    d = mujoco.MjData(m)
+    adr = scene.object_qpos_adr[0]
+    d.qpos[adr : adr + 7] = [0.70, 0.0, 0.0, 1, 0, 0, 0]
+    curled = {"thumb_rot": 1.2, "thumb_bend": 0.5, "middle": 1.2, "ring": 1.2, "little": 1.2, "index": 0.0}
+    for j, a in zip(hand.ACTUATOR_JOINTS, hand.HAND_ACTUATORS, strict=True):
+        d.ctrl[m.actuator(a).id] = curled[a]
+        d.qpos[m.jnt_qposadr[m.joint(j).id]] = curled[a]
+    for f in ("middle", "ring", "little"):
+        d.qpos[m.jnt_qposadr[m.joint(f"{f}_j2").id]] = hand.FINGER_COUPLING * 1.2
+    for k, c in zip((2, 3), hand.THUMB_COUPLING, strict=True):
+        d.qpos[m.jnt_qposadr[m.joint(f"thumb_j{k}").id]] = c * 0.5
+    # Index tip (lowest point of its cap) just above the cube top (z = 0.06), under the cube centre.
+    reach = hand.FINGER_BASE_Z_M + sum(hand.FINGER_LEN_M["index"]) + hand.FINGER_RADIUS_M[1]
+    flange = np.array([0.70 - hand.FINGER_X_M["index"], 0.0, 0.06 + reach])
+    flange[0] = 0.70 + hand.FINGER_X_M["index"]  # hand x maps to world x under TOOL_DOWN (rot pi about x)
+    a = scene.hand_qpos_adr
+    d.qpos[a : a + 7] = np.concatenate([flange, TOOL_DOWN_QUAT])
+    d.mocap_pos[0], d.mocap_quat[0] = flange, TOOL_DOWN_QUAT
+    mujoco.mj_forward(m, d)
+    n_steps = 200
+    c_datas = []
+    for depth in PRESS_DEPTHS_M:
+        dc = mujoco.MjData(m)
+        dc.qpos[:], dc.ctrl[:] = d.qpos, d.ctrl
+        dc.mocap_pos[0], dc.mocap_quat[0] = flange - [0, 0, depth], TOOL_DOWN_QUAT
+        mujoco.mj_forward(m, dc)
+        for _ in range(n_steps):
+            mujoco.mj_step(m, dc)
+        c_datas.append(dc)
+    d0 = mjx.put_data(m, d)
+    batch = jax.vmap(lambda z: d0.replace(mocap_pos=d0.mocap_pos.at[0, 2].add(-z)))(jnp.asarray(PRESS_DEPTHS_M))
+    run = jax.jit(jax.vmap(lambda x: sim.physics_steps(scene, x, n_steps)))
+    return c_datas, run(batch)
+
+
+def _c_link_normal_force(m, d, body):
+    total, f = 0.0, np.zeros(6)
+    for i in range(d.ncon):
+        g = d.contact[i].geom
+        if body in (m.geom_bodyid[g[0]], m.geom_bodyid[g[1]]):
+            mujoco.mj_contactForce(m, d, i, f)
+            total += f[0]
+    return total
+
+
+def test_fingertip_press_lights_a_patch_and_sums_to_mujoco_c_force(cube_scene, pressed):
+    scene = cube_scene
+    model = tx.make_taxel_model(scene)
+    c_datas, mjx_data = pressed
+    readings = jax.jit(jax.vmap(lambda dd: tx.sense(model, dd, *_poses(scene, dd))))(mjx_data)
+    layout = hand.load_taxel_layout(sim.scene.mjcf_path("rh56_taxels.csv"))
+    on_tip = layout.link == "index_dist"
+    body = scene.mj_model.body("index_dist").id
+    sums, c_forces = [], []
+    for i, dc in enumerate(c_datas):
+        f = np.asarray(readings.force_n[i])
+        active = f > 1e-3
+        assert active[on_tip].sum() >= 4, active[on_tip].sum()  # a patch, not one taxel
+        assert not active[~on_tip].any()  # nothing elsewhere
+        tip_patch = np.flatnonzero(on_tip & active)
+        names = {layout.patches[layout.patch[t]].name for t in tip_patch}
+        assert names <= {"index_tip"}, names
+        # Neighbours: the active taxels of the 3x3 tip grid form a connected set.
+        cells = {(layout.row[t], layout.col[t]) for t in tip_patch}
+        assert _connected(cells)
+        sums.append(f[on_tip].sum())
+        c_forces.append(_c_link_normal_force(scene.mj_model, dc, body))
+    sums, c_forces = np.array(sums), np.array(c_forces)
+    assert np.all(np.diff(c_forces) > 0) and np.all(np.diff(sums) > 0)  # deeper press, more force
+    rel = np.abs(sums - c_forces) / c_forces
+    assert rel.max() < 0.05, (sums, c_forces)
+
+
+def _poses(scene, d):
+    adr = jnp.asarray(scene.object_qpos_adr)[:, None]
+    return d.qpos[adr + jnp.arange(3)], d.qpos[adr + 3 + jnp.arange(4)]
+
+
+def _connected(cells):
+    cells = set(cells)
+    todo, seen = [next(iter(cells))], set()
+    while todo:
+        r, c = todo.pop()
+        if (r, c) in seen:
+            continue
+        seen.add((r, c))
+        todo += [(r + dr, c + dc) for dr in (-1, 0, 1) for dc in (-1, 0, 1) if (r + dr, c + dc) in cells]
+    return seen == cells
+
+
+@pytest.mark.parametrize("name", objects.OBJECT_NAMES)
+def test_object_sdf_matches_trimesh_at_random_poses(name, cube_scene):
+    scene = sim.make_scene(sim.SceneConfig(objects=(name,)))
+    model = tx.make_taxel_model(scene)
+    obj = objects.load_object(name)
+    rng = np.random.default_rng(3)
+    pos = np.array([0.6, 0.1, 0.02])
+    quat = rng.normal(size=4)
+    quat /= np.linalg.norm(quat)
+    local = obj.surface_points[rng.choice(len(obj.surface_points), 400)] + rng.normal(scale=0.005, size=(400, 3))
+    r = np.asarray(quat_to_mat(jnp.asarray(quat)))
+    world = local @ r.T + pos
+    got = np.asarray(tx.object_sdf(model, jnp.asarray(pos[None], jnp.float32), jnp.asarray(quat[None], jnp.float32),
+                                   jnp.asarray(world, jnp.float32)))[0]  # fmt: skip
+    ref = -trimesh.proximity.signed_distance(obj.mesh(), local)
+    err = np.abs(got - ref)
+    assert np.median(err) < 5e-4 and np.quantile(err, 0.95) < 1.5e-3, (np.median(err), err.max())
+    assert np.all(np.sign(got[np.abs(ref) > 2e-3]) == np.sign(ref[np.abs(ref) > 2e-3]))
+
+
+def test_no_contact_reads_zero_and_sensor_model(scene, batched):
+    reset, _, _ = batched
+    states = reset(jax.random.split(jax.random.PRNGKey(5), 4))
+    model = tx.make_taxel_model(scene)
+    readings = jax.vmap(lambda s: tx.sense(model, s.data, sim.object_positions(scene, s), sim.object_quats(scene, s)))(
+        states
+    )
+    assert np.all(np.asarray(readings.force_n) == 0.0) and np.isfinite(np.asarray(readings.pos_m)).all()
+    assert np.all(np.asarray(readings.touched) == -1)
+    cfg = tx.SensorConfig()
+    nominal = tx.nominal_sensor_params()
+    counts, _ = tx.sensor_read(cfg, nominal, tx.sensor_init(cfg), readings.force_n[0], jax.random.PRNGKey(0))
+    assert np.all(np.asarray(counts) == 0)
+    # Quantised, saturated readings are integers in [0, 4095], never NaN, even for wild inputs.
+    params = tx.sample_sensor_params(jax.random.PRNGKey(1))
+    wild = jnp.asarray(np.random.default_rng(0).normal(scale=20.0, size=hand.NUM_TAXELS), jnp.float32)
+    counts, _ = tx.sensor_read(cfg, params, tx.sensor_init(cfg), wild, jax.random.PRNGKey(2))
+    c = np.asarray(counts)
+    assert not np.isnan(c).any() and c.min() >= 0 and c.max() <= 4095 and np.all(c == np.round(c))
+    assert c.max() == 4095  # saturation reached
+    assert np.all(c[~np.asarray(params.alive)] == 0)
+    # Hand-computed: 2.5 N of a 10 N full scale at gain 1 is 1023.75 -> 1024 counts.
+    one = jnp.zeros(hand.NUM_TAXELS).at[7].set(2.5)
+    counts, _ = tx.sensor_read(cfg, nominal, tx.sensor_init(cfg), one, jax.random.PRNGKey(3))
+    assert float(counts[7]) == 1024.0
+
+
+def test_latency_delays_readings_by_n_steps():
+    cfg = tx.SensorConfig(latency_steps=2, noise=False)
+    params = tx.nominal_sensor_params()
+    state = tx.sensor_init(cfg)
+    outs = []
+    for t in range(5):
+        f = jnp.full(hand.NUM_TAXELS, float(t + 1))
+        counts, state = tx.sensor_read(cfg, params, state, f, jax.random.PRNGKey(t))
+        outs.append(float(counts[0]))
+    assert outs == [0.0, 0.0, round(1 / 10 * 4095), round(2 / 10 * 4095), round(3 / 10 * 4095)]
+    with pytest.raises(ValueError, match="latency"):
+        tx.SensorConfig(latency_steps=-1)
+
+
+def test_tactile_points_drop_bin_surfaces(cube_scene, pressed):
+    model = tx.make_taxel_model(cube_scene)
+    _, mjx_data = pressed
+    reading = tx.sense(model, jax.tree.map(lambda x: x[-1], mjx_data), *_poses(cube_scene, jax.tree.map(
+        lambda x: x[-1], mjx_data)))  # fmt: skip
+    pts, mask, overflow = tx.tactile_points(model, reading)
+    assert int(mask.sum()) >= 4 and int(overflow) == 0
+    # Every reported point is on the cube's top face (z ~ 0.06), none on the bin.
+    z = np.asarray(pts)[np.asarray(mask), 2]
+    assert np.all(np.abs(z - 0.06) < 0.004)
+    # Taxels near the floor are dropped: pretend every taxel touches the bin.
+    as_bin = reading.replace(touched=jnp.full_like(reading.touched, 1))
+    _, mask, _ = tx.tactile_points(model, as_bin)
+    assert int(mask.sum()) == 0
+    del FINGER_REACH_M
