@@ -13,7 +13,7 @@ import time
 import jax
 import mujoco
 from mujoco import mjx
-from mujoco.mjx._src import smooth, passive, forward, constraint, solver
+from mujoco.mjx._src import passive, smooth
 
 
 def chain(n: int) -> str:
@@ -53,10 +53,23 @@ def main() -> None:
             out = f(mx, d)
             jax.block_until_ready(out)
             run_ms = (time.perf_counter() - t0) * 1e3
-            print(json.dumps({"benchmark": "chain_depth_ops", "metric": "stage_ms", "value": round(run_ms, 3),
-                              "unit": "ms", "compile_s": round(compile_s, 2), "stage": name, "depth": depth,
-                              "device": str(jax.devices()[0].platform), "jax": jax.__version__, "commit": os.environ.get("TACTFUL_COMMIT", commit)}),
-                  flush=True)
+            print(
+                json.dumps(
+                    {
+                        "benchmark": "chain_depth_ops",
+                        "metric": "stage_ms",
+                        "value": round(run_ms, 3),
+                        "unit": "ms",
+                        "compile_s": round(compile_s, 2),
+                        "stage": name,
+                        "depth": depth,
+                        "device": str(jax.devices()[0].platform),
+                        "jax": jax.__version__,
+                        "commit": os.environ.get("TACTFUL_COMMIT", commit),
+                    }
+                ),
+                flush=True,
+            )
 
 
 if __name__ == "__main__":

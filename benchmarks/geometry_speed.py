@@ -75,7 +75,16 @@ def main() -> None:
     for method, fn in chamfer.items():
         try:
             _, t, _ = timed(fn, p, q, pm, repeats=5)
-            emit("geometry_speed", "chamfer_ms", round(t * 1e3, 3), "ms", args.out, batch=b, points=n, method=method)
+            emit(
+                "geometry_speed",
+                "chamfer_ms",
+                round(t * 1e3, 3),
+                "ms",
+                args.out,
+                batch=b,
+                points=n,
+                method=method,
+            )
         except Exception as e:  # noqa: BLE001 - an out-of-memory naive version is a result too
             emit("geometry_speed", "chamfer_ms", None, "ms", args.out, batch=b, points=n, method=method,
                  error=type(e).__name__ + ": " + str(e)[:160])  # fmt: skip

@@ -1,7 +1,7 @@
 """`tactful`: one entry point for the project's jobs.
 
-  tactful demo            build the bin scene, step a small batch on this machine, print a summary
-  tactful build-assets    regenerate mjcf/ (objects, hand, taxel layout, arm, bin) from the builders
+tactful demo            build the bin scene, step a small batch on this machine, print a summary
+tactful build-assets    regenerate mjcf/ (objects, hand, taxel layout, arm, bin) from the builders
 """
 
 from __future__ import annotations
@@ -85,16 +85,26 @@ def cmd_build_assets(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     from tactful_jax.sim.objects import OBJECT_NAMES, PAPER_OBJECTS
 
-    p = argparse.ArgumentParser(prog="tactful", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        prog="tactful", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     sub = p.add_subparsers(dest="command", required=True)
     d = sub.add_parser("demo", help="build the scene, step a small batch, print a summary (the small default job)")
     d.add_argument("--batch", type=int, default=16, help="parallel scenes (default 16)")
     d.add_argument("--steps", type=int, default=20, help="control steps at 20 Hz (default 20)")
-    d.add_argument("--objects", nargs="+", default=list(PAPER_OBJECTS), metavar="NAME",
-                   help=f"library objects in the bin (default: the paper's three); any of {', '.join(OBJECT_NAMES)}")
+    d.add_argument(
+        "--objects",
+        nargs="+",
+        default=list(PAPER_OBJECTS),
+        metavar="NAME",
+        help=f"library objects in the bin (default: the paper's three); any of {', '.join(OBJECT_NAMES)}",
+    )
     d.add_argument("--seed", type=int, default=0)
-    d.add_argument("--cache-dir", default=str(Path.home() / ".cache" / "tactful_jax" / "jax"),
-                   help="JAX persistent compilation cache ('' to disable)")
+    d.add_argument(
+        "--cache-dir",
+        default=str(Path.home() / ".cache" / "tactful_jax" / "jax"),
+        help="JAX persistent compilation cache ('' to disable)",
+    )
     d.set_defaults(fn=cmd_demo)
     b = sub.add_parser("build-assets", help="regenerate mjcf/ from the Python builders")
     b.add_argument("--out", default="mjcf", help="output folder (default: ./mjcf)")

@@ -84,8 +84,6 @@ def tactile_reward(
     explore = jnp.asarray(new_voxels, jnp.float32) / weights.v_max
     recon = jnp.minimum(jnp.asarray(chamfer_m, jnp.float32), weights.chamfer_max_m) / weights.chamfer_max_m
     total = (
-        weights.use_contact * alpha * contact
-        + weights.use_explore * beta * explore
-        - weights.use_recon * lam * recon
+        weights.use_contact * alpha * contact + weights.use_explore * beta * explore - weights.use_recon * lam * recon
     )
     return RewardTerms(total=total, contact=contact, explore=explore, recon=recon, alpha=alpha, beta=beta, lam=lam)

@@ -3,7 +3,12 @@
 Nothing here knows about the simulator; every function is batched with `jax.vmap`.
 """
 
-from tactful_jax.geometry.chamfer import ChamferResult, chamfer_distance, nearest_distance, naive_chamfer_distance
+from tactful_jax.geometry.chamfer import (
+    ChamferResult,
+    chamfer_distance,
+    naive_chamfer_distance,
+    nearest_distance,
+)
 from tactful_jax.geometry.point_buffer import PointBuffer, insert_points, make_point_buffer
 from tactful_jax.geometry.transforms import (
     axis_angle_to_quat,

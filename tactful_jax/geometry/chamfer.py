@@ -46,9 +46,7 @@ def _check_cloud(name: str, x: jax.Array, mask: jax.Array | None) -> jax.Array:
     return mask.astype(bool)
 
 
-def nearest_distance(
-    p: jax.Array, q: jax.Array, q_mask: jax.Array | None = None, chunk: int = 256
-) -> jax.Array:
+def nearest_distance(p: jax.Array, q: jax.Array, q_mask: jax.Array | None = None, chunk: int = 256) -> jax.Array:
     """Distance from every point of `p` to its nearest valid point of `q`.
 
     Args:

@@ -38,7 +38,9 @@ def make_point_buffer(capacity: int, dtype=jnp.float32) -> PointBuffer:
     if capacity < 1:
         raise ValueError(f"point buffer capacity must be >= 1, got {capacity}")
     return PointBuffer(
-        points=jnp.zeros((capacity, 3), dtype), count=jnp.zeros((), jnp.int32), overflow=jnp.zeros((), jnp.int32)
+        points=jnp.zeros((capacity, 3), dtype),
+        count=jnp.zeros((), jnp.int32),
+        overflow=jnp.zeros((), jnp.int32),
     )
 
 

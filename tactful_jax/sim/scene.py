@@ -57,7 +57,11 @@ class BinSpec:
     @property
     def upper_m(self) -> np.ndarray:
         return np.array(
-            [self.center_m[0] + self.inner_half_m[0], self.center_m[1] + self.inner_half_m[1], self.wall_height_m]
+            [
+                self.center_m[0] + self.inner_half_m[0],
+                self.center_m[1] + self.inner_half_m[1],
+                self.wall_height_m,
+            ]
         )
 
 
@@ -190,7 +194,10 @@ def build_spec(config: SceneConfig) -> tuple[mujoco.MjSpec, list[str]]:
     spec.option.timestep = config.timestep_s
     spec.option.iterations = config.solver_iterations
     spec.option.ls_iterations = config.ls_iterations
-    for name, value in (("max_contact_points", config.max_contact_points), ("max_geom_pairs", config.max_geom_pairs)):
+    for name, value in (
+        ("max_contact_points", config.max_contact_points),
+        ("max_geom_pairs", config.max_geom_pairs),
+    ):
         spec.add_numeric(name=name, data=[value])
     hand_bin, object_bin = _add_bin(spec, config.bin)
     body_names, hand_touch, object_touch = [], [], []

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from tactful_jax.geometry.transforms import quat_to_axis_angle, quat_to_mat, mat_to_quat
+from tactful_jax.geometry.transforms import mat_to_quat, quat_to_axis_angle, quat_to_mat
 
 DH_D_M = np.array([0.1807, 0.0, 0.0, 0.17415, 0.11985, 0.11655])
 DH_A_M = np.array([0.0, -0.6127, -0.57155, 0.0, 0.0, 0.0])
@@ -124,7 +124,8 @@ def ur10e_xml() -> str:
              '  <compiler angle="radian"/>',
              '  <default><geom type="capsule" contype="0" conaffinity="0" rgba="0.6 0.65 0.7 1"/>'
              '<joint damping="5" armature="0.1"/></default>',
-             "  <worldbody>", '    <body name="ur_base">', '      <geom type="cylinder" size="0.09 0.04" pos="0 0 0.04"/>']  # fmt: skip
+             "  <worldbody>", '    <body name="ur_base">',
+             '      <geom type="cylinder" size="0.09 0.04" pos="0 0 0.04"/>']  # fmt: skip
     indent = "      "
     for i in range(6):
         lines.append(f'{indent}<body name="{JOINT_NAMES[i]}_link">')
@@ -132,9 +133,7 @@ def ur10e_xml() -> str:
             f'{indent}  <joint name="{JOINT_NAMES[i]}" axis="0 0 1" '
             f'range="{JOINT_LOWER_RAD[i]:.6g} {JOINT_UPPER_RAD[i]:.6g}"/>'
         )
-        lines.append(
-            f'{indent}  <inertial pos="0 0 0" mass="{LINK_MASS_KG[i]:g}" diaginertia="0.01 0.01 0.01"/>'
-        )
+        lines.append(f'{indent}  <inertial pos="0 0 0" mass="{LINK_MASS_KG[i]:g}" diaginertia="0.01 0.01 0.01"/>')
         a, d, al = DH_A_M[i], DH_D_M[i], DH_ALPHA_RAD[i]
         # Child frame: Tz(d) Tx(a) Rx(alpha) from this joint's frame (after its rotation).
         child_pos = f"{a:.6g} 0 {d:.6g}"
@@ -144,7 +143,7 @@ def ur10e_xml() -> str:
         lines.append(f'{indent}  <frame pos="{child_pos}" quat="{quat}">')
         indent += "    "
     lines.append(f'{indent}<site name="flange" size="0.01"/>')
-    for i in range(6):
+    for _ in range(6):
         indent = indent[:-4]
         lines.append(f"{indent}  </frame>")
         lines.append(f"{indent}</body>")

@@ -113,7 +113,9 @@ def test_object_surface_sdf_and_collision_agree_with_trimesh(name):
     assert np.mean(trimesh.proximity.signed_distance(mesh, outside) < 0) > 0.97
     # Grid SDF (trilinear) against trimesh's signed distance near the surface.
     rng = np.random.default_rng(0)
-    q = obj.surface_points[rng.choice(len(obj.surface_points), 300)] + np.clip(rng.normal(scale=0.006, size=(300, 3)), -0.012, 0.012)
+    q = obj.surface_points[rng.choice(len(obj.surface_points), 300)] + np.clip(
+        rng.normal(scale=0.006, size=(300, 3)), -0.012, 0.012
+    )
     ref = -trimesh.proximity.signed_distance(mesh, q)
     from scipy.interpolate import RegularGridInterpolator
 

@@ -5,8 +5,7 @@ import numpy as np
 import pytest
 
 from tactful_jax import sim
-from tactful_jax.sim import hand, ur10e
-from tactful_jax.sim import object_positions
+from tactful_jax.sim import hand, object_positions, ur10e
 
 BATCH = 4  # as in conftest.py
 

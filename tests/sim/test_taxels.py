@@ -1,16 +1,13 @@
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 import pytest
 import trimesh
-from mujoco import mjx
 
 from tactful_jax import sim
 from tactful_jax.geometry import quat_to_mat
-from tactful_jax.sim import hand, objects
+from tactful_jax.sim import hand, objects, press
 from tactful_jax.sim import taxels as tx
-from tactful_jax.sim.scene import FINGER_REACH_M, TOOL_DOWN_QUAT
 
 PRESS_DEPTHS_M = np.array([0.5, 1.0, 2.0, 3.0, 4.0]) * 1e-3
 
@@ -22,62 +19,17 @@ def cube_scene():
 
 @pytest.fixture(scope="module")
 def pressed(cube_scene):
-    """The straight index fingertip pressed onto the cube's top face, other fingers curled.
-
-    Returns the MuJoCo C data and the MJX data (batched over press depths) after 1 s of physics.
-    """
-    scene = cube_scene
-    m = scene.mj_model
-    d = mujoco.MjData(m)
-    adr = scene.object_qpos_adr[0]
-    d.qpos[adr : adr + 7] = [0.70, 0.0, 0.0, 1, 0, 0, 0]
-    curled = {"thumb_rot": 1.2, "thumb_bend": 0.5, "middle": 1.2, "ring": 1.2, "little": 1.2, "index": 0.0}
-    for j, a in zip(hand.ACTUATOR_JOINTS, hand.HAND_ACTUATORS, strict=True):
-        d.ctrl[m.actuator(a).id] = curled[a]
-        d.qpos[m.jnt_qposadr[m.joint(j).id]] = curled[a]
-    for f in ("middle", "ring", "little"):
-        d.qpos[m.jnt_qposadr[m.joint(f"{f}_j2").id]] = hand.FINGER_COUPLING * 1.2
-    for k, c in zip((2, 3), hand.THUMB_COUPLING, strict=True):
-        d.qpos[m.jnt_qposadr[m.joint(f"thumb_j{k}").id]] = c * 0.5
-    # Index tip (lowest point of its cap) just above the cube top (z = 0.06), under the cube centre.
-    reach = hand.FINGER_BASE_Z_M + sum(hand.FINGER_LEN_M["index"]) + hand.FINGER_RADIUS_M[1]
-    flange = np.array([0.70 - hand.FINGER_X_M["index"], 0.0, 0.06 + reach])
-    flange[0] = 0.70 + hand.FINGER_X_M["index"]  # hand x maps to world x under TOOL_DOWN (rot pi about x)
-    a = scene.hand_qpos_adr
-    d.qpos[a : a + 7] = np.concatenate([flange, TOOL_DOWN_QUAT])
-    d.mocap_pos[0], d.mocap_quat[0] = flange, TOOL_DOWN_QUAT
-    mujoco.mj_forward(m, d)
-    n_steps = 200
-    c_datas = []
-    for depth in PRESS_DEPTHS_M:
-        dc = mujoco.MjData(m)
-        dc.qpos[:], dc.ctrl[:] = d.qpos, d.ctrl
-        dc.mocap_pos[0], dc.mocap_quat[0] = flange - [0, 0, depth], TOOL_DOWN_QUAT
-        mujoco.mj_forward(m, dc)
-        for _ in range(n_steps):
-            mujoco.mj_step(m, dc)
-        c_datas.append(dc)
-    d0 = mjx.put_data(m, d)
-    batch = jax.vmap(lambda z: d0.replace(mocap_pos=d0.mocap_pos.at[0, 2].add(-z)))(jnp.asarray(PRESS_DEPTHS_M))
-    run = jax.jit(jax.vmap(lambda x: sim.physics_steps(scene, x, n_steps)))
+    """Index fingertip pressed onto the cube (MuJoCo C datas, MJX datas batched over depths)."""
+    c_datas, batch, n_steps = press.fingertip_press(cube_scene, PRESS_DEPTHS_M)
+    run = jax.jit(jax.vmap(lambda x: sim.physics_steps(cube_scene, x, n_steps)))
     return c_datas, run(batch)
-
-
-def _c_link_normal_force(m, d, body):
-    total, f = 0.0, np.zeros(6)
-    for i in range(d.ncon):
-        g = d.contact[i].geom
-        if body in (m.geom_bodyid[g[0]], m.geom_bodyid[g[1]]):
-            mujoco.mj_contactForce(m, d, i, f)
-            total += f[0]
-    return total
 
 
 def test_fingertip_press_lights_a_patch_and_sums_to_mujoco_c_force(cube_scene, pressed):
     scene = cube_scene
     model = tx.make_taxel_model(scene)
     c_datas, mjx_data = pressed
-    readings = jax.jit(jax.vmap(lambda dd: tx.sense(model, dd, *_poses(scene, dd))))(mjx_data)
+    readings = jax.jit(jax.vmap(lambda dd: tx.sense(model, dd, *press.object_poses(scene, dd))))(mjx_data)
     layout = hand.load_taxel_layout(sim.scene.mjcf_path("rh56_taxels.csv"))
     on_tip = layout.link == "index_dist"
     body = scene.mj_model.body("index_dist").id
@@ -94,16 +46,11 @@ def test_fingertip_press_lights_a_patch_and_sums_to_mujoco_c_force(cube_scene, p
         cells = {(layout.row[t], layout.col[t]) for t in tip_patch}
         assert _connected(cells)
         sums.append(f[on_tip].sum())
-        c_forces.append(_c_link_normal_force(scene.mj_model, dc, body))
+        c_forces.append(press.c_link_normal_force(scene.mj_model, dc, body))
     sums, c_forces = np.array(sums), np.array(c_forces)
     assert np.all(np.diff(c_forces) > 0) and np.all(np.diff(sums) > 0)  # deeper press, more force
     rel = np.abs(sums - c_forces) / c_forces
     assert rel.max() < 0.05, (sums, c_forces)
-
-
-def _poses(scene, d):
-    adr = jnp.asarray(scene.object_qpos_adr)[:, None]
-    return d.qpos[adr + jnp.arange(3)], d.qpos[adr + 3 + jnp.arange(4)]
 
 
 def _connected(cells):
@@ -182,7 +129,7 @@ def test_latency_delays_readings_by_n_steps():
 def test_tactile_points_drop_bin_surfaces(cube_scene, pressed):
     model = tx.make_taxel_model(cube_scene)
     _, mjx_data = pressed
-    reading = tx.sense(model, jax.tree.map(lambda x: x[-1], mjx_data), *_poses(cube_scene, jax.tree.map(
+    reading = tx.sense(model, jax.tree.map(lambda x: x[-1], mjx_data), *press.object_poses(cube_scene, jax.tree.map(
         lambda x: x[-1], mjx_data)))  # fmt: skip
     pts, mask, overflow = tx.tactile_points(model, reading)
     assert int(mask.sum()) >= 4 and int(overflow) == 0
@@ -193,4 +140,3 @@ def test_tactile_points_drop_bin_surfaces(cube_scene, pressed):
     as_bin = reading.replace(touched=jnp.full_like(reading.touched, 1))
     _, mask, _ = tx.tactile_points(model, as_bin)
     assert int(mask.sum()) == 0
-    del FINGER_REACH_M
