@@ -45,8 +45,9 @@ class TaxelConfig:
     """Distance from a surface within which a taxel is loaded (elastomer skin)."""
     max_points: int = 128
     """Tactile points reported per step (active taxels beyond it are counted as overflow)."""
-    active_threshold_n: float = 0.02
-    """A taxel whose force exceeds this is active (its position joins the tactile cloud)."""
+    active_threshold_n: float = 0.2
+    """A taxel whose (sensed) force exceeds this is active and joins the tactile cloud; above the
+    sensor model's offset + 3 sigma noise so that noise alone lights nothing."""
 
     def __post_init__(self):
         if self.skin_thickness_m <= 0 or self.max_points < 1:
@@ -151,8 +152,12 @@ def _box_sdf(points, centre, half):
     return jnp.linalg.norm(jnp.maximum(q, 0.0), axis=-1) + jnp.minimum(jnp.max(q, axis=-1), 0.0)
 
 
-def bin_sdf(b: BinSpec, points: jax.Array) -> jax.Array:
-    """Signed distance (m) of `points` [P, 3] to the bin's floor (z = 0 plane) and wall boxes."""
+def bin_sdf(b: BinSpec, points: jax.Array, floor_plane: bool = True) -> jax.Array:
+    """Signed distance (m) of `points` [P, 3] to the bin: its floor and wall boxes.
+
+    The floor is the z = 0 plane as simulated (`floor_plane`), or else a 1 cm slab under the bin's
+    footprint (for checks of the arm, whose base stands beside the bin at floor level).
+    """
     cx, cy = b.center_m
     hx, hy = b.inner_half_m
     h, t = b.wall_height_m, b.wall_thickness_m
@@ -162,7 +167,11 @@ def bin_sdf(b: BinSpec, points: jax.Array) -> jax.Array:
         ((cx, cy + hy + t / 2, h / 2), (hx + t, t / 2, h / 2)),
         ((cx, cy - hy - t / 2, h / 2), (hx + t, t / 2, h / 2)),
     ]
-    d = [points[:, 2]] + [_box_sdf(points, jnp.asarray(c), jnp.asarray(s)) for c, s in walls]
+    if floor_plane:
+        floor = points[:, 2]
+    else:
+        floor = _box_sdf(points, jnp.array([cx, cy, -0.005]), jnp.array([hx + t, hy + t, 0.005]))
+    d = [floor] + [_box_sdf(points, jnp.asarray(c), jnp.asarray(s)) for c, s in walls]
     return jnp.min(jnp.stack(d), axis=0)
 
 

@@ -1,0 +1,416 @@
+"""The tactile bin-search task: find and reconstruct a named target among distractors by touch.
+
+A Brax `Env`: `reset(rng)`, `step(state, action)`, `observation_size`, `action_size`. The Brax
+`State.pipeline_state` holds a typed `TaskState` (no string-keyed task state); `State.obs` is a
+dict with `state` (the policy's input: the last k observations, flattened, then their validity
+mask) and `privileged_state` (the same plus the target's approximate pose, for the critic).
+
+Per-step observation o_t (2171, in this order, normalised):
+  p_t (9)   end-effector centre in the workspace box mapped to [-1, 1] (3), sin (3) and cos (3)
+            of the flange's xyz Euler angles;
+  j_t (6)   UR10e joint angles / 2 pi;
+  h_t (6)   actuated hand joint angles mapped to [0, 1] over their ranges;
+  f_t (1062) sensed taxel readings / 4095 (vendor order);
+  c_t (1088) embedding of the accumulated tactile cloud. Until the perception issue lands this
+            is a placeholder: fixed random Fourier features (seed 0) of the cloud in bin
+            coordinates, mean- and max-pooled over valid points (544 + 544): permutation
+            invariant, the right size, not learned.
+
+Reconstruction: the raw accumulated cloud (until shape completion lands), compared every
+`recon_every` steps with the target's ground-truth surface at its true pose.
+Identification (until perception lands, privileged): the object whose ground truth at its true
+pose is nearest the cloud in Chamfer, with confidence margin `identify_margin_m` over the next.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from brax.envs.base import Env, State
+from flax import struct
+
+from tactful_jax.envs.rewards import RewardWeights, tactile_reward
+from tactful_jax.geometry import (
+    PointBuffer,
+    VoxelGrid,
+    VoxelGridSpec,
+    chamfer_distance,
+    insert_points,
+    make_point_buffer,
+    make_voxel_grid,
+    mark_voxels,
+    quat_mul,
+    quat_rotate,
+    quat_to_mat,
+)
+from tactful_jax.sim import hand as hand_lib
+from tactful_jax.sim import scene as sim
+from tactful_jax.sim import taxels as tx
+from tactful_jax.sim import ur10e
+from tactful_jax.sim.objects import load_object
+
+OBS_SIZES = {"p": 9, "j": 6, "h": 6, "f": hand_lib.NUM_TAXELS, "c": 1088}
+OBS_SIZE = sum(OBS_SIZES.values())  # 2171
+ACTION_SIZE = 12
+PRIVILEGED_SIZE = 7  # target position (3) + orientation quaternion (4), noisy
+
+
+@dataclasses.dataclass(frozen=True)
+class TaskConfig:
+    """Static task configuration (shapes and switches: changing it recompiles)."""
+
+    scene: sim.SceneConfig = sim.SceneConfig()
+    taxels: tx.TaxelConfig = tx.TaxelConfig()
+    sensor: tx.SensorConfig = tx.SensorConfig()
+    randomize_sensor: bool = True
+    """Draw the sensor model's parameters (gain, offset, noise, dead taxels) at every reset."""
+    sensor_ranges: tx.SensorRanges = tx.SensorRanges()
+    target: str | None = None
+    """Target object name (must be in the scene); None draws a target index at every reset."""
+    history: int = 10
+    """k: observations the policy sees."""
+    horizon: int = 2000
+    """T: steps before time-out."""
+    point_capacity: int = 2048
+    novelty_m: float = 0.005
+    voxel_m: float = 0.01
+    gt_points: int = 1024
+    """Ground-truth surface points per object used for Chamfer."""
+    recon_every: int = 1
+    """Recompute the reconstruction's Chamfer every n steps (kept in between)."""
+    success_chamfer_m: float = 0.02
+    success_steps: int = 10
+    identify_margin_m: float = 0.005
+    """Confidence margin: a distractor is 'identified' when its Chamfer beats every other object's
+    by this much while below success_chamfer_m, for success_steps steps (then: failure)."""
+    pose_noise_m: float = 0.10
+    """Largest error of the critic's target position (uniform in a ball)."""
+    pose_noise_rad: float = 0.3
+    """Largest error of the critic's target yaw."""
+    workspace_margin_m: float = 0.05
+    """Workspace: the bin grown by this in x and y, from below the floor to workspace_top_m."""
+    workspace_top_m: float = 0.55
+    max_contact_force_n: float = 40.0
+    """A hand link force above this is a safety violation."""
+    unstable_qvel: float = 1e3
+    """|qvel| above this (or NaN) marks the simulation unstable: the scene is reset and counted."""
+
+    def __post_init__(self):
+        errors = []
+        if self.history < 1:
+            errors.append(f"history (k) must be >= 1, got {self.history}")
+        if self.horizon < 1:
+            errors.append(f"horizon must be >= 1, got {self.horizon}")
+        if self.point_capacity < 1 or self.gt_points < 1:
+            errors.append("point_capacity and gt_points must be >= 1")
+        if self.recon_every < 1 or self.success_steps < 1:
+            errors.append("recon_every and success_steps must be >= 1")
+        if self.target is not None and self.target not in self.scene.objects:
+            errors.append(f"target {self.target!r} is not in the scene's objects {list(self.scene.objects)}")
+        if errors:
+            raise ValueError("bad task config: " + "; ".join(errors))
+
+
+@struct.dataclass
+class EpisodeStats:
+    """Per-episode metrics, accumulated while the episode runs."""
+
+    new_points: jax.Array
+    safety_events: jax.Array
+    init_distance_m: jax.Array  # Init Delta: hand (end-effector centre) to target at reset
+    clipped_actions: jax.Array
+
+
+@struct.dataclass
+class TaskState:
+    """Everything that changes during an episode, typed."""
+
+    sim: sim.SimState
+    points: PointBuffer
+    voxels: VoxelGrid
+    history: jax.Array  # [k, 2171] newest last
+    history_mask: jax.Array  # [k] bool
+    target: jax.Array  # [] int32 object index
+    target_pose_noisy: jax.Array  # [7] what the critic sees
+    step: jax.Array  # [] int32
+    chamfer_m: jax.Array  # [n_obj] reconstruction Chamfer to each object's ground truth
+    success_count: jax.Array  # [] consecutive steps with target Chamfer < threshold
+    wrong_count: jax.Array  # [] consecutive steps with a distractor confidently identified
+    sensor_params: tx.SensorParams
+    sensor_state: tx.SensorState
+    rng: jax.Array
+    stats: EpisodeStats
+
+
+def randomize_model(model, key: jax.Array, friction=(0.6, 1.2), mass=(0.8, 1.2), actuator_gain=(0.8, 1.2)):
+    """Domain randomisation of an `mjx.Model` as a pure function of (model, key).
+
+    Scales every geom's sliding friction, every body's mass (and inertia) and the hand's position
+    actuators' gain (kp, with the matching bias so they still hold their target).
+    """
+    k_f, k_m, k_a = jax.random.split(key, 3)
+    u = lambda k, r, shape: jax.random.uniform(k, shape, minval=r[0], maxval=r[1])  # noqa: E731
+    fr = model.geom_friction.at[:, 0].multiply(u(k_f, friction, model.geom_friction.shape[:1]))
+    scale = u(k_m, mass, model.body_mass.shape)
+    gain = u(k_a, actuator_gain, (model.nu,))
+    gainprm = model.actuator_gainprm.at[:, 0].multiply(gain)
+    biasprm = model.actuator_biasprm.at[:, 1].multiply(gain)
+    return model.tree_replace(
+        {
+            "geom_friction": fr,
+            "body_mass": model.body_mass * scale,
+            "body_inertia": model.body_inertia * scale[:, None],
+            "actuator_gainprm": gainprm,
+            "actuator_biasprm": biasprm,
+        }
+    )
+
+
+def _euler_xyz(quat):
+    r = quat_to_mat(quat)
+    roll = jnp.arctan2(r[2, 1], r[2, 2])
+    pitch = jnp.arcsin(jnp.clip(-r[2, 0], -1.0, 1.0))
+    yaw = jnp.arctan2(r[1, 0], r[0, 0])
+    return jnp.stack([roll, pitch, yaw])
+
+
+class BinSearchEnv(Env):
+    """The TACTFUL task as a Brax environment (batch it with `jax.vmap` or Brax's wrappers)."""
+
+    def __init__(self, config: TaskConfig = TaskConfig(), reward_weights: RewardWeights | None = None):
+        self.config = config
+        self.scene = sim.make_scene(config.scene)
+        self.taxel_model = tx.make_taxel_model(self.scene, config.taxels)
+        b = config.scene.bin
+        lo = b.lower_m - np.array([config.workspace_margin_m, config.workspace_margin_m, 0.02])
+        hi = np.array([*(b.upper_m[:2] + config.workspace_margin_m), config.workspace_top_m])
+        self.workspace_lower, self.workspace_upper = lo.astype(np.float32), hi.astype(np.float32)
+        self.voxel_spec = VoxelGridSpec(tuple(lo), tuple(hi), config.voxel_m)
+        gts = []
+        for name in config.scene.objects:
+            pts = load_object(name).surface_points
+            idx = np.random.default_rng(0).choice(len(pts), config.gt_points, replace=len(pts) < config.gt_points)
+            gts.append(pts[idx])
+        self.gt_points = np.stack(gts).astype(np.float32)  # [n_obj, G, 3] object frames
+        self.weights = reward_weights or RewardWeights(n_max=float(config.taxels.max_points), v_max=1.0)
+        rf = np.random.default_rng(0)
+        self._rff_w = (rf.normal(size=(3, OBS_SIZES["c"] // 2)) * 8.0).astype(np.float32)
+        self._rff_b = rf.uniform(0, 2 * np.pi, OBS_SIZES["c"] // 2).astype(np.float32)
+        self._hand_ranges = np.array(hand_lib.ACTUATOR_RANGES, np.float32)
+
+    # ------------------------------------------------------------------ Brax interface
+    @property
+    def observation_size(self):
+        k = self.config.history
+        return {"state": (k * OBS_SIZE + k,), "privileged_state": (k * OBS_SIZE + k + PRIVILEGED_SIZE,)}
+
+    @property
+    def action_size(self) -> int:
+        return ACTION_SIZE
+
+    @property
+    def backend(self) -> str:
+        return "mjx"
+
+    def reset(self, rng: jax.Array) -> State:
+        cfg = self.config
+        k_sim, k_target, k_sensor, k_noise, k_next = jax.random.split(rng, 5)
+        s = sim.reset(self.scene, k_sim)
+        n_obj = self.scene.num_objects
+        if cfg.target is None:
+            target = jax.random.randint(k_target, (), 0, n_obj)
+        else:
+            target = jnp.asarray(cfg.scene.objects.index(cfg.target), jnp.int32)
+        sensor_params = (
+            tx.sample_sensor_params(k_sensor, cfg.sensor_ranges) if cfg.randomize_sensor else tx.nominal_sensor_params()
+        )
+        obj_pos = sim.object_positions(self.scene, s)
+        ee = sim.ee_center(self.scene, s)
+        ts = TaskState(
+            sim=s,
+            points=make_point_buffer(cfg.point_capacity),
+            voxels=make_voxel_grid(self.voxel_spec),
+            history=jnp.zeros((cfg.history, OBS_SIZE)),
+            history_mask=jnp.zeros(cfg.history, bool),
+            target=target.astype(jnp.int32),
+            target_pose_noisy=self._noisy_target_pose(s, target, k_noise),
+            step=jnp.zeros((), jnp.int32),
+            chamfer_m=jnp.full((n_obj,), jnp.inf, jnp.float32),
+            success_count=jnp.zeros((), jnp.int32),
+            wrong_count=jnp.zeros((), jnp.int32),
+            sensor_params=sensor_params,
+            sensor_state=tx.sensor_init(cfg.sensor),
+            rng=k_next,
+            stats=EpisodeStats(
+                new_points=jnp.zeros((), jnp.int32),
+                safety_events=jnp.zeros((), jnp.int32),
+                init_distance_m=jnp.linalg.norm(ee - obj_pos[target]),
+                clipped_actions=jnp.zeros((), jnp.int32),
+            ),
+        )
+        ts, _, _, counts, _ = self._sense_and_accumulate(ts)
+        ts = self._push_observation(ts, counts)
+        zero = jnp.zeros(())
+        metrics = self._metrics(ts, zero, zero, zero, zero, jnp.zeros((), bool), jnp.zeros((), bool),
+                                jnp.zeros((), bool), jnp.zeros((), bool), jnp.zeros((), bool))  # fmt: skip
+        return State(pipeline_state=ts, obs=self._obs(ts), reward=zero, done=zero, metrics=metrics)
+
+    def step(self, state: State, action: jax.Array) -> State:
+        cfg = self.config
+        ts: TaskState = state.pipeline_state
+        with jax.named_scope("control"):
+            s = sim.step(self.scene, ts.sim, action)
+        unstable = ~jnp.all(jnp.isfinite(s.data.qpos)) | (jnp.max(jnp.abs(s.data.qvel)) > cfg.unstable_qvel)
+        # An unstable scene must not poison observations or the batch: keep the last good state;
+        # the episode ends and the auto-reset wrapper starts a fresh one.
+        s = jax.tree.map(lambda new, old: jnp.where(unstable, old, new), s, ts.sim)
+        ts = ts.replace(sim=s, step=ts.step + 1)
+        ts, new_points, new_voxels, counts, link_force = self._sense_and_accumulate(ts)
+        with jax.named_scope("reconstruction"):
+            due = (ts.step % cfg.recon_every) == 0
+            chamfer = jax.lax.cond(due, lambda: self._chamfer_to_objects(ts), lambda: ts.chamfer_m)
+        ts = ts.replace(chamfer_m=chamfer)
+        target_chamfer = chamfer[ts.target]
+        best = jnp.argmin(chamfer)
+        second = jnp.sort(chamfer)[1] if chamfer.shape[0] > 1 else jnp.inf
+        confident_wrong = (
+            (best != ts.target)
+            & (chamfer[best] < cfg.success_chamfer_m)
+            & (second - chamfer[best] > cfg.identify_margin_m)
+        )
+        success_count = jnp.where(target_chamfer < cfg.success_chamfer_m, ts.success_count + 1, 0)
+        wrong_count = jnp.where(confident_wrong, ts.wrong_count + 1, 0)
+        reward_terms = tactile_reward(self.weights, ts.step, cfg.horizon, new_points, new_voxels, target_chamfer)
+        safety = self._safety_violation(ts, link_force)
+        success = success_count >= cfg.success_steps
+        failure = (wrong_count >= cfg.success_steps) | safety
+        timeout = ts.step >= cfg.horizon
+        done = success | failure | timeout | unstable
+        ts = ts.replace(
+            success_count=success_count,
+            wrong_count=wrong_count,
+            stats=ts.stats.replace(
+                new_points=ts.stats.new_points + new_points,
+                safety_events=ts.stats.safety_events + safety.astype(jnp.int32),
+                clipped_actions=s.clipped_actions,
+            ),
+        )
+        ts = self._push_observation(ts, counts)
+        reward = jnp.where(unstable, 0.0, reward_terms.total)
+        metrics = self._metrics(ts, reward_terms.contact, reward_terms.explore, reward_terms.recon, reward,
+                                success, failure & ~safety, safety, timeout & ~success & ~failure, unstable)  # fmt: skip
+        return state.replace(
+            pipeline_state=ts, obs=self._obs(ts), reward=reward, done=done.astype(jnp.float32), metrics=metrics
+        )
+
+    # ------------------------------------------------------------------ pieces
+    def _noisy_target_pose(self, s: sim.SimState, target, key):
+        k_dir, k_r, k_yaw = jax.random.split(key, 3)
+        pos = sim.object_positions(self.scene, s)[target]
+        quat = sim.object_quats(self.scene, s)[target]
+        direction = jax.random.normal(k_dir, (3,))
+        direction = direction / jnp.linalg.norm(direction)
+        radius = self.config.pose_noise_m * jax.random.uniform(k_r) ** (1 / 3)  # uniform in the ball
+        yaw = self.config.pose_noise_rad * jax.random.uniform(k_yaw, minval=-1.0, maxval=1.0)
+        dq = jnp.array([jnp.cos(yaw / 2), 0.0, 0.0, jnp.sin(yaw / 2)])
+        return jnp.concatenate([pos + radius * direction, quat_mul(dq, quat)])
+
+    def _sense_and_accumulate(self, ts: TaskState):
+        cfg = self.config
+        k_noise, k_next = jax.random.split(ts.rng)
+        obj_pos = sim.object_positions(self.scene, ts.sim)
+        obj_quat = sim.object_quats(self.scene, ts.sim)
+        reading = tx.sense(self.taxel_model, ts.sim.data, obj_pos, obj_quat)
+        counts, sensor_state = tx.sensor_read(cfg.sensor, ts.sensor_params, ts.sensor_state, reading.force_n, k_noise)
+        # The tactile cloud comes from what the array reports (counts), as on the robot.
+        sensed_n = counts / tx.FULL_SCALE_COUNTS * ts.sensor_params.full_scale_n
+        pts, mask, _ = tx.tactile_points(self.taxel_model, reading, sensed_n)
+        points, new_points = insert_points(ts.points, pts, mask, cfg.novelty_m)
+        ee = sim.ee_center(self.scene, ts.sim)
+        voxels, new_voxels = mark_voxels(self.voxel_spec, ts.voxels, ee[None])
+        ts = ts.replace(points=points, voxels=voxels, sensor_state=sensor_state, rng=k_next)
+        return ts, new_points, new_voxels, counts, reading.link_force_n
+
+    def _chamfer_to_objects(self, ts: TaskState) -> jax.Array:
+        obj_pos = sim.object_positions(self.scene, ts.sim)
+        obj_quat = sim.object_quats(self.scene, ts.sim)
+        gt_world = jax.vmap(lambda p, q, g: quat_rotate(q[None], g) + p)(obj_pos, obj_quat, jnp.asarray(self.gt_points))
+        return jax.vmap(lambda g: chamfer_distance(ts.points.points, g, ts.points.mask).total)(gt_world)
+
+    def _safety_violation(self, ts: TaskState, link_force_n: jax.Array) -> jax.Array:
+        ee = sim.ee_center(self.scene, ts.sim)
+        outside = jnp.any(ee < self.workspace_lower) | jnp.any(ee > self.workspace_upper)
+        start, end, radius = ur10e.link_capsules(ts.sim.arm_q)
+        # Arm links (not the wrist-3/flange link, which carries the hand) against the bin walls.
+        t = jnp.linspace(0.0, 1.0, 8)
+        samples = start[:5, None] + (end[:5, None] - start[:5, None]) * t[None, :, None]
+        d = tx.bin_sdf(self.config.scene.bin, samples.reshape(-1, 3), floor_plane=False).reshape(5, 8)
+        arm_hits_bin = jnp.any(d < radius[:5, None])
+        force = jnp.max(link_force_n) > self.config.max_contact_force_n
+        return outside | arm_hits_bin | force
+
+    def _observation(self, ts: TaskState, counts: jax.Array) -> jax.Array:
+        s = ts.sim
+        ee = sim.ee_center(self.scene, s)
+        lo, hi = jnp.asarray(self.workspace_lower), jnp.asarray(self.workspace_upper)
+        p_norm = 2 * (ee - lo) / (hi - lo) - 1
+        _, quat = ur10e.flange_pose(s.arm_q)
+        euler = _euler_xyz(quat)
+        p = jnp.concatenate([p_norm, jnp.sin(euler), jnp.cos(euler)])
+        j = s.arm_q / (2 * jnp.pi)
+        qh = s.data.qpos[jnp.asarray(self.scene.hand_joint_qpos_adr)]
+        names = list(hand_lib.HAND_JOINTS)
+        act = qh[jnp.asarray([names.index(jn) for jn in hand_lib.ACTUATOR_JOINTS])]
+        r = jnp.asarray(self._hand_ranges)
+        h = (act - r[:, 0]) / (r[:, 1] - r[:, 0])
+        f = counts / tx.FULL_SCALE_COUNTS
+        c = self._placeholder_embedding(ts.points)
+        return jnp.concatenate([p, j, h, f, c])
+
+    def _placeholder_embedding(self, points: PointBuffer) -> jax.Array:
+        b = self.config.scene.bin
+        centre = jnp.array([b.center_m[0], b.center_m[1], b.wall_height_m / 2])
+        x = (points.points - centre) @ jnp.asarray(self._rff_w) + jnp.asarray(self._rff_b)
+        feat = jnp.cos(x)
+        m = points.mask[:, None]
+        n = jnp.maximum(jnp.sum(points.mask), 1)
+        mean = jnp.sum(jnp.where(m, feat, 0.0), axis=0) / n
+        mx = jnp.where(jnp.any(points.mask), jnp.max(jnp.where(m, feat, -1.0), axis=0), 0.0)
+        return jnp.concatenate([mean, mx])
+
+    def _push_observation(self, ts: TaskState, counts: jax.Array) -> TaskState:
+        o = self._observation(ts, counts)
+        o = jnp.where(jnp.isfinite(o), o, 0.0)
+        history = jnp.concatenate([ts.history[1:], o[None]], axis=0)
+        mask = jnp.concatenate([ts.history_mask[1:], jnp.ones(1, bool)])
+        return ts.replace(history=history, history_mask=mask)
+
+    def _obs(self, ts: TaskState) -> dict:
+        policy = jnp.concatenate([ts.history.reshape(-1), ts.history_mask.astype(jnp.float32)])
+        return {"state": policy, "privileged_state": jnp.concatenate([policy, ts.target_pose_noisy])}
+
+    def _metrics(self, ts, contact, explore, recon, reward, success, failure, safety, timeout, unstable):
+        f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
+        return {
+            "reward": f32(reward),
+            "r_contact": f32(contact),
+            "r_explore": f32(explore),
+            "r_recon": f32(recon),
+            "success": f32(success),
+            "failure_misidentified": f32(failure),
+            "failure_safety": f32(safety),
+            "timeout": f32(timeout),
+            "unstable": f32(unstable),
+            "chamfer_m": f32(jnp.where(jnp.isfinite(ts.chamfer_m[ts.target]), ts.chamfer_m[ts.target], -1.0)),
+            "init_distance_m": f32(ts.stats.init_distance_m),
+            "steps": f32(ts.step),
+            "new_points": f32(ts.stats.new_points),
+            "points": f32(ts.points.count),
+            "point_overflow": f32(ts.points.overflow),
+            "voxels_visited": f32(ts.voxels.count),
+            "safety_events": f32(ts.stats.safety_events),
+            "clipped_actions": f32(ts.stats.clipped_actions),
+        }
