@@ -1,0 +1,202 @@
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from brax.envs.wrappers import training as brax_training
+
+from tactful_jax import sim
+from tactful_jax.cli.config import load_config
+from tactful_jax.envs import OBS_SIZE, BinSearchEnv, TaskConfig, randomize_model
+from tactful_jax.sim.scene import EE_OFFSET_M, FINGER_REACH_M
+
+B = 2
+
+
+@pytest.fixture(scope="module")
+def env():
+    # Smoke config with a looser success rule so that a short scripted press can succeed.
+    cfg = load_config("smoke", {"target": "cube", "success_chamfer_m": 0.06, "success_steps": 3})
+    return BinSearchEnv(cfg)
+
+
+@pytest.fixture(scope="module")
+def fns(env):
+    traces = {"step": 0}
+
+    def step(s, a):
+        traces["step"] += 1
+        return env.step(s, a)
+
+    return jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(step)), traces
+
+
+def _leaves(tree):
+    return [(x.shape, x.dtype, getattr(x, "weak_type", False)) for x in jax.tree.leaves(tree)]
+
+
+def test_sizes_identical_trees_and_no_retrace(env, fns):
+    reset, step, traces = fns
+    k = env.config.history
+    assert OBS_SIZE == 2171 and env.action_size == 12
+    assert env.observation_size == {"state": (k * 2171 + k,), "privileged_state": (k * 2171 + k + 7,)}
+    s0 = reset(jax.random.split(jax.random.PRNGKey(0), B))
+    s1 = step(s0, jnp.zeros((B, 12)))
+    s2 = step(s1, jnp.zeros((B, 12)))
+    assert jax.tree.structure(s0) == jax.tree.structure(s1)
+    assert _leaves(s0) == _leaves(s1)
+    assert traces["step"] == 1
+    assert s2.obs["state"].shape == (B, k * 2171 + k)
+    for leaf in jax.tree.leaves(s2.obs):
+        assert np.isfinite(np.asarray(leaf)).all()
+    # History: the mask fills from the newest slot; observations land in order.
+    assert np.asarray(s0.pipeline_state.history_mask).sum(axis=1).tolist() == [1] * B
+    assert np.asarray(s2.pipeline_state.history_mask).sum(axis=1).tolist() == [3] * B
+    np.testing.assert_array_equal(s2.pipeline_state.history[:, -2], s1.pipeline_state.history[:, -1])
+
+
+def test_critic_sees_only_the_target_pose(env, fns):
+    reset, _, _ = fns
+    s = reset(jax.random.split(jax.random.PRNGKey(1), B))
+    ts = s.pipeline_state
+    obs = s.obs
+    np.testing.assert_array_equal(obs["privileged_state"][:, :-7], obs["state"])
+    np.testing.assert_array_equal(obs["privileged_state"][:, -7:], ts.target_pose_noisy)
+    sim0 = jax.tree.map(lambda x: x[0], ts.sim)
+    target = int(ts.target[0])
+    key = jax.random.PRNGKey(7)
+    base = env._noisy_target_pose(sim0, target, key)
+    true = np.asarray(sim.object_positions(env.scene, sim0))[target]
+    assert np.linalg.norm(np.asarray(base[:3]) - true) <= env.config.pose_noise_m + 1e-6
+    qpos = sim0.data.qpos
+    for i, adr in enumerate(env.scene.object_qpos_adr):
+        moved = sim0.replace(data=sim0.data.replace(qpos=qpos.at[adr : adr + 3].add(0.05)))
+        out = env._noisy_target_pose(moved, target, key)
+        if i == target:
+            assert not np.allclose(out, base)
+        else:  # moving a distractor changes nothing the critic sees
+            np.testing.assert_array_equal(out, base)
+
+
+def _press_actions(env, ts, phase):
+    """A scripted hand: go over the target, press down until the taxels feel it, lift, repeat."""
+    ee = jax.vmap(lambda s: sim.ee_center(env.scene, s))(ts.sim)
+    tgt = jax.vmap(lambda s, t: sim.object_positions(env.scene, s)[t])(ts.sim, ts.target)
+    offsets = jnp.array([[0.0, 0.0], [0.012, 0.0], [-0.012, 0.0], [0.0, 0.012], [0.0, -0.012]])
+    goal_xy = tgt[:, :2] + offsets[phase % 5] + jnp.array([-0.009, 0.0])  # middle finger over the target
+    dxy = jnp.clip((goal_xy - ee[:, :2]) / 0.01, -1, 1)
+    # Fingertips are FINGER_REACH_M - EE_OFFSET below the end-effector centre: fast until 2 cm
+    # above the target's top, then slowly.
+    tip_z = ee[:, 2] - (FINGER_REACH_M - EE_OFFSET_M[2])
+    top = tgt[:, 2] + 0.06
+    down = jnp.where(tip_z > top + 0.02, -1.0, -0.3)
+    return jnp.concatenate([dxy, down[:, None], jnp.zeros((ee.shape[0], 9))], axis=1)
+
+
+def test_pressing_into_the_target_gives_points_falling_chamfer_and_success(env, fns):
+    reset, step, _ = fns
+    s = reset(jax.random.split(jax.random.PRNGKey(2), B))
+    chamfers, points, phase = [], [], jnp.zeros(B, jnp.int32)
+    succeeded = np.zeros(B, bool)
+    for _ in range(38):
+        a = _press_actions(env, s.pipeline_state, phase)
+        f = np.asarray(s.pipeline_state.history[:, -1, 21 : 21 + 1062])
+        touching = f.max(axis=1) > 0.05
+        a = a.at[:, 2].set(jnp.where(jnp.asarray(touching), 1.0, a[:, 2]))  # lift on contact
+        phase = phase + jnp.asarray(touching, jnp.int32)
+        s = step(s, a)
+        succeeded |= np.asarray(s.metrics["success"]) > 0
+        chamfers.append(np.asarray(s.metrics["chamfer_m"]))
+        points.append(np.asarray(s.metrics["points"]))
+        if succeeded.all():
+            break
+    chamfers = np.array(chamfers)
+    assert np.array(points)[-1].min() > 0  # new tactile points
+    assert not np.asarray(s.metrics["failure_safety"]).any()
+    for b in range(B):
+        c = chamfers[:, b][chamfers[:, b] > 0]
+        assert len(c) > 2 and c[-1] < c[0]  # the reconstruction improves
+    assert succeeded.all()
+
+
+def test_leaving_the_workspace_is_a_safety_failure(env, fns):
+    reset, step, _ = fns
+    s = reset(jax.random.split(jax.random.PRNGKey(3), B))
+    up = jnp.zeros((B, 12)).at[:, 2].set(1.0)
+    failed = np.zeros(B, bool)
+    for _ in range(30):
+        s = step(s, up)
+        failed |= (np.asarray(s.metrics["failure_safety"]) > 0) & (np.asarray(s.done) > 0)
+    assert failed.all()
+
+
+def test_runs_to_the_horizon_time_out(env, fns):
+    reset, step, _ = fns
+    s = reset(jax.random.split(jax.random.PRNGKey(4), B))
+    for t in range(env.config.horizon):
+        s = step(s, jnp.zeros((B, 12)))
+        if t < env.config.horizon - 1:
+            assert not np.asarray(s.done).any()
+    assert np.all(np.asarray(s.done) == 1) and np.all(np.asarray(s.metrics["timeout"]) == 1)
+    assert np.all(np.asarray(s.metrics["steps"]) == env.config.horizon)
+
+
+def test_instability_is_detected_not_propagated(env, fns):
+    reset, step, _ = fns
+    s = reset(jax.random.split(jax.random.PRNGKey(5), B))
+    ts = s.pipeline_state
+    qvel = ts.sim.data.qvel.at[0, -1].set(1e5)  # scene 0 blows up
+    s = s.replace(pipeline_state=ts.replace(sim=ts.sim.replace(data=ts.sim.data.replace(qvel=qvel))))
+    s = step(s, jnp.zeros((B, 12)))
+    assert np.asarray(s.metrics["unstable"]).tolist() == [1.0, 0.0]
+    assert np.asarray(s.done)[0] == 1 and np.asarray(s.reward)[0] == 0
+    for leaf in jax.tree.leaves(s.obs):
+        assert np.isfinite(np.asarray(leaf)).all()
+
+
+def test_brax_training_wrappers_drive_the_env_unchanged(env):
+    wrapped = brax_training.wrap(env, episode_length=3, action_repeat=1)
+    s = jax.jit(wrapped.reset)(jax.random.split(jax.random.PRNGKey(6), B))
+    step = jax.jit(wrapped.step)
+    dones = []
+    for _ in range(4):
+        s = step(s, jnp.zeros((B, 12)))
+        dones.append(np.asarray(s.done))
+    assert np.all(dones[2] == 1)  # truncated at the episode length ...
+    assert np.all(np.asarray(s.info["steps"]) == 1)  # ... and auto-reset
+    assert np.all(np.asarray(s.pipeline_state.step) == 1)
+
+
+def test_randomize_model_is_pure_and_in_range(env):
+    m = env.scene.mjx_model
+    a = randomize_model(m, jax.random.PRNGKey(0))
+    b = randomize_model(m, jax.random.PRNGKey(0))
+    np.testing.assert_array_equal(a.geom_friction, b.geom_friction)
+    massive = np.asarray(m.body_mass) > 0  # the world and the mocap target have none
+    ratio = np.asarray(a.body_mass)[massive] / np.asarray(m.body_mass)[massive]
+    assert np.all((ratio >= 0.8) & (ratio <= 1.2)) and ratio.std() > 0
+    f = np.asarray(a.geom_friction)[:, 0] / np.asarray(m.geom_friction)[:, 0]
+    assert np.all((f >= 0.6) & (f <= 1.2))
+    np.testing.assert_allclose(
+        np.asarray(a.actuator_gainprm)[:, 0] / np.asarray(m.actuator_gainprm)[:, 0],
+        -np.asarray(a.actuator_biasprm)[:, 1] / -np.asarray(m.actuator_biasprm)[:, 1],
+        rtol=1e-6,
+    )
+
+
+def test_bad_configs_raise_clear_errors():
+    with pytest.raises(ValueError, match="history"):
+        TaskConfig(history=0)
+    with pytest.raises(ValueError, match="horizon"):
+        TaskConfig(horizon=0)
+    with pytest.raises(ValueError, match="unknown object"):
+        load_config("smoke", {"scene": {"objects": ["cube", "kettle"]}})
+    with pytest.raises(ValueError, match="not in the scene"):
+        TaskConfig(target="sphere")
+    with pytest.raises(ValueError, match="unknown config key 'horizn'"):
+        load_config("smoke", {"horizn": 3})
+    with pytest.raises(ValueError, match="named configs"):
+        load_config("no_such_config")
+    paper = load_config("paper")
+    assert paper.history == 10 and paper.horizon == 2000 and dataclasses.is_dataclass(paper.scene)
