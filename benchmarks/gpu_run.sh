@@ -12,6 +12,7 @@ for what in "${@:-scene geometry}"; do
     depth) timeout 150 python3 benchmarks/chain_depth_ops.py 4 6 9 12 | tee -a "$OUT/chain_depth_gpu.jsonl" ;;
     scene) timeout 420 python3 benchmarks/scene_speed.py --batch 1024 4096 8192 --repeats 10 --out "$OUT/scene_speed.jsonl" ;;
     geometry) timeout 240 python3 benchmarks/geometry_speed.py --batch 4096 --points 2048 --out "$OUT/geometry_speed.jsonl" ;;
+    task) timeout 400 python3 benchmarks/task_speed.py --config paper --batch 1024 4096 8192 --out "$OUT/task_speed.jsonl" ;;
     taxel) timeout 240 python3 benchmarks/taxel_speed.py --batch 1024 4096 8192 --out "$OUT/taxel_speed.jsonl" ;;
   esac
 done

@@ -1,0 +1,54 @@
+"""Full task step (physics + taxels + point buffer + voxels + Chamfer + observation) vs physics alone.
+
+Metrics: task_steps_per_s, physics_control_steps_per_s (sim.step alone: IK + substeps, same scene),
+task_over_physics_ratio (task step time / physics-alone step time).
+
+  python benchmarks/task_speed.py --config smoke --batch 16             # CPU
+  python benchmarks/task_speed.py --config paper --batch 1024 4096 8192 # GPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(__file__))
+
+import jax  # noqa: E402
+import jax.numpy as jnp  # noqa: E402
+from _common import emit, peak_memory_gb, timed  # noqa: E402
+
+from tactful_jax import sim  # noqa: E402
+from tactful_jax.cli.config import load_config  # noqa: E402
+from tactful_jax.envs import BinSearchEnv  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--config", default="smoke")
+    ap.add_argument("--batch", type=int, nargs="+", default=[16])
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    env = BinSearchEnv(load_config(args.config))
+    reset = jax.jit(jax.vmap(env.reset))
+    task_step = jax.jit(jax.vmap(env.step))
+    physics_step = jax.jit(jax.vmap(lambda s, a: sim.step(env.scene, s, a)))
+    fields = dict(config=args.config, history=env.config.history, point_capacity=env.config.point_capacity,
+                  gt_points=env.config.gt_points, recon_every=env.config.recon_every)  # fmt: skip
+    for b in args.batch:
+        state = reset(jax.random.split(jax.random.PRNGKey(0), b))
+        action = jnp.zeros((b, 12)).at[:, 2].set(-0.5)
+        _, t_task, _ = timed(task_step, state, action, repeats=5)
+        _, t_phys, _ = timed(physics_step, state.pipeline_state.sim, action, repeats=5)
+        emit("task_speed", "task_steps_per_s", round(b / t_task), "steps/s", args.out, batch=b, **fields)
+        emit("task_speed", "physics_control_steps_per_s", round(b / t_phys), "steps/s", args.out, batch=b, **fields)
+        emit("task_speed", "task_over_physics_ratio", round(t_task / t_phys, 3), "ratio", args.out, batch=b,
+             task_ms=round(t_task * 1e3, 3), physics_ms=round(t_phys * 1e3, 3), **fields)  # fmt: skip
+        if jax.devices()[0].platform != "cpu":
+            emit("task_speed", "gpu_memory_gb", round(peak_memory_gb() or float("nan"), 3), "GiB", args.out,
+                 batch=b, **fields)  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
