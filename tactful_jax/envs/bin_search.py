@@ -300,8 +300,8 @@ class BinSearchEnv(Env):
         )
         ts = self._push_observation(ts, counts)
         reward = jnp.where(unstable, 0.0, reward_terms.total)
-        metrics = self._metrics(ts, reward_terms.contact, reward_terms.explore, reward_terms.recon, reward,
-                                success, failure & ~safety, safety, timeout & ~success & ~failure, unstable)  # fmt: skip
+        outcome = (success, failure & ~safety, safety, timeout & ~success & ~failure, unstable)
+        metrics = self._metrics(ts, reward_terms.contact, reward_terms.explore, reward_terms.recon, reward, *outcome)
         return state.replace(
             pipeline_state=ts, obs=self._obs(ts), reward=reward, done=done.astype(jnp.float32), metrics=metrics
         )
