@@ -28,12 +28,29 @@ def main() -> None:
     ap.add_argument("--batch", type=int, nargs="+", default=[16])
     ap.add_argument("--repeats", type=int, default=10)
     ap.add_argument("--out", default=None, help="append JSON lines to this file")
+    ap.add_argument("--iterations", type=int, default=None, help="override SceneConfig.solver_iterations")
+    ap.add_argument("--ls-iterations", type=int, default=None)
+    ap.add_argument("--max-contact-points", type=int, default=None)
+    ap.add_argument("--max-geom-pairs", type=int, default=None)
+    ap.add_argument("--skip-control", action="store_true", help="time the physics step only")
     args = ap.parse_args()
-    scene = sim.make_scene(sim.SceneConfig())
+    overrides = {
+        k: v
+        for k, v in dict(
+            solver_iterations=args.iterations,
+            ls_iterations=args.ls_iterations,
+            max_contact_points=args.max_contact_points,
+            max_geom_pairs=args.max_geom_pairs,
+        ).items()
+        if v is not None
+    }
+    scene = sim.make_scene(sim.SceneConfig(**overrides))
     on_cpu = jax.devices()[0].platform == "cpu"
     flags = os.environ.get("XLA_FLAGS", "")
-    common = dict(objects=list(scene.config.objects), substeps=scene.config.substeps, xla_flags=flags,
-                  max_contact_points=scene.config.max_contact_points)  # fmt: skip
+    c = scene.config
+    common = dict(objects=list(c.objects), substeps=c.substeps, xla_flags=flags, solver_iterations=c.solver_iterations,
+                  ls_iterations=c.ls_iterations, max_contact_points=c.max_contact_points,
+                  max_geom_pairs=c.max_geom_pairs)  # fmt: skip
     reset = jax.jit(jax.vmap(lambda k: sim.reset(scene, k)))
     physics = jax.jit(jax.vmap(lambda d: mjx.step(scene.mjx_model, d)))
     control = jax.jit(jax.vmap(lambda s, a: sim.step(scene, s, a)))
@@ -45,6 +62,8 @@ def main() -> None:
             emit("scene_speed", "cpu_step_ms", round(step_s * 1e3, 3), "ms", args.out, batch=b, **common)
         emit("scene_speed", "physics_steps_per_s", round(b / step_s), "steps/s", args.out, batch=b,
              method="mjx.step", **common)  # fmt: skip
+        if args.skip_control:
+            continue
         action = jnp.zeros((b, 12)).at[:, 2].set(-0.3).at[:, 6:].set(0.2)
         _, ctrl_s, out = timed(control, states, action, repeats=max(2, args.repeats // 3))
         assert bool(jnp.isfinite(out.data.qpos).all()), "non-finite state"
