@@ -4,15 +4,16 @@ Usage: python benchmarks/chain_depth_ops.py DEPTH [DEPTH ...]
 Prints one JSON line per (depth, stage) with the jitted stage's compile and run time.
 """
 
-import json
 import os
-import subprocess
 import sys
 import time
+
+sys.path.insert(0, os.path.dirname(__file__))
 
 import jax
 import mujoco
 from mujoco import mjx
+from _common import emit
 from mujoco.mjx._src import passive, smooth
 
 
@@ -38,7 +39,7 @@ STAGES = {
 
 
 def main() -> None:
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout.strip()
+    out_path = os.environ.get("TACTFUL_OUT")
     for depth in [int(a) for a in sys.argv[1:]]:
         m = mujoco.MjModel.from_xml_string(chain(depth))
         mx = mjx.put_model(m)
@@ -53,23 +54,8 @@ def main() -> None:
             out = f(mx, d)
             jax.block_until_ready(out)
             run_ms = (time.perf_counter() - t0) * 1e3
-            print(
-                json.dumps(
-                    {
-                        "benchmark": "chain_depth_ops",
-                        "metric": "stage_ms",
-                        "value": round(run_ms, 3),
-                        "unit": "ms",
-                        "compile_s": round(compile_s, 2),
-                        "stage": name,
-                        "depth": depth,
-                        "device": str(jax.devices()[0].platform),
-                        "jax": jax.__version__,
-                        "commit": os.environ.get("TACTFUL_COMMIT", commit),
-                    }
-                ),
-                flush=True,
-            )
+            emit("chain_depth_ops", "stage_ms", round(run_ms, 3), "ms", out_path, compile_s=round(compile_s, 2),
+                 stage=name, depth=depth, xla_flags=os.environ.get("XLA_FLAGS", ""))  # fmt: skip
 
 
 if __name__ == "__main__":

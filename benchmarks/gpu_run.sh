@@ -9,7 +9,7 @@ nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 python3 -c "import jax, mujoco; print('jax', jax.__version__, 'mujoco', mujoco.__version__, jax.devices())"
 for what in "${@:-scene geometry}"; do
   case $what in
-    depth) timeout 150 python3 benchmarks/chain_depth_ops.py 4 6 9 12 | tee -a "$OUT/chain_depth_gpu.jsonl" ;;
+    depth) TACTFUL_OUT="$OUT/chain_depth_ops.jsonl" timeout 150 python3 benchmarks/chain_depth_ops.py 4 6 9 12 ;;
     scene) timeout 420 python3 benchmarks/scene_speed.py --batch 1024 4096 8192 --repeats 10 --out "$OUT/scene_speed.jsonl" ;;
     variants) for v in "--iterations 2" "--iterations 2 --ls-iterations 4 --max-contact-points 32" "--max-geom-pairs 12"; do
         timeout 150 python3 benchmarks/scene_speed.py --batch 4096 --repeats 10 --skip-control $v --out "$OUT/scene_speed.jsonl"; done ;;
