@@ -12,8 +12,8 @@ sys.path.insert(0, os.path.dirname(__file__))
 
 import jax
 import mujoco
-from mujoco import mjx
 from _common import emit
+from mujoco import mjx
 from mujoco.mjx._src import passive, smooth
 
 
