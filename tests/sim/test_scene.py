@@ -68,18 +68,23 @@ def test_reset_and_step_trees_identical_and_no_retrace(scene, batched, start):
     assert traces["step"] == 1
 
 
-def test_objects_come_to_rest_inside_the_bin(scene, batched, start):
+def test_objects_dropped_come_to_rest_inside_the_bin(scene, batched, start):
     _, step, _ = batched
-    s = start
-    for _ in range(20):  # 1 s
+    # Drop every object from 3 cm above its resting pose.
+    qpos = start.data.qpos
+    for adr in scene.object_qpos_adr:
+        qpos = qpos.at[:, adr + 2].add(0.03)
+    s = start.replace(data=start.data.replace(qpos=qpos))
+    for _ in range(30):  # 1.5 s
         s = step(s, jnp.zeros((BATCH, 12)))
     pos0 = np.asarray(object_positions(scene, start))
     pos = np.asarray(object_positions(scene, s))
     assert np.isfinite(np.asarray(s.data.qpos)).all()
     lo, hi = scene.config.bin.lower_m, scene.config.bin.upper_m
     assert np.all(pos >= lo - 1e-3) and np.all(pos <= hi)
-    assert np.abs(pos - pos0).max() < 0.01  # placed at rest: they settle, not wander
-    assert np.abs(np.asarray(s.data.qvel)[:, 19:]).max() < 0.05  # object velocities ~ 0
+    assert np.abs(pos[..., 2] - pos0[..., 2]).max() < 0.005  # back on the floor, upright
+    assert np.abs(pos[..., :2] - pos0[..., :2]).max() < 0.02  # no explosion or wandering
+    assert np.abs(np.asarray(s.data.qvel)[:, 19:]).max() < 0.05  # at rest
 
 
 def test_commanded_delta_pose_reached_in_free_space(scene, batched, start):
