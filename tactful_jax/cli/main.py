@@ -74,6 +74,65 @@ def cmd_demo(args: argparse.Namespace) -> int:
     return 0 if summary["finite"] and summary["objects_inside_bin"] else 1
 
 
+def cmd_rollout(args: argparse.Namespace) -> int:
+    _configure_jax(args.cache_dir)
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+
+    from tactful_jax.cli.config import load_config
+    from tactful_jax.envs import BinSearchEnv
+
+    overrides = json.loads(args.set) if args.set else {}
+    config = load_config(args.config, overrides)
+    env = BinSearchEnv(config)
+    out_dir = Path(args.out) if args.out else None
+    if out_dir:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        (out_dir / "config.json").write_text(json.dumps(_as_dict(config), indent=2))
+    reset, step = jax.jit(jax.vmap(env.reset)), jax.jit(jax.vmap(env.step))
+    state = reset(jax.random.split(jax.random.PRNGKey(args.seed), args.batch))
+    steps = min(args.steps, config.horizon)
+    # Scripted sweep: a slow descent with a sideways sinusoid, fingers opening and closing.
+    t0 = time.perf_counter()
+    done_at = np.full(args.batch, -1)
+    last = None
+    for t in range(steps):
+        phase = 2 * np.pi * t / 40
+        action = jnp.zeros((args.batch, 12)).at[:, 0].set(0.8 * np.sin(phase)).at[:, 1].set(0.8 * np.cos(phase))
+        action = action.at[:, 2].set(-0.3).at[:, 6:].set(0.5 * np.sin(2 * phase))
+        state = step(state, action)
+        done = np.asarray(state.done) > 0
+        newly = done & (done_at < 0)
+        done_at[newly] = t + 1
+        if last is None:
+            last = {k: np.asarray(v).copy() for k, v in state.metrics.items()}
+        for k, v in state.metrics.items():  # keep each scene's metrics at its episode's end
+            keep = done_at < 0
+            last[k] = np.where(keep | newly, np.asarray(v), last[k])
+        if (done_at > 0).all():
+            break
+    jax.block_until_ready(state)
+    summary = {
+        "config": args.config,
+        "batch": args.batch,
+        "steps_run": t + 1,
+        "wall_s": round(time.perf_counter() - t0, 2),
+        "episodes_ended": int((done_at > 0).sum()),
+        "mean": {k: round(float(np.mean(v)), 5) for k, v in sorted(last.items())},
+    }
+    print(json.dumps(summary, indent=2))
+    if out_dir:
+        (out_dir / "rollout.json").write_text(json.dumps(summary, indent=2))
+    return 0
+
+
+def _as_dict(config) -> dict:
+    import dataclasses
+
+    return json.loads(json.dumps(dataclasses.asdict(config), default=str))
+
+
 def cmd_build_assets(args: argparse.Namespace) -> int:
     from tactful_jax.cli.build_assets import write_assets
 
@@ -106,6 +165,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="JAX persistent compilation cache ('' to disable)",
     )
     d.set_defaults(fn=cmd_demo)
+    r = sub.add_parser("rollout", help="run the task with a scripted sweep and print per-episode metrics")
+    r.add_argument("--config", default="smoke", help="named config in configs/ (smoke, paper) or a JSON path")
+    r.add_argument("--set", default="", help='JSON overrides, e.g. \'{"horizon": 20, "target": "cube"}\'')
+    r.add_argument("--batch", type=int, default=4)
+    r.add_argument("--steps", type=int, default=40, help="control steps at most (default 40)")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--out", default="", help="folder for the resolved config and the summary")
+    r.add_argument("--cache-dir", default=str(Path.home() / ".cache" / "tactful_jax" / "jax"))
+    r.set_defaults(fn=cmd_rollout)
     b = sub.add_parser("build-assets", help="regenerate mjcf/ from the Python builders")
     b.add_argument("--out", default="mjcf", help="output folder (default: ./mjcf)")
     b.set_defaults(fn=cmd_build_assets)
