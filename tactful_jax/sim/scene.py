@@ -92,7 +92,7 @@ class SceneConfig:
     """Hand actuator target change per control step at |action| = 1."""
     ik_iterations: int = 3
     max_contact_points: int = 64
-    """MJX keeps the this many deepest contacts per step (bounds the constraint solver's size)."""
+    """MJX keeps this many deepest contacts per step (bounds the constraint solver's size)."""
     max_geom_pairs: int = 24
     """MJX narrow-phase tests at most this many nearest pairs per geom-type group (planes exempt)."""
 
@@ -135,7 +135,7 @@ class Scene:
     mocap_id: int
     ee_site_id: int
     placement_cells: np.ndarray  # [n_cells, 2] cell centres (m)
-    placement_slack_m: np.ndarray  # [2] half-size of a cell minus nothing (m)
+    placement_slack_m: np.ndarray  # [2] half-size of a placement cell (m)
 
     @property
     def num_objects(self) -> int:
