@@ -7,14 +7,16 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 MUJOCO_GL=egl
 OUT=${OUT:-/tmp/out}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 python3 -c "import jax, mujoco; print('jax', jax.__version__, 'mujoco', mujoco.__version__, jax.devices())"
-for what in "${@:-scene geometry}"; do
+for what in "${@:-scene depth taxel task scene_more geometry}"; do
   case $what in
-    depth) TACTFUL_OUT="$OUT/chain_depth_ops.jsonl" timeout 45 python3 benchmarks/chain_depth_ops.py 4 6 9 12 ;;
-    scene) timeout 230 python3 benchmarks/scene_speed.py --batch 4096 8192 1024 --repeats 10 --out "$OUT/scene_speed.jsonl" ;;
+    scene) timeout 150 python3 benchmarks/scene_speed.py --batch 4096 --repeats 10 --out "$OUT/scene_speed.jsonl" ;;
+    scene_more) timeout 90 python3 benchmarks/scene_speed.py --batch 8192 1024 --repeats 10 --skip-control \
+        --out "$OUT/scene_speed.jsonl" ;;
+    depth) TACTFUL_OUT="$OUT/chain_depth_ops.jsonl" timeout 40 python3 benchmarks/chain_depth_ops.py 4 6 9 12 ;;
     variants) for v in "--iterations 2" "--iterations 2 --ls-iterations 4 --max-contact-points 32" "--max-geom-pairs 12"; do
         timeout 150 python3 benchmarks/scene_speed.py --batch 4096 --repeats 10 --skip-control $v --out "$OUT/scene_speed.jsonl"; done ;;
     geometry) timeout 60 python3 benchmarks/geometry_speed.py --batch 4096 --points 2048 --out "$OUT/geometry_speed.jsonl" ;;
-    task) timeout 140 python3 benchmarks/task_speed.py --config paper --batch 4096 1024 --out "$OUT/task_speed.jsonl" ;;
-    taxel) timeout 100 python3 benchmarks/taxel_speed.py --batch 4096 8192 1024 --out "$OUT/taxel_speed.jsonl" ;;
+    task) timeout 110 python3 benchmarks/task_speed.py --config paper --batch 4096 --out "$OUT/task_speed.jsonl" ;;
+    taxel) timeout 80 python3 benchmarks/taxel_speed.py --batch 4096 --out "$OUT/taxel_speed.jsonl" ;;
   esac
 done
