@@ -80,7 +80,8 @@ class TaskConfig:
     gt_points: int = 1024
     """Ground-truth surface points per object used for Chamfer."""
     recon_every: int = 1
-    """Recompute the reconstruction's Chamfer every n steps (kept in between)."""
+    """Recompute the reconstruction's Chamfer every n steps (kept in between). Under `vmap` the
+    `lax.cond` becomes a select and both branches run, so this saves time only unbatched."""
     success_chamfer_m: float = 0.02
     success_steps: int = 10
     identify_margin_m: float = 0.005
