@@ -57,7 +57,7 @@ def main() -> None:
         depths = np.array([0.5, 1.0, 2.0, 3.0, 4.0]) * 1e-3
         c_datas, batch, n = press.fingertip_press(cube, depths)
         out = jax.jit(jax.vmap(lambda d: sim.physics_steps(cube, d, n)))(batch)
-        readings = jax.jit(jax.vmap(lambda d: tx.sense(cube_model, d, *press.object_poses(cube, d))))(out)
+        readings = jax.jit(jax.vmap(lambda d: tx.sense(cube_model, d, *sim.object_poses(cube, d))))(out)
         on_tip = cube_model.link_body == cube.mj_model.body("index_dist").id
         for i, depth in enumerate(depths):
             c_force = press.c_link_normal_force(cube.mj_model, c_datas[i], cube.mj_model.body("index_dist").id)

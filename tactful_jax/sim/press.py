@@ -69,9 +69,3 @@ def c_link_normal_force(m: mujoco.MjModel, d: mujoco.MjData, body: int) -> float
             mujoco.mj_contactForce(m, d, i, f)
             total += f[0]
     return total
-
-
-def object_poses(scene: Scene, data: mjx.Data) -> tuple[jax.Array, jax.Array]:
-    """(positions [n_obj, 3], quaternions [n_obj, 4]) of the objects in an MJX data."""
-    adr = jnp.asarray(scene.object_qpos_adr)[:, None]
-    return data.qpos[adr + jnp.arange(3)], data.qpos[adr + 3 + jnp.arange(4)]

@@ -378,13 +378,18 @@ def ee_center(scene: Scene, state: SimState) -> jax.Array:
     return state.data.site_xpos[scene.ee_site_id]
 
 
+def object_poses(scene: Scene, data: mjx.Data) -> tuple[jax.Array, jax.Array]:
+    """World poses of the objects' frames (footprint centre on their base) in an MJX data:
+    (positions [..., n_obj, 3], quaternions [..., n_obj, 4])."""
+    adr = jnp.asarray(scene.object_qpos_adr)[:, None]
+    return data.qpos[..., adr + jnp.arange(3)], data.qpos[..., adr + 3 + jnp.arange(4)]
+
+
 def object_positions(scene: Scene, state: SimState) -> jax.Array:
-    """[..., n_obj, 3] world positions of the objects' frames (footprint centre on their base)."""
-    adr = jnp.asarray(scene.object_qpos_adr)[:, None] + jnp.arange(3)
-    return state.data.qpos[..., adr]
+    """[..., n_obj, 3] world positions of the objects."""
+    return object_poses(scene, state.data)[0]
 
 
 def object_quats(scene: Scene, state: SimState) -> jax.Array:
     """[..., n_obj, 4] world orientations of the objects."""
-    adr = jnp.asarray(scene.object_qpos_adr)[:, None] + 3 + jnp.arange(4)
-    return state.data.qpos[..., adr]
+    return object_poses(scene, state.data)[1]

@@ -29,7 +29,7 @@ def test_fingertip_press_lights_a_patch_and_sums_to_mujoco_c_force(cube_scene, p
     scene = cube_scene
     model = tx.make_taxel_model(scene)
     c_datas, mjx_data = pressed
-    readings = jax.jit(jax.vmap(lambda dd: tx.sense(model, dd, *press.object_poses(scene, dd))))(mjx_data)
+    readings = jax.jit(jax.vmap(lambda dd: tx.sense(model, dd, *sim.object_poses(scene, dd))))(mjx_data)
     layout = hand.load_taxel_layout(sim.scene.mjcf_path("rh56_taxels.csv"))
     on_tip = layout.link == "index_dist"
     body = scene.mj_model.body("index_dist").id
@@ -66,7 +66,7 @@ def _connected(cells):
 
 
 @pytest.mark.parametrize("name", objects.OBJECT_NAMES)
-def test_object_sdf_matches_trimesh_at_random_poses(name, cube_scene):
+def test_object_sdf_matches_trimesh_at_random_poses(name):
     scene = sim.make_scene(sim.SceneConfig(objects=(name,)))
     model = tx.make_taxel_model(scene)
     obj = objects.load_object(name)
@@ -129,7 +129,7 @@ def test_latency_delays_readings_by_n_steps():
 def test_tactile_points_drop_bin_surfaces(cube_scene, pressed):
     model = tx.make_taxel_model(cube_scene)
     _, mjx_data = pressed
-    reading = tx.sense(model, jax.tree.map(lambda x: x[-1], mjx_data), *press.object_poses(cube_scene, jax.tree.map(
+    reading = tx.sense(model, jax.tree.map(lambda x: x[-1], mjx_data), *sim.object_poses(cube_scene, jax.tree.map(
         lambda x: x[-1], mjx_data)))  # fmt: skip
     pts, mask, overflow = tx.tactile_points(model, reading)
     assert int(mask.sum()) >= 4 and int(overflow) == 0
