@@ -7,7 +7,8 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 MUJOCO_GL=egl
 OUT=${OUT:-/tmp/out}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 python3 -c "import jax, mujoco; print('jax', jax.__version__, 'mujoco', mujoco.__version__, jax.devices())"
-for what in "${@:-scene depth taxel task scene_more geometry}"; do
+[ $# -gt 0 ] || set -- scene depth taxel task scene_more geometry
+for what in "$@"; do
   case $what in
     scene) timeout 150 python3 benchmarks/scene_speed.py --batch 4096 --repeats 10 --out "$OUT/scene_speed.jsonl" ;;
     scene_more) timeout 90 python3 benchmarks/scene_speed.py --batch 8192 1024 --repeats 10 --skip-control \
