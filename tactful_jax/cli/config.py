@@ -7,34 +7,18 @@ Unknown keys are errors, never ignored.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 from pathlib import Path
 
+from tactful_jax.config_utils import build_config as _build
 from tactful_jax.envs import TaskConfig
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "configs"
 
 
-def _build(cls, overrides: dict, where: str):
-    fields = {f.name: f for f in dataclasses.fields(cls)}
-    kwargs = {}
-    for key, value in overrides.items():
-        if key.startswith("_"):
-            continue
-        if key not in fields:
-            raise ValueError(f"unknown config key {where}{key!r}; {cls.__name__} has {sorted(fields)}")
-        default = getattr(cls(), key)
-        if dataclasses.is_dataclass(default) and isinstance(value, dict):
-            value = _build(type(default), value, f"{where}{key}.")
-        elif isinstance(value, list):
-            value = tuple(value)
-        kwargs[key] = value
-    return cls(**kwargs)
-
-
-def load_config(name_or_path: str, overrides: dict | None = None) -> TaskConfig:
-    """`smoke`, `paper`, ... (a file in configs/) or a path to a JSON file, plus CLI overrides."""
+def load_config(name_or_path: str, overrides: dict | None = None, cls=TaskConfig):
+    """`smoke`, `paper`, ... (a file in configs/) or a path to a JSON file, plus CLI overrides,
+    built into `cls` (a frozen config dataclass: `TaskConfig`, `PerceptionConfig`, ...)."""
     path = Path(name_or_path)
     if not path.suffix:
         path = CONFIG_DIR / f"{name_or_path}.json"
@@ -43,4 +27,9 @@ def load_config(name_or_path: str, overrides: dict | None = None) -> TaskConfig:
         raise ValueError(f"config {name_or_path!r} not found (looked for {path}); named configs: {known}")
     raw = json.loads(path.read_text())
     raw.update(overrides or {})
-    return _build(TaskConfig, raw, "")
+    return _build(cls, raw, "")
+
+
+def config_from_dict(cls, raw: dict):
+    """Rebuild a config dataclass from its saved JSON (`config.json` beside a checkpoint)."""
+    return _build(cls, raw, "")

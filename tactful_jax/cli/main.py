@@ -1,6 +1,8 @@
 """`tactful`: one entry point for the project's jobs.
 
 tactful demo            build the bin scene, step a small batch on this machine, print a summary
+tactful perception-train | perception-eval | perception-export
+                        train, evaluate and ship the shape-completion model
 tactful build-assets    regenerate mjcf/ (objects, hand, taxel layout, arm, bin) from the builders
 """
 
@@ -141,6 +143,14 @@ def cmd_build_assets(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cache_arg(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--cache-dir",
+        default=str(Path.home() / ".cache" / "tactful_jax" / "jax"),
+        help="JAX persistent compilation cache ('' to disable)",
+    )
+
+
 def build_parser() -> argparse.ArgumentParser:
     from tactful_jax.sim.objects import OBJECT_NAMES, PAPER_OBJECTS
 
@@ -174,6 +184,9 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="", help="folder for the resolved config and the summary")
     r.add_argument("--cache-dir", default=str(Path.home() / ".cache" / "tactful_jax" / "jax"))
     r.set_defaults(fn=cmd_rollout)
+    from tactful_jax.cli import perception
+
+    perception.add_parsers(sub, _cache_arg)
     b = sub.add_parser("build-assets", help="regenerate mjcf/ from the Python builders")
     b.add_argument("--out", default="mjcf", help="output folder (default: ./mjcf)")
     b.set_defaults(fn=cmd_build_assets)
@@ -185,6 +198,8 @@ def main(argv: list[str] | None = None) -> int:
     if getattr(args, "batch", 1) < 1 or getattr(args, "steps", 2) < 2:
         print("tactful: --batch must be >= 1 and --steps >= 2", file=sys.stderr)
         return 2
+    if hasattr(args, "cache_dir"):
+        _configure_jax(args.cache_dir)
     try:
         return args.fn(args)
     except ValueError as e:  # bad input (unknown object, bin too small, ...): a clear message, no trace

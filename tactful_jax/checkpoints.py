@@ -1,0 +1,74 @@
+"""Orbax checkpoints with the resolved config saved beside them.
+
+A run folder holds `config.json` (the resolved config, written once) and `checkpoints/<step>/`
+(orbax). `restore_latest` needs a template pytree (e.g. a freshly initialised state) so the
+restored arrays get the right structure, shapes and dtypes; a missing or empty folder is a clear
+error, never a silent fresh start.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import jax
+import orbax.checkpoint as ocp
+
+
+def config_to_dict(config) -> dict:
+    return json.loads(json.dumps(dataclasses.asdict(config), default=str))
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that should exist does not, or does not fit the template."""
+
+
+def _manager(run_dir: Path, max_to_keep: int | None) -> ocp.CheckpointManager:
+    options = ocp.CheckpointManagerOptions(max_to_keep=max_to_keep, create=True)
+    return ocp.CheckpointManager(Path(run_dir).resolve() / "checkpoints", options=options)
+
+
+def save(run_dir: str | Path, step: int, state, config=None, max_to_keep: int | None = 3, extra: dict | None = None):
+    """Save `state` at `step` (blocking until written) and the config JSON once."""
+    run_dir = Path(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    if config is not None:
+        (run_dir / "config.json").write_text(json.dumps(config_to_dict(config), indent=2))
+    if extra is not None:
+        (run_dir / "manifest.json").write_text(json.dumps(extra, indent=2))
+    with _manager(run_dir, max_to_keep) as mngr:
+        mngr.save(int(step), args=ocp.args.StandardSave(jax.device_get(state)), force=True)
+        mngr.wait_until_finished()
+
+
+def latest_step(run_dir: str | Path) -> int | None:
+    path = Path(run_dir) / "checkpoints"
+    if not path.is_dir():
+        return None
+    with ocp.CheckpointManager(path.resolve()) as mngr:
+        return mngr.latest_step()
+
+
+def restore_latest(run_dir: str | Path, template, step: int | None = None):
+    """(step, state) of the newest (or the given) checkpoint in `run_dir`."""
+    path = Path(run_dir) / "checkpoints"
+    if not path.is_dir():
+        raise CheckpointError(f"no checkpoints in {run_dir} (expected {path})")
+    with ocp.CheckpointManager(path.resolve()) as mngr:
+        step = mngr.latest_step() if step is None else step
+        if step is None or step not in mngr.all_steps():
+            raise CheckpointError(f"checkpoint step {step} not found in {path}; have {sorted(mngr.all_steps())}")
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
+        try:
+            state = mngr.restore(step, args=ocp.args.StandardRestore(abstract))
+        except (ValueError, KeyError) as e:
+            raise CheckpointError(f"checkpoint {path / str(step)} does not fit this config: {e}") from e
+    return step, state
+
+
+def read_config(run_dir: str | Path) -> dict:
+    path = Path(run_dir) / "config.json"
+    if not path.is_file():
+        raise CheckpointError(f"{run_dir} has no config.json: not a tactful run folder")
+    return json.loads(path.read_text())

@@ -1,0 +1,53 @@
+"""Shipped completion weights (`tactful_jax/perception/pretrained/<name>/`): nothing is downloaded.
+
+A weights folder holds `config.json` (the `PerceptionConfig` it was trained with),
+`manifest.json` (the command and commit that made it, its training steps) and `checkpoints/`
+with the EMA parameters (orbax). `tactful perception-export` writes one from a training run.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+from tactful_jax import checkpoints
+from tactful_jax.config_utils import build_config
+from tactful_jax.perception.networks import CompletionModel
+from tactful_jax.perception.train import PerceptionConfig
+
+PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
+DEFAULT_WEIGHTS = "default"
+
+
+def available() -> list[str]:
+    return sorted(p.name for p in PRETRAINED_DIR.glob("*") if (p / "config.json").is_file())
+
+
+def init_params(config: PerceptionConfig, key: jax.Array | None = None):
+    model = CompletionModel(config.network)
+    n, g = config.views.partial_points, config.views.gt_points
+    key = jax.random.PRNGKey(0) if key is None else key
+    return model.init(key, jnp.zeros((1, n, 3)), jnp.ones((1, n), bool), jnp.zeros((1, g, 3)), jnp.zeros(1))
+
+
+def load_weights(path: str | Path) -> tuple[PerceptionConfig, dict]:
+    """(config, EMA params) from a weights folder written by `perception-export`."""
+    path = Path(path)
+    config = build_config(PerceptionConfig, checkpoints.read_config(path))
+    _, params = checkpoints.restore_latest(path, init_params(config))
+    return config, params
+
+
+def load_pretrained(name: str = DEFAULT_WEIGHTS) -> tuple[PerceptionConfig, dict]:
+    """The shipped weights called `name`."""
+    if name not in available():
+        raise checkpoints.CheckpointError(f"no shipped perception weights {name!r}; available: {available()}")
+    return load_weights(PRETRAINED_DIR / name)
+
+
+def manifest(path: str | Path) -> dict:
+    f = Path(path) / "manifest.json"
+    return json.loads(f.read_text()) if f.is_file() else {}
