@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -10,6 +11,8 @@ from pathlib import Path
 
 
 def _commit() -> str:
+    if os.environ.get("TACTFUL_COMMIT"):
+        return os.environ["TACTFUL_COMMIT"]
     try:
         out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
                              cwd=Path(__file__).resolve().parent)  # fmt: skip
@@ -62,9 +65,14 @@ def cmd_train(args) -> int:
         log.flush()
         eta = (total - step) / max(rate, 1e-9)
         print(f"\r[{step}/{total}] loss {float(loss):.4f}  {rate:.2f} it/s  eta {eta:.0f}s", end="", file=sys.stderr)
-        if step - last_ckpt >= args.checkpoint_every or step == total:
+        out_of_time = args.max_minutes and time.perf_counter() - t0 > 60 * args.max_minutes
+        if step - last_ckpt >= args.checkpoint_every or step == total or out_of_time:
             checkpoints.save(out, step, state, config, extra={"command": " ".join(sys.argv), "commit": _commit()})
             last_ckpt = step
+        if out_of_time:
+            print(f"\nstopped at step {step} after --max-minutes {args.max_minutes}; continue with --resume",
+                  file=sys.stderr)  # fmt: skip
+            break
     print(file=sys.stderr)
     print(json.dumps({"run": str(out), "steps": step, "final_loss": float(loss)}))
     return 0
@@ -116,11 +124,17 @@ def cmd_export(args) -> int:
 def add_parsers(sub, cache_arg) -> None:
     t = sub.add_parser("perception-train", help="train the completion model (encoder + diffusion) on partial views")
     t.add_argument("--config", default="perception_smoke", help="named config in configs/ or a JSON path")
-    t.add_argument("--set", default="", help='JSON overrides, e.g. \'{"steps": 100}\'')
+    t.add_argument("--set", default="", help="JSON overrides, e.g. '{\"steps\": 100}'")
     t.add_argument("--out", default="runs/perception", help="run folder (checkpoints, config.json, metrics.jsonl)")
     t.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
     t.add_argument("--log-every", type=int, default=50, help="steps per jitted call and log line")
     t.add_argument("--checkpoint-every", type=int, default=500)
+    t.add_argument(
+        "--max-minutes",
+        type=float,
+        default=0.0,
+        help="stop (with a checkpoint) after this long; 0 = no limit. Resume with --resume",
+    )
     cache_arg(t)
     t.set_defaults(fn=cmd_train)
     e = sub.add_parser("perception-eval", help="completion vs raw Chamfer on fresh partial views, per object")

@@ -22,6 +22,7 @@ from tactful_jax.perception.identify import (
     initial_rotations,
     kabsch,
     make_library,
+    point_spacing,
 )
 from tactful_jax.perception.networks import EMBED_SIZE, CompletionModel, NetworkConfig, normalise
 from tactful_jax.perception.train import (
@@ -62,6 +63,7 @@ __all__ = [
     "make_object_bank",
     "make_train_step",
     "normalise",
+    "point_spacing",
     "poisson_disk_subset",
     "random_quat",
     "sample_view",

@@ -4,11 +4,17 @@ For every library object and every initial orientation (the 24 rotations of the 
 composed with fixed offsets for more starts), point-to-point ICP aligns the object's model points
 to the cloud: each cloud point is matched to its nearest model point, then the rigid transform
 is solved in closed form (Kabsch with reflection guard). The object's score is its best aligned
-residual in metres:
+residual in metres *above the sampling floor*:
 
   `one_way`   mean distance of cloud points to the aligned model (for raw partial clouds: a
-              partial view lies on the object but does not cover it);
-  `symmetric` Chamfer-L2 between cloud and aligned model (for completed, whole-object clouds).
+              partial view lies on the object but does not cover it), minus `floor_factor` x the
+              model's point spacing;
+  `symmetric` Chamfer-L2 between cloud and aligned model (for completed, whole-object clouds),
+              minus `floor_factor` x (cloud spacing + model spacing).
+
+Point spacing is the mean nearest-neighbour distance within a set. Two independent samples of one
+surface are ~0.75-0.95 x (sum of spacings) apart in Chamfer (measured on the library at 128-1024
+points), so subtracting the floor makes scores, and `reject_m`, mean the same at any density.
 
 Confidence is a softmax of -score / temperature over the library plus a "none of these" entry
 whose score is `reject_m`: a cloud that fits nothing well gives low confidence to every object.
@@ -38,12 +44,14 @@ class IdentifyConfig:
 
     model_points: int = 256
     """Model points per library object."""
-    iterations: int = 20
+    iterations: int = 40
     offsets: int = 2
     """Copies of the 24 cube rotations, each composed with a fixed offset rotation: 24 * offsets starts."""
-    temperature_m: float = 0.001
-    reject_m: float = 0.008
-    """Score of the "none of these" entry."""
+    temperature_m: float = 0.0005
+    reject_m: float = 0.0
+    """Score of the "none of these" entry: an object must fit at least as well as two samples of
+    one surface fit each other (`floor_factor` x their spacings) to beat it."""
+    floor_factor: float = 0.7
     mode: str = "symmetric"
 
     def __post_init__(self):
@@ -51,8 +59,8 @@ class IdentifyConfig:
             raise ValueError(f"identification mode must be one of {MODES}, got {self.mode!r}")
         if self.model_points < 3 or self.iterations < 1 or self.offsets < 1:
             raise ValueError("model_points >= 3, iterations >= 1 and offsets >= 1 required")
-        if self.temperature_m <= 0 or self.reject_m <= 0:
-            raise ValueError("temperature_m and reject_m must be > 0")
+        if self.temperature_m <= 0 or self.floor_factor < 0:
+            raise ValueError("temperature_m must be > 0 and floor_factor >= 0")
 
 
 @struct.dataclass
@@ -65,7 +73,7 @@ class Library:
 
 @struct.dataclass
 class Identification:
-    scores: jax.Array  # [n_obj] best aligned residual per object (m)
+    scores: jax.Array  # [n_obj] best aligned residual above the sampling floor, per object (m)
     confidence: jax.Array  # [n_obj] softmax over objects and "none"
     none_confidence: jax.Array  # []
     best: jax.Array  # [] int32 index of the best-scoring object
@@ -135,6 +143,16 @@ def icp(model: jax.Array, cloud: jax.Array, mask: jax.Array, rot0: jax.Array, it
     return jax.lax.fori_loop(0, iterations, body, (rot0, t0))
 
 
+def point_spacing(points: jax.Array, mask: jax.Array | None = None) -> jax.Array:
+    """Mean distance from each valid point to its nearest other valid point; 0 for < 2 points."""
+    mask = jnp.ones(points.shape[0], bool) if mask is None else mask
+    d2 = jnp.sum((points[:, None] - points[None]) ** 2, axis=-1)
+    d2 = jnp.where(mask[None] & ~jnp.eye(points.shape[0], dtype=bool), d2, jnp.inf)
+    nn = jnp.sqrt(jnp.min(d2, axis=1))
+    ok = mask & jnp.isfinite(nn)
+    return jnp.sum(jnp.where(ok, nn, 0.0)) / jnp.maximum(jnp.sum(ok), 1)
+
+
 def _score(model_world, cloud, mask, mode):
     if mode == "one_way":
         d = nearest_distance(cloud, model_world)
@@ -158,7 +176,10 @@ def identify(library: Library, cloud: jax.Array, mask: jax.Array, config: Identi
         best = jnp.argmin(s)
         return r[best], t[best], s[best]
 
-    r, t, scores = jax.vmap(per_object)(library.points)
+    r, t, residual = jax.vmap(per_object)(library.points)
+    model_spacing = jax.vmap(point_spacing)(library.points)
+    cloud_spacing = point_spacing(cloud, mask) if config.mode == "symmetric" else 0.0
+    scores = residual - config.floor_factor * (model_spacing + cloud_spacing)
     scores = jnp.where(jnp.any(mask), scores, jnp.inf)
     logits = -jnp.concatenate([scores, jnp.array([config.reject_m])]) / config.temperature_m
     conf = jax.nn.softmax(logits)
