@@ -72,3 +72,9 @@ def read_config(run_dir: str | Path) -> dict:
     if not path.is_file():
         raise CheckpointError(f"{run_dir} has no config.json: not a tactful run folder")
     return json.loads(path.read_text())
+
+
+def read_manifest(run_dir: str | Path) -> dict:
+    """The run's provenance (`manifest.json`: commands and commit), {} when there is none."""
+    path = Path(run_dir) / "manifest.json"
+    return json.loads(path.read_text()) if path.is_file() else {}

@@ -55,6 +55,8 @@ def cmd_train(args) -> int:
     step = start
     last_ckpt = start
     loss = float("nan")
+    made = checkpoints.read_manifest(out)
+    provenance = {"commands": [*made.get("commands", []), " ".join(sys.argv)], "commit": _commit()}
     while step < total:
         n = min(chunk, total - step)
         state, loss = train(state, n)
@@ -67,7 +69,7 @@ def cmd_train(args) -> int:
         print(f"\r[{step}/{total}] loss {float(loss):.4f}  {rate:.2f} it/s  eta {eta:.0f}s", end="", file=sys.stderr)
         out_of_time = args.max_minutes and time.perf_counter() - t0 > 60 * args.max_minutes
         if step - last_ckpt >= args.checkpoint_every or step == total or out_of_time:
-            checkpoints.save(out, step, state, config, extra={"command": " ".join(sys.argv), "commit": _commit()})
+            checkpoints.save(out, step, state, config, extra=provenance)
             last_ckpt = step
         if out_of_time:
             print(f"\nstopped at step {step} after --max-minutes {args.max_minutes}; continue with --resume",
@@ -114,7 +116,7 @@ def cmd_export(args) -> int:
     run = Path(args.run)
     config = build_config(PerceptionConfig, checkpoints.read_config(run))
     step, state = checkpoints.restore_latest(run, init_state(config))
-    made = json.loads((run / "manifest.json").read_text()) if (run / "manifest.json").is_file() else {}
+    made = checkpoints.read_manifest(run)
     manifest = {"trained_by": made, "steps": int(step), "exported_by": " ".join(sys.argv), "commit": _commit()}
     checkpoints.save(Path(args.out), step, state.ema_params, config, max_to_keep=1, extra=manifest)
     print(json.dumps({"weights": args.out, "steps": int(step)}))

@@ -11,13 +11,15 @@ Per-step observation o_t (2171, in this order, normalised):
   j_t (6)   UR10e joint angles / 2 pi;
   h_t (6)   actuated hand joint angles mapped to [0, 1] over their ranges;
   f_t (1062) sensed taxel readings / 4095 (vendor order);
-  c_t (1088) embedding of the accumulated tactile cloud. Until the perception issue lands this
-            is a placeholder: fixed random Fourier features (seed 0) of the cloud in bin
-            coordinates, mean- and max-pooled over valid points (544 + 544): permutation
-            invariant, the right size, not learned.
+  c_t (1088) embedding of the accumulated tactile cloud by the `embedder` given to the env: the
+            frozen, learned perception encoder (`tactful_jax.agents.make_env` wires the shipped
+            one). Without one, a fixed placeholder: random Fourier features (seed 0) of the cloud
+            in bin coordinates, mean- and max-pooled over valid points (544 + 544).
 
-Reconstruction: the raw accumulated cloud (until shape completion lands), compared every
-`recon_every` steps with the target's ground-truth surface at its true pose.
+Reconstruction: the accumulated cloud, or with `shape_completion` its completion by the
+`completer` (once the cloud has `completion_min_points`), compared every `recon_every` steps
+with the target's ground-truth surface at its true pose. The whole cloud is completed as one, as
+in the paper's loop; per-object clusters are for identification (`tactful_jax.perception`).
 Identification (until perception lands, privileged): the object whose ground truth at its true
 pose is nearest the cloud in Chamfer, with confidence margin `identify_margin_m` over the next.
 """
@@ -25,6 +27,7 @@ pose is nearest the cloud in Chamfer, with confidence margin `identify_margin_m`
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -55,6 +58,10 @@ from tactful_jax.sim.objects import load_object
 OBS_SIZES = {"p": 9, "j": 6, "h": 6, "f": hand_lib.NUM_TAXELS, "c": 1088}
 OBS_SIZE = sum(OBS_SIZES.values())  # 2171
 ACTION_SIZE = 12
+Embedder = Callable[[jax.Array, jax.Array, jax.Array, jax.Array], jax.Array]
+"""(points [N, 3], mask [N], workspace_lower [3], workspace_upper [3]) -> c_t [1088]."""
+Completer = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
+"""(key, points [N, 3], mask [N]) -> dense completed cloud [G, 3], world frame."""
 PRIVILEGED_SIZE = 7  # target position (3) + orientation quaternion (4), noisy
 
 
@@ -82,6 +89,10 @@ class TaskConfig:
     recon_every: int = 1
     """Recompute the reconstruction's Chamfer every n steps (kept in between). Under `vmap` the
     `lax.cond` becomes a select and both branches run, so this saves time only unbatched."""
+    shape_completion: bool = False
+    """Score the reconstruction on the completed cloud (needs a `completer`), else on the raw one."""
+    completion_min_points: int = 16
+    """Below this many points the raw cloud is scored even with shape completion."""
     success_chamfer_m: float = 0.02
     success_steps: int = 10
     identify_margin_m: float = 0.005
@@ -107,6 +118,8 @@ class TaskConfig:
             errors.append(f"horizon must be >= 1, got {self.horizon}")
         if self.point_capacity < 1 or self.gt_points < 1:
             errors.append("point_capacity and gt_points must be >= 1")
+        if self.completion_min_points < 1:
+            errors.append(f"completion_min_points must be >= 1, got {self.completion_min_points}")
         if self.recon_every < 1 or self.success_steps < 1:
             errors.append("recon_every and success_steps must be >= 1")
         if self.target is not None and self.target not in self.scene.objects:
@@ -181,8 +194,18 @@ def _euler_xyz(quat):
 class BinSearchEnv(Env):
     """The TACTFUL task as a Brax environment (batch it with `jax.vmap` or Brax's wrappers)."""
 
-    def __init__(self, config: TaskConfig = TaskConfig(), reward_weights: RewardWeights | None = None):
+    def __init__(
+        self,
+        config: TaskConfig = TaskConfig(),
+        reward_weights: RewardWeights | None = None,
+        embedder: Embedder | None = None,
+        completer: Completer | None = None,
+    ):
+        if config.shape_completion and completer is None:
+            raise ValueError("shape_completion=True needs a completer (see tactful_jax.agents.make_env)")
         self.config = config
+        self.embedder = embedder
+        self.completer = completer
         self.scene = sim.make_scene(config.scene)
         self.taxel_model = tx.make_taxel_model(self.scene, config.taxels)
         b = config.scene.bin
@@ -272,7 +295,9 @@ class BinSearchEnv(Env):
         ts, new_points, new_voxels, counts, link_force = self._sense_and_accumulate(ts)
         with jax.named_scope("reconstruction"):
             due = (ts.step % cfg.recon_every) == 0
-            chamfer = jax.lax.cond(due, lambda: self._chamfer_to_objects(ts), lambda: ts.chamfer_m)
+            k_recon, k_next = jax.random.split(ts.rng)
+            ts = ts.replace(rng=k_next)
+            chamfer = jax.lax.cond(due, lambda: self._chamfer_to_objects(ts, k_recon), lambda: ts.chamfer_m)
         ts = ts.replace(chamfer_m=chamfer)
         target_chamfer = chamfer[ts.target]
         best = jnp.argmin(chamfer)
@@ -335,11 +360,26 @@ class BinSearchEnv(Env):
         ts = ts.replace(points=points, voxels=voxels, sensor_state=sensor_state, rng=k_next)
         return ts, new_points, new_voxels, counts, reading.link_force_n
 
-    def _chamfer_to_objects(self, ts: TaskState) -> jax.Array:
+    def reconstruction(self, points: PointBuffer, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """The cloud the reconstruction is scored on: (points [M, 3], mask [M]). With shape
+        completion, the completed cloud once there are enough points (else the raw cloud, padded)."""
+        if not self.config.shape_completion:
+            return points.points, points.mask
+        dense = self.completer(key, points.points, points.mask)
+        raw_pts, raw_mask = points.points, points.mask
+        m = max(dense.shape[0], raw_pts.shape[0])
+        pad = lambda x, v: jnp.concatenate([x, jnp.full((m - x.shape[0], *x.shape[1:]), v, x.dtype)])  # noqa: E731
+        enough = points.count >= self.config.completion_min_points
+        pts = jnp.where(enough, pad(dense, 0.0), pad(raw_pts, 0.0))
+        mask = jnp.where(enough, pad(jnp.ones(dense.shape[0], bool), False), pad(raw_mask, False))
+        return pts, mask
+
+    def _chamfer_to_objects(self, ts: TaskState, key: jax.Array) -> jax.Array:
         obj_pos = sim.object_positions(self.scene, ts.sim)
         obj_quat = sim.object_quats(self.scene, ts.sim)
         gt_world = jax.vmap(lambda p, q, g: quat_rotate(q[None], g) + p)(obj_pos, obj_quat, jnp.asarray(self.gt_points))
-        return jax.vmap(lambda g: chamfer_distance(ts.points.points, g, ts.points.mask).total)(gt_world)
+        pts, mask = self.reconstruction(ts.points, key)
+        return jax.vmap(lambda g: chamfer_distance(pts, g, mask).total)(gt_world)
 
     def _safety_violation(self, ts: TaskState, link_force_n: jax.Array) -> jax.Array:
         ee = sim.ee_center(self.scene, ts.sim)
@@ -368,7 +408,10 @@ class BinSearchEnv(Env):
         r = jnp.asarray(self._hand_ranges)
         h = (act - r[:, 0]) / (r[:, 1] - r[:, 0])
         f = counts / tx.FULL_SCALE_COUNTS
-        c = self._placeholder_embedding(ts.points)
+        if self.embedder is None:
+            c = self._placeholder_embedding(ts.points)
+        else:
+            c = self.embedder(ts.points.points, ts.points.mask, lo, hi)
         return jnp.concatenate([p, j, h, f, c])
 
     def _placeholder_embedding(self, points: PointBuffer) -> jax.Array:

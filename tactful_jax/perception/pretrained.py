@@ -7,7 +7,6 @@ with the EMA parameters (orbax). `tactful perception-export` writes one from a t
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import jax
@@ -49,5 +48,5 @@ def load_pretrained(name: str = DEFAULT_WEIGHTS) -> tuple[PerceptionConfig, dict
 
 
 def manifest(path: str | Path) -> dict:
-    f = Path(path) / "manifest.json"
-    return json.loads(f.read_text()) if f.is_file() else {}
+    """How a weights folder was made: {"trained_by": {"commands", "commit"}, "steps", "commit"}."""
+    return checkpoints.read_manifest(path)

@@ -1,0 +1,66 @@
+"""The env wired to the shipped perception: learned c_t, completed reconstruction."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tactful_jax.agents import make_env
+from tactful_jax.checkpoints import CheckpointError
+from tactful_jax.cli.config import load_config
+from tactful_jax.envs import OBS_SIZE, OBS_SIZES, BinSearchEnv
+from tactful_jax.geometry import insert_points, make_point_buffer
+from tactful_jax.perception import embed
+from tactful_jax.perception.pretrained import PRETRAINED_DIR, available, load_pretrained, manifest
+
+
+@pytest.fixture(scope="module")
+def env():
+    return make_env(load_config("smoke", {"shape_completion": True, "completion_min_points": 8}))
+
+
+def test_shipped_weights_load_with_their_provenance():
+    assert "default" in available()
+    config, params = load_pretrained("default")
+    made = manifest(PRETRAINED_DIR / "default")
+    assert made["steps"] > 0 and "perception-train" in " ".join(made["trained_by"]["commands"])
+    assert len(made["commit"]) == 40
+    leaves = jax.tree.leaves(params)
+    assert leaves and all(np.isfinite(np.asarray(x)).all() for x in leaves)
+    with pytest.raises(CheckpointError, match="no shipped perception weights"):
+        load_pretrained("nonexistent")
+
+
+def test_c_t_is_the_frozen_encoder_of_the_cloud(env):
+    state = jax.jit(env.reset)(jax.random.PRNGKey(0))
+    ts = state.pipeline_state
+    c0 = sum(v for k, v in OBS_SIZES.items() if k != "c")
+    c = ts.history[-1, c0 : c0 + 1088]
+    config, params = load_pretrained("default")
+    want = embed(config.network, params, ts.points.points, ts.points.mask, env.workspace_lower, env.workspace_upper)
+    np.testing.assert_allclose(c, want, atol=1e-5)
+    assert ts.history.shape[-1] == OBS_SIZE
+    # Not the placeholder.
+    assert not np.allclose(c, BinSearchEnv(env.config.__class__())._placeholder_embedding(ts.points), atol=1e-3)
+
+
+def test_reconstruction_uses_the_completion_once_there_are_enough_points(env):
+    rng = np.random.default_rng(0)
+    cand = jnp.asarray(rng.uniform([0.5, -0.1, 0.0], [0.6, 0.0, 0.05], size=(64, 3)), jnp.float32)
+    few = insert_points(make_point_buffer(env.config.point_capacity), cand[:3], jnp.ones(3, bool), 0.005)[0]
+    many = insert_points(make_point_buffer(env.config.point_capacity), cand, jnp.ones(64, bool), 0.005)[0]
+    key = jax.random.PRNGKey(1)
+    pts, mask = env.reconstruction(few, key)
+    assert int(mask.sum()) == 3  # raw cloud below completion_min_points
+    np.testing.assert_array_equal(pts[:3], few.points[:3])
+    pts, mask = env.reconstruction(many, key)
+    dense = env.completer(key, many.points, many.mask)
+    assert int(mask.sum()) == dense.shape[0]
+    np.testing.assert_allclose(pts[: dense.shape[0]], dense, atol=1e-6)
+
+
+def test_shape_completion_without_a_completer_is_an_error():
+    with pytest.raises(ValueError, match="completer"):
+        BinSearchEnv(load_config("smoke", {"shape_completion": True}))
+    with pytest.raises(ValueError, match="completer"):
+        make_env(load_config("smoke", {"shape_completion": True}), perception=None)
