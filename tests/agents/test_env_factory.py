@@ -31,24 +31,26 @@ def test_shipped_weights_load_with_their_provenance():
         load_pretrained("nonexistent")
 
 
+def _buffer(env, n):
+    rng = np.random.default_rng(0)
+    cand = jnp.asarray(rng.uniform([0.5, -0.1, 0.0], [0.6, 0.0, 0.05], size=(n, 3)), jnp.float32)
+    return insert_points(make_point_buffer(env.config.point_capacity), cand, jnp.ones(n, bool), 0.005)[0]
+
+
 def test_c_t_is_the_frozen_encoder_of_the_cloud(env):
-    state = jax.jit(env.reset)(jax.random.PRNGKey(0))
-    ts = state.pipeline_state
+    ts = jax.jit(env.reset)(jax.random.PRNGKey(0)).pipeline_state.replace(points=_buffer(env, 64))
+    obs = jax.jit(env._observation)(ts, jnp.zeros(1062))
+    assert obs.shape == (OBS_SIZE,)
     c0 = sum(v for k, v in OBS_SIZES.items() if k != "c")
-    c = ts.history[-1, c0 : c0 + 1088]
+    c = obs[c0 : c0 + 1088]
     config, params = load_pretrained("default")
     want = embed(config.network, params, ts.points.points, ts.points.mask, env.workspace_lower, env.workspace_upper)
     np.testing.assert_allclose(c, want, atol=1e-5)
-    assert ts.history.shape[-1] == OBS_SIZE
-    # Not the placeholder.
-    assert not np.allclose(c, BinSearchEnv(env.config.__class__())._placeholder_embedding(ts.points), atol=1e-3)
+    assert not np.allclose(c, env._placeholder_embedding(ts.points), atol=1e-2)  # not the placeholder
 
 
 def test_reconstruction_uses_the_completion_once_there_are_enough_points(env):
-    rng = np.random.default_rng(0)
-    cand = jnp.asarray(rng.uniform([0.5, -0.1, 0.0], [0.6, 0.0, 0.05], size=(64, 3)), jnp.float32)
-    few = insert_points(make_point_buffer(env.config.point_capacity), cand[:3], jnp.ones(3, bool), 0.005)[0]
-    many = insert_points(make_point_buffer(env.config.point_capacity), cand, jnp.ones(64, bool), 0.005)[0]
+    few, many = _buffer(env, 3), _buffer(env, 64)
     key = jax.random.PRNGKey(1)
     pts, mask = env.reconstruction(few, key)
     assert int(mask.sum()) == 3  # raw cloud below completion_min_points

@@ -1,0 +1,241 @@
+"""PPO with an asymmetric transformer critic, built from small jitted pieces (purejaxrl style).
+
+`make_ppo(env, config)` returns a `PPO` with `init(key) -> PPOState` and `update(state) ->
+(state, metrics)`: one jitted function that rolls the batched env for `unroll_length` steps,
+updates the observation normaliser, computes GAE with the critic (which sees the privileged
+observation), and runs `epochs` x `num_minibatches` clipped-surrogate steps with a linearly
+decaying learning rate. KL early stop: before each minibatch step the approximate KL between the
+rollout policy and the current one is measured on that minibatch; once above `target_kl`, that
+and all later steps of the update are skipped (masked, so the function stays one graph).
+
+`PPOState` holds everything needed for an exact resume (params, optimiser, normaliser, env
+state, key, counters); checkpointing is the caller's (the CLI's) job.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import optax
+from brax.envs.wrappers import training as brax_training
+from brax.training.acme import running_statistics, specs
+from flax import struct
+
+from tactful_jax.agents import losses
+from tactful_jax.networks import PolicyConfig, PolicyNetworks, make_policy_networks
+
+
+@dataclasses.dataclass(frozen=True)
+class PPOConfig:
+    """PPO hyper-parameters (the paper's: clip 0.2, gamma 0.99, lr 1e-3 linear decay, KL 0.016)."""
+
+    policy: PolicyConfig = PolicyConfig()
+    num_envs: int = 4096
+    unroll_length: int = 16
+    num_minibatches: int = 32
+    epochs: int = 4
+    total_updates: int = 500
+    learning_rate: float = 1e-3
+    clip: float = 0.2
+    discount: float = 0.99
+    gae_lambda: float = 0.95
+    entropy_cost: float = 1e-3
+    value_cost: float = 0.5
+    target_kl: float = 0.016
+    max_grad_norm: float = 0.5
+    normalize_observations: bool = True
+    episode_length: int | None = None
+    """Steps before the training wrapper truncates an episode (None: the env's own horizon)."""
+    seed: int = 0
+
+    def __post_init__(self):
+        if (self.num_envs * self.unroll_length) % self.num_minibatches:
+            raise ValueError(
+                f"num_envs * unroll_length ({self.num_envs * self.unroll_length}) must be divisible by "
+                f"num_minibatches ({self.num_minibatches})"
+            )
+        if min(self.num_envs, self.unroll_length, self.num_minibatches, self.epochs, self.total_updates) < 1:
+            raise ValueError("num_envs, unroll_length, num_minibatches, epochs and total_updates must be >= 1")
+        if not (0 < self.discount <= 1 and 0 <= self.gae_lambda <= 1 and self.clip > 0 and self.target_kl > 0):
+            raise ValueError("need 0 < discount <= 1, 0 <= gae_lambda <= 1, clip > 0, target_kl > 0")
+
+
+@struct.dataclass
+class Transition:
+    """One rollout step, [T, B, ...] once stacked."""
+
+    obs: jax.Array  # privileged observation (the policy's is its prefix)
+    raw_action: jax.Array  # pre-tanh sample
+    log_prob: jax.Array
+    reward: jax.Array
+    termination: jax.Array
+    truncation: jax.Array
+    metrics: dict
+
+
+@struct.dataclass
+class PPOState:
+    params: dict
+    opt_state: optax.OptState
+    normalizer: running_statistics.RunningStatisticsState
+    env_state: object
+    key: jax.Array
+    update: jax.Array  # [] int32 updates done
+    env_steps: jax.Array  # [] float32 env steps taken (float: 4096 x many updates overflows int32)
+
+
+@dataclasses.dataclass(frozen=True)
+class PPO:
+    """Static pieces (env, networks, config) and the jitted update."""
+
+    config: PPOConfig
+    env: object
+    networks: PolicyNetworks
+    optimizer: optax.GradientTransformation
+    init: object
+    update: object
+    policy_obs: object
+    """(normalizer, privileged obs [.., P]) -> normalised policy obs [.., k*D + k]."""
+
+
+def make_optimizer(config: PPOConfig) -> optax.GradientTransformation:
+    steps = config.total_updates * config.epochs * config.num_minibatches
+    schedule = optax.linear_schedule(config.learning_rate, 0.0, steps)
+    return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(schedule))
+
+
+def init_normalizer(size: int) -> running_statistics.RunningStatisticsState:
+    return running_statistics.init_state(specs.Array((size,), jnp.dtype("float32")))
+
+
+def make_ppo(
+    env,
+    config: PPOConfig,
+    history: int,
+    obs_size: int,
+    init_params: dict | None = None,
+    init_normalizer_state: running_statistics.RunningStatisticsState | None = None,
+) -> PPO:
+    """PPO for a Brax env whose obs is {"state", "privileged_state"} in the history layout.
+    `init_params` (e.g. {"actor": BC actor}) and `init_normalizer_state` (BC's) warm-start it."""
+    networks = make_policy_networks(
+        config.policy, history, obs_size, env.action_size,
+        env.observation_size["privileged_state"][0] - env.observation_size["state"][0],
+    )  # fmt: skip
+    optimizer = make_optimizer(config)
+    episode_length = config.episode_length or getattr(getattr(env, "config", None), "horizon", 1000)
+    train_env = brax_training.wrap(env, episode_length=episode_length)
+    n_policy = networks.policy_obs_size
+
+    def normalise(normalizer, obs):
+        if not config.normalize_observations:
+            return obs
+        return running_statistics.normalize(obs, normalizer)
+
+    def policy_obs(normalizer, priv):
+        return normalise(normalizer, priv)[..., :n_policy]
+
+    def init(key: jax.Array) -> PPOState:
+        k_params, k_env, k_next = jax.random.split(key, 3)
+        params = networks.init(k_params)
+        if init_params is not None:  # e.g. the BC actor
+            params = {**params, **init_params}
+        env_state = train_env.reset(jax.random.split(k_env, config.num_envs))
+        return PPOState(
+            params=params,
+            opt_state=optimizer.init(params),
+            normalizer=init_normalizer_state or init_normalizer(networks.critic_obs_size),
+            env_state=env_state,
+            key=k_next,
+            update=jnp.zeros((), jnp.int32),
+            env_steps=jnp.zeros((), jnp.float32),
+        )
+
+    def rollout(params, normalizer, env_state, key):
+        def one(carry, k):
+            s = carry
+            priv = s.obs["privileged_state"]
+            logits = networks.actor_logits(params, policy_obs(normalizer, priv))
+            raw = networks.dist.sample_no_postprocessing(logits, k)
+            log_prob = networks.dist.log_prob(logits, raw)
+            nxt = train_env.step(s, networks.dist.postprocess(raw))
+            trunc = nxt.info["truncation"]
+            t = Transition(priv, raw, log_prob, nxt.reward, nxt.done * (1 - trunc), trunc, nxt.metrics)
+            return nxt, t
+
+        return jax.lax.scan(one, env_state, jax.random.split(key, config.unroll_length))
+
+    def loss_fn(params, normalizer, batch, key):
+        obs, raw, old_log_prob, adv, targets = batch
+        logits = networks.actor_logits(params, policy_obs(normalizer, obs))
+        log_prob = networks.dist.log_prob(logits, raw)
+        values = networks.value(params, normalise(normalizer, obs))
+        adv = (adv - jnp.mean(adv)) / (jnp.std(adv) + 1e-8)
+        pg = losses.ppo_policy_loss(log_prob, old_log_prob, adv, config.clip)
+        vl = losses.value_loss(values, targets)
+        entropy = jnp.mean(networks.dist.entropy(logits, key))
+        total = pg + config.value_cost * vl - config.entropy_cost * entropy
+        return total, {"policy_loss": pg, "value_loss": vl, "entropy": entropy}
+
+    def make_minibatch_step(normalizer):
+        def minibatch_step(carry, xs):
+            params, opt_state, stopped = carry
+            batch, key = xs
+            obs, raw, old_log_prob = batch[0], batch[1], batch[2]
+            logits = networks.actor_logits(params, policy_obs(normalizer, obs))
+            kl = losses.approx_kl(networks.dist.log_prob(logits, raw), old_log_prob)
+            stopped = stopped | (kl > config.target_kl)
+            (_, info), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, normalizer, batch, key)
+            updates, new_opt = optimizer.update(grads, opt_state, params)
+            new_params = optax.apply_updates(params, updates)
+            keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(stopped, b, a), new, old)  # noqa: E731
+            info = {**info, "approx_kl": kl, "applied": 1.0 - stopped.astype(jnp.float32)}
+            return (keep(new_params, params), keep(new_opt, opt_state), stopped), info
+
+        return minibatch_step
+
+    def update(state: PPOState):
+        k_roll, k_epochs, k_next = jax.random.split(state.key, 3)
+        env_state, tr = rollout(state.params, state.normalizer, state.env_state, k_roll)
+        normalizer = state.normalizer
+        if config.normalize_observations:
+            normalizer = running_statistics.update(normalizer, tr.obs.reshape(-1, tr.obs.shape[-1]))
+        minibatch_step = make_minibatch_step(normalizer)
+        # Old log-probs and values under the updated normaliser, so the first ratio is exactly 1.
+        logits = networks.actor_logits(state.params, policy_obs(normalizer, tr.obs))
+        old_log_prob = networks.dist.log_prob(logits, tr.raw_action)
+        values = networks.value(state.params, normalise(normalizer, tr.obs))
+        bootstrap = networks.value(state.params, normalise(normalizer, env_state.obs["privileged_state"]))
+        targets, adv = losses.gae(tr.reward, values, bootstrap, tr.termination, tr.truncation,
+                                  config.discount, config.gae_lambda)  # fmt: skip
+        flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731
+        data = (flat(tr.obs), flat(tr.raw_action), flat(old_log_prob), flat(adv), flat(targets))
+        n = data[0].shape[0]
+
+        def epoch(carry, k):
+            k_perm, k_mb = jax.random.split(k)
+            perm = jax.random.permutation(k_perm, n)
+            shuffled = jax.tree.map(lambda x: x[perm].reshape(config.num_minibatches, -1, *x.shape[1:]), data)
+            carry, info = jax.lax.scan(
+                minibatch_step, carry, (shuffled, jax.random.split(k_mb, config.num_minibatches))
+            )
+            return carry, info
+
+        (params, opt_state, stopped), info = jax.lax.scan(
+            epoch, (state.params, state.opt_state, jnp.zeros((), bool)), jax.random.split(k_epochs, config.epochs)
+        )
+        done = tr.termination + tr.truncation
+        metrics = {k: jnp.mean(v) for k, v in info.items()}
+        metrics["early_stopped"] = stopped.astype(jnp.float32)
+        metrics["reward_per_step"] = jnp.mean(tr.reward)
+        metrics["episodes_done"] = jnp.sum(done)
+        for name in ("success", "chamfer_m"):
+            if name in tr.metrics:  # at episode ends only
+                metrics[f"episode_{name}"] = jnp.sum(tr.metrics[name] * done) / jnp.maximum(jnp.sum(done), 1)
+        new = PPOState(params, opt_state, normalizer, env_state, k_next, state.update + 1,
+                       state.env_steps + config.num_envs * config.unroll_length)  # fmt: skip
+        return new, metrics
+
+    return PPO(config, env, networks, optimizer, jax.jit(init), jax.jit(update), policy_obs)

@@ -1,0 +1,147 @@
+"""Losses against hand-computed values; networks; BC and PPO on a trivial env; exact resume."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from toy_env import A, D, K, ToyEnv
+
+from tactful_jax import checkpoints
+from tactful_jax.agents import losses
+from tactful_jax.agents.bc import BCConfig, train_bc
+from tactful_jax.agents.ppo import PPOConfig, make_ppo
+from tactful_jax.networks import PolicyConfig, make_policy_networks, split_observation
+
+TINY = PolicyConfig(width=16, layers=1, heads=2, head_hidden=(32,))
+
+
+# ----------------------------------------------------------------------------- losses
+def test_gae_matches_a_hand_computed_rollout():
+    # T = 3, B = 1; gamma 0.5, lambda 0.5; termination at t=1 (no bootstrap across it).
+    r = jnp.array([[1.0], [2.0], [3.0]])
+    v = jnp.array([[0.5], [1.0], [1.5]])
+    boot = jnp.array([2.0])
+    term = jnp.array([[0.0], [1.0], [0.0]])
+    trunc = jnp.zeros((3, 1))
+    targets, adv = losses.gae(r, v, boot, term, trunc, discount=0.5, lambda_=0.5)
+    d2 = 3.0 + 0.5 * 2.0 - 1.5  # 2.5
+    d1 = 2.0 + 0.0 - 1.0  # 1.0 (terminal)
+    d0 = 1.0 + 0.5 * 1.0 - 0.5  # 1.0
+    a2, a1 = d2, d1  # done at t=1 cuts the recursion from t=2
+    a0 = d0 + 0.25 * a1
+    np.testing.assert_allclose(adv[:, 0], [a0, a1, a2], rtol=1e-6)
+    np.testing.assert_allclose(targets[:, 0], np.array([a0, a1, a2]) + np.array([0.5, 1.0, 1.5]), rtol=1e-6)
+    # A truncated step contributes no delta and stops the recursion.
+    _, adv_t = losses.gae(r, v, boot, jnp.zeros((3, 1)), term, discount=0.5, lambda_=0.5)
+    np.testing.assert_allclose(adv_t[:, 0], [d0, 0.0, d2], rtol=1e-6)
+
+
+def test_ppo_clip_value_kl_and_bc_losses():
+    lp_old = jnp.zeros(4)
+    lp = jnp.log(jnp.array([1.5, 0.5, 1.1, 0.9]))
+    adv = jnp.array([1.0, 1.0, -1.0, -1.0])
+    # rho = 1.5 (A>0) -> clipped to 1.2; 0.5 (A>0) -> 0.5; 1.1 (A<0) -> -1.1; 0.9 (A<0) -> min(-0.9, -0.9)
+    expected = -np.mean([1.2, 0.5, -1.1, -0.9])
+    assert float(losses.ppo_policy_loss(lp, lp_old, adv, 0.2)) == pytest.approx(expected, rel=1e-6)
+    assert float(losses.value_loss(jnp.array([1.0, 3.0]), jnp.array([0.0, 1.0]))) == pytest.approx(0.5 * 2.5)
+    rho = np.array([1.5, 0.5, 1.1, 0.9])
+    assert float(losses.approx_kl(lp, lp_old)) == pytest.approx(np.mean(rho - 1 - np.log(rho)), rel=1e-5)
+    pred, exp = jnp.array([[1.0, 0.0], [0.0, 0.0]]), jnp.array([[0.0, 0.0], [0.0, 2.0]])
+    assert float(losses.bc_loss(pred, exp)) == pytest.approx((1.0 + 4.0) / 2)
+
+
+# ----------------------------------------------------------------------------- networks
+def test_networks_shapes_and_masked_history():
+    nets = make_policy_networks(TINY, K, D, A, 1)
+    params = nets.init(jax.random.PRNGKey(0))
+    obs = jax.random.normal(jax.random.PRNGKey(1), (5, K * D + K + 1))
+    obs = obs.at[:, K * D : K * D + K].set(jnp.array([0.0, 1.0]))
+    policy = obs[:, : K * D + K]
+    assert nets.actor_logits(params, policy).shape == (5, 2 * A)
+    assert nets.value(params, obs).shape == (5,)
+    a = nets.mode(params, policy)
+    assert np.all(np.abs(np.asarray(a)) < 1)
+    # An invalid history slot does not change the output.
+    changed = policy.at[:, :D].set(100.0)
+    np.testing.assert_allclose(nets.actor_logits(params, changed), nets.actor_logits(params, policy), atol=1e-5)
+    hist, mask, extra = split_observation(obs, K, D)
+    assert hist.shape == (5, K, D) and mask.shape == (5, K) and extra.shape == (5, 1)
+    with pytest.raises(ValueError, match="fewer than"):
+        split_observation(obs[:, :3], K, D)
+    with pytest.raises(ValueError, match="divisible"):
+        PolicyConfig(width=10, heads=4)
+
+
+# ----------------------------------------------------------------------------- BC and PPO on the toy env
+def _expert_data(n):
+    env = ToyEnv()
+    states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), n))
+    return states.obs["privileged_state"], states.pipeline_state.goal
+
+
+def test_bc_fits_a_scripted_policy():
+    obs, actions = _expert_data(512)
+    nets = make_policy_networks(TINY, K, D, A, 1)
+    res = train_bc(nets, obs, actions, BCConfig(policy=TINY, epochs=60, batch_size=64, learning_rate=3e-3))
+    assert float(res.val_loss[-1]) < 0.1 * float(res.val_loss[0])
+    assert float(res.val_loss[-1]) < 0.01  # mean squared action error, actions in (-0.8, 0.8)
+    with pytest.raises(ValueError, match="same N"):
+        train_bc(nets, obs, actions[:10], BCConfig(policy=TINY))
+    with pytest.raises(ValueError, match=r"\[-1, 1\]"):
+        train_bc(nets, obs, actions * 5, BCConfig(policy=TINY))
+
+
+CFG = PPOConfig(policy=TINY, num_envs=64, unroll_length=8, num_minibatches=4, epochs=4, total_updates=40,
+                learning_rate=3e-3, entropy_cost=0.0, target_kl=0.05)  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def ppo():
+    return make_ppo(ToyEnv(), CFG, K, D)
+
+
+def test_ppo_learns_the_trivial_env(ppo):
+    state = ppo.init(jax.random.PRNGKey(0))
+    rewards = []
+    for _ in range(CFG.total_updates):
+        state, m = ppo.update(state)
+        rewards.append(float(m["reward_per_step"]))
+        assert np.isfinite(float(m["policy_loss"]))
+    first, last = np.mean(rewards[:5]), np.mean(rewards[-5:])
+    assert last > first + 0.15 and last > -0.1, (first, last)
+    assert int(state.update) == CFG.total_updates
+    assert float(state.env_steps) == CFG.total_updates * 64 * 8
+
+
+def test_kl_early_stop_skips_updates():
+    cfg = PPOConfig(policy=TINY, num_envs=64, unroll_length=8, num_minibatches=4, epochs=8, total_updates=5,
+                    learning_rate=0.05, target_kl=1e-4)  # fmt: skip
+    ppo = make_ppo(ToyEnv(), cfg, K, D)
+    _, m = ppo.update(ppo.init(jax.random.PRNGKey(0)))
+    assert float(m["early_stopped"]) == 1.0
+    assert 0.0 < float(m["applied"]) < 1.0  # some steps ran, then the rest were skipped
+
+
+def test_resume_from_checkpoint_gives_the_same_next_update(ppo, tmp_path):
+    state = ppo.init(jax.random.PRNGKey(3))
+    state, _ = ppo.update(state)
+    checkpoints.save(tmp_path, 1, state, CFG)
+    _, restored = checkpoints.restore_latest(tmp_path, ppo.init(jax.random.PRNGKey(99)))
+    a, ma = ppo.update(state)
+    b, mb = ppo.update(restored)
+    for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    assert float(ma["policy_loss"]) == float(mb["policy_loss"])
+    with pytest.raises(checkpoints.CheckpointError, match="no checkpoints"):
+        checkpoints.restore_latest(tmp_path / "missing", state)
+
+
+def test_warm_start_from_bc_keeps_the_actor_and_normaliser():
+    obs, actions = _expert_data(256)
+    nets = make_policy_networks(TINY, K, D, A, 1)
+    bc = train_bc(nets, obs, actions, BCConfig(policy=TINY, epochs=2, batch_size=64))
+    ppo = make_ppo(ToyEnv(), CFG, K, D, init_params={"actor": bc.params["actor"]}, init_normalizer_state=bc.normalizer)
+    state = ppo.init(jax.random.PRNGKey(0))
+    for x, y in zip(jax.tree.leaves(state.params["actor"]), jax.tree.leaves(bc.params["actor"]), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    np.testing.assert_array_equal(np.asarray(state.normalizer.mean), np.asarray(bc.normalizer.mean))
