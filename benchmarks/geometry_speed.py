@@ -91,9 +91,10 @@ def main() -> None:
 
     # Point buffer: capacity n, half full, K candidates per scene (a step's active taxels).
     k = args.candidates
-    buf = jax.vmap(lambda pts: insert_points(make_point_buffer(n), pts, jnp.ones(n // 2, bool))[0])(
-        p[:, : n // 2] + 0.0
-    )
+    # (filled directly: inserting n/2 points at once would build [B, n/2, n/2] pair distances)
+    half = jnp.arange(n) < n // 2
+    buf = jax.vmap(lambda pts: make_point_buffer(n).replace(points=jnp.where(half[:, None], pts, 0.0),
+                                                          count=jnp.int32(n // 2)))(p)  # fmt: skip
     cand = q[:, :k] * 0.2 + jnp.array([0.56, 0.0, 0.04])
     cmask = jnp.ones((b, k), bool)
     inserts = {
