@@ -20,9 +20,12 @@ CPU_FLAG = "--xla_cpu_use_fusion_emitters=false"
 
 def _configure_jax(cache_dir: str | None) -> None:
     """XLA flags and the compilation cache must be set before JAX starts (see README, CPU speed)."""
-    if CPU_FLAG not in os.environ.get("XLA_FLAGS", ""):
+    import jax  # XLA reads XLA_FLAGS when the first backend starts, not at import
+
+    # The flag is gone from newer XLA (jax 0.11 rejects it as unknown, and aborts).
+    known = tuple(int(x) for x in jax.__version__.split(".")[:2]) < (0, 11)
+    if known and CPU_FLAG not in os.environ.get("XLA_FLAGS", ""):
         os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + CPU_FLAG).strip()
-    import jax
 
     if cache_dir:
         jax.config.update("jax_compilation_cache_dir", cache_dir)
