@@ -48,5 +48,10 @@ def load_pretrained(name: str = DEFAULT_WEIGHTS) -> tuple[PerceptionConfig, dict
 
 
 def manifest(path: str | Path) -> dict:
-    """How a weights folder was made: {"trained_by": {"commands", "commit"}, "steps", "commit"}."""
-    return checkpoints.read_manifest(path)
+    """How a weights folder was made: {"trained_by": {"commands", "commit"}, "steps", "commit"}
+    (an early single-"command" record is read as a one-command list)."""
+    made = checkpoints.read_manifest(path)
+    trained = made.get("trained_by", {})
+    if "command" in trained and "commands" not in trained:
+        made["trained_by"] = {"commands": [trained["command"]], **{k: v for k, v in trained.items() if k != "command"}}
+    return made

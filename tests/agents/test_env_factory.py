@@ -16,17 +16,18 @@ from tactful_jax.perception.pretrained import PRETRAINED_DIR, available, load_pr
 
 @pytest.fixture(scope="module")
 def env():
-    return make_env(load_config("smoke", {"shape_completion": True, "completion_min_points": 8}))
+    return make_env(load_config("smoke", {"shape_completion": True, "completion_min_points": 8}), perception="smoke")
 
 
 def test_shipped_weights_load_with_their_provenance():
-    assert "default" in available()
-    config, params = load_pretrained("default")
-    made = manifest(PRETRAINED_DIR / "default")
-    assert made["steps"] > 0 and "perception-train" in " ".join(made["trained_by"]["commands"])
-    assert len(made["commit"]) == 40
-    leaves = jax.tree.leaves(params)
-    assert leaves and all(np.isfinite(np.asarray(x)).all() for x in leaves)
+    assert {"default", "smoke"} <= set(available())
+    for name in ("default", "smoke"):
+        config, params = load_pretrained(name)
+        made = manifest(PRETRAINED_DIR / name)
+        assert made["steps"] > 0 and "perception-train" in " ".join(made["trained_by"]["commands"])
+        assert len(made["commit"]) == 40
+        leaves = jax.tree.leaves(params)
+        assert leaves and all(np.isfinite(np.asarray(x)).all() for x in leaves)
     with pytest.raises(CheckpointError, match="no shipped perception weights"):
         load_pretrained("nonexistent")
 
@@ -43,7 +44,7 @@ def test_c_t_is_the_frozen_encoder_of_the_cloud(env):
     assert obs.shape == (OBS_SIZE,)
     c0 = sum(v for k, v in OBS_SIZES.items() if k != "c")
     c = obs[c0 : c0 + 1088]
-    config, params = load_pretrained("default")
+    config, params = load_pretrained("smoke")
     want = embed(config.network, params, ts.points.points, ts.points.mask, env.workspace_lower, env.workspace_upper)
     np.testing.assert_allclose(c, want, atol=1e-5)
     assert not np.allclose(c, env._placeholder_embedding(ts.points), atol=1e-2)  # not the placeholder
