@@ -13,6 +13,7 @@ import json
 from pathlib import Path
 
 import jax
+import numpy as np
 import orbax.checkpoint as ocp
 
 
@@ -22,6 +23,12 @@ def config_to_dict(config) -> dict:
 
 class CheckpointError(ValueError):
     """A checkpoint that should exist does not, or does not fit the template."""
+
+
+def _fill_empty(tree):
+    """Orbax cannot store zero-size arrays (e.g. MJX's empty `act`): store a 1-element stand-in;
+    `restore_latest` puts the template's empty array back."""
+    return jax.tree.map(lambda x: np.zeros((1,), np.asarray(x).dtype) if np.size(x) == 0 else x, tree)
 
 
 def _manager(run_dir: Path, max_to_keep: int | None) -> ocp.CheckpointManager:
@@ -38,7 +45,7 @@ def save(run_dir: str | Path, step: int, state, config=None, max_to_keep: int | 
     if extra is not None:
         (run_dir / "manifest.json").write_text(json.dumps(extra, indent=2))
     with _manager(run_dir, max_to_keep) as mngr:
-        mngr.save(int(step), args=ocp.args.StandardSave(jax.device_get(state)), force=True)
+        mngr.save(int(step), args=ocp.args.StandardSave(_fill_empty(jax.device_get(state))), force=True)
         mngr.wait_until_finished()
 
 
@@ -59,11 +66,12 @@ def restore_latest(run_dir: str | Path, template, step: int | None = None):
         step = mngr.latest_step() if step is None else step
         if step is None or step not in mngr.all_steps():
             raise CheckpointError(f"checkpoint step {step} not found in {path}; have {sorted(mngr.all_steps())}")
-        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, template)
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, _fill_empty(template))
         try:
             state = mngr.restore(step, args=ocp.args.StandardRestore(abstract))
         except (ValueError, KeyError) as e:
             raise CheckpointError(f"checkpoint {path / str(step)} does not fit this config: {e}") from e
+        state = jax.tree.map(lambda r, t: t if np.size(t) == 0 else r, state, template)
     return step, state
 
 

@@ -25,9 +25,20 @@ def load_config(name_or_path: str, overrides: dict | None = None, cls=TaskConfig
     if not path.is_file():
         known = sorted(p.stem for p in CONFIG_DIR.glob("*.json"))
         raise ValueError(f"config {name_or_path!r} not found (looked for {path}); named configs: {known}")
-    raw = json.loads(path.read_text())
-    raw.update(overrides or {})
+    raw = _deep_merge(json.loads(path.read_text()), overrides or {})
     return _build(cls, raw, "")
+
+
+def _deep_merge(base: dict, overrides: dict) -> dict:
+    """Overrides win; nested dicts merge key by key (so {"ppo": {"epochs": 2}} keeps the file's
+    other ppo settings)."""
+    out = dict(base)
+    for key, value in overrides.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = _deep_merge(out[key], value)
+        else:
+            out[key] = value
+    return out
 
 
 def config_from_dict(cls, raw: dict):

@@ -1,6 +1,8 @@
 """`tactful`: one entry point for the project's jobs.
 
 tactful demo            build the bin scene, step a small batch on this machine, print a summary
+tactful collect-demos | pretrain-bc | train | eval
+                        heuristic demonstrations, behaviour cloning, PPO, per-object evaluation
 tactful perception-train | perception-eval | perception-export
                         train, evaluate and ship the shape-completion model
 tactful build-assets    regenerate mjcf/ (objects, hand, taxel layout, arm, bin) from the builders
@@ -187,9 +189,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="", help="folder for the resolved config and the summary")
     r.add_argument("--cache-dir", default=str(Path.home() / ".cache" / "tactful_jax" / "jax"))
     r.set_defaults(fn=cmd_rollout)
-    from tactful_jax.cli import perception
+    from tactful_jax.cli import learn, perception
 
     perception.add_parsers(sub, _cache_arg)
+    learn.add_parsers(sub, _cache_arg)
     b = sub.add_parser("build-assets", help="regenerate mjcf/ from the Python builders")
     b.add_argument("--out", default="mjcf", help="output folder (default: ./mjcf)")
     b.set_defaults(fn=cmd_build_assets)
@@ -198,7 +201,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    if getattr(args, "batch", 1) < 1 or getattr(args, "steps", 2) < 2:
+    if args.command in ("demo", "rollout") and (args.batch < 1 or args.steps < 2):
         print("tactful: --batch must be >= 1 and --steps >= 2", file=sys.stderr)
         return 2
     if hasattr(args, "cache_dir"):

@@ -1,0 +1,161 @@
+"""The heuristic exploration policy (the paper's baseline, TactoFind-like), jitted and batched.
+
+It sees what the learned policy sees (`obs["state"]`: the newest observation's end-effector pose
+and taxel readings) plus its own memory, never object poses or the privileged observation:
+
+1. **Sweep**: a lawn-mower raster over the bin at a low height (rows `row_spacing_m` apart), hand
+   half-closed so that the fingers brush whatever stands in the bin.
+2. On contact (any taxel above `contact_threshold` of full scale) away from objects already
+   explored, remember where, and **explore** it: visit `probes` poses on a ring around the contact
+   at two heights, descending onto each, with a full grasp (close, open) at even probes and a
+   partial grasp plus a wrist turn at odd ones.
+3. After `explore_steps`, mark the place explored and resume the sweep where it left off; when the
+   raster ends it starts again.
+
+Everything is fixed-shape (`lax` selects on a typed `HeuristicState`), so a batch of scenes runs
+as one `vmap`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+SWEEP, EXPLORE = 0, 1
+
+
+@dataclasses.dataclass(frozen=True)
+class HeuristicConfig:
+    workspace_lower: tuple[float, float, float]
+    workspace_upper: tuple[float, float, float]
+    history: int
+    obs_size: int = 2171
+    num_taxels: int = 1062
+    taxel_offset: int = 21
+    """Index of f_t inside one observation (after p 9, j 6, h 6)."""
+    max_translation_m: float = 0.01
+    sweep_height_m: float = 0.06
+    row_spacing_m: float = 0.08
+    sweep_margin_m: float = 0.06
+    """Keep the raster this far inside the workspace box in x and y."""
+    contact_threshold: float = 0.02
+    explore_steps: int = 120
+    probes: int = 6
+    probe_radius_m: float = 0.05
+    probe_heights_m: tuple[float, float] = (0.03, 0.07)
+    explored_radius_m: float = 0.08
+    max_explored: int = 4
+
+
+@struct.dataclass
+class HeuristicState:
+    phase: jax.Array  # [] int32 SWEEP / EXPLORE
+    waypoint: jax.Array  # [] int32 next raster waypoint
+    timer: jax.Array  # [] int32 steps into the exploration
+    contact: jax.Array  # [3] where the explored contact was (m)
+    explored: jax.Array  # [max_explored, 3]
+    explored_mask: jax.Array  # [max_explored] bool
+
+
+def raster(config: HeuristicConfig) -> np.ndarray:
+    """Lawn-mower waypoints over the bin (NumPy, static): [n, 3] metres."""
+    lo = np.asarray(config.workspace_lower) + config.sweep_margin_m
+    hi = np.asarray(config.workspace_upper) - config.sweep_margin_m
+    ys = np.arange(lo[1], hi[1] + 1e-9, config.row_spacing_m)
+    pts = []
+    for i, y in enumerate(ys):
+        xs = (lo[0], hi[0]) if i % 2 == 0 else (hi[0], lo[0])
+        pts += [(xs[0], y, config.sweep_height_m), (xs[1], y, config.sweep_height_m)]
+    return np.asarray(pts, np.float32)
+
+
+def init_state(config: HeuristicConfig) -> HeuristicState:
+    return HeuristicState(
+        phase=jnp.int32(SWEEP),
+        waypoint=jnp.int32(0),
+        timer=jnp.int32(0),
+        contact=jnp.zeros(3),
+        explored=jnp.zeros((config.max_explored, 3)),
+        explored_mask=jnp.zeros(config.max_explored, bool),
+    )
+
+
+def _newest(config: HeuristicConfig, policy_obs: jax.Array):
+    o = policy_obs[(config.history - 1) * config.obs_size : config.history * config.obs_size]
+    lo, hi = jnp.asarray(config.workspace_lower), jnp.asarray(config.workspace_upper)
+    ee = lo + (o[:3] + 1.0) * 0.5 * (hi - lo)
+    taxels = o[config.taxel_offset : config.taxel_offset + config.num_taxels]
+    return ee, taxels
+
+
+def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
+    """One step: (memory, obs["state"] [k*D + k]) -> (action [12] in [-1, 1], memory)."""
+    waypoints = jnp.asarray(raster(config))
+    n_wp = waypoints.shape[0]
+    ee, taxels = _newest(config, policy_obs)
+    touching = jnp.max(taxels) > config.contact_threshold
+    near_explored = jnp.any(
+        state.explored_mask
+        & (jnp.linalg.norm(state.explored[:, :2] - ee[None, :2], axis=-1) < config.explored_radius_m)
+    )
+    start = (state.phase == SWEEP) & touching & ~near_explored
+    phase = jnp.where(start, EXPLORE, state.phase)
+    contact = jnp.where(start, ee, state.contact)
+    timer = jnp.where(start, 0, state.timer)
+
+    # Sweep target: the current waypoint; advance when reached.
+    wp = waypoints[state.waypoint % n_wp]
+    reached = jnp.linalg.norm(ee - wp) < 0.015
+    waypoint = jnp.where((phase == SWEEP) & reached, (state.waypoint + 1) % n_wp, state.waypoint)
+
+    # Explore target: probe i on a ring around the contact, descending within each probe.
+    per_probe = max(config.explore_steps // config.probes, 1)
+    probe = jnp.minimum(timer // per_probe, config.probes - 1)
+    frac = (timer % per_probe) / per_probe
+    ang = 2 * jnp.pi * probe / config.probes
+    heights = jnp.asarray(config.probe_heights_m)
+    high = heights[probe % 2]
+    z = jnp.where(frac < 0.4, high + 0.05, high)  # come in from above, then settle
+    probe_target = contact + jnp.array(
+        [config.probe_radius_m * jnp.cos(ang), config.probe_radius_m * jnp.sin(ang), 0.0]
+    )
+    probe_target = probe_target.at[2].set(z)
+    target = jnp.where(phase == EXPLORE, probe_target, waypoints[waypoint % n_wp])
+    step = (target - ee) / config.max_translation_m
+    translate = jnp.clip(step, -1.0, 1.0)
+
+    # Hand: half-closed while sweeping; in a probe, close then open (full grasp at even probes,
+    # partial at odd ones) with a wrist turn at odd ones.
+    grasp = jnp.where(frac < 0.7, 1.0, -1.0)
+    hand_sweep = jnp.full(6, -0.2)
+    hand_explore = jnp.where(probe % 2 == 0, grasp, 0.5 * grasp) * jnp.ones(6)
+    hand = jnp.where(phase == EXPLORE, hand_explore, hand_sweep)
+    wrist = jnp.where((phase == EXPLORE) & (probe % 2 == 1), jnp.sin(2 * jnp.pi * frac), 0.0)
+    rotate = jnp.array([0.0, 0.0, 1.0]) * wrist
+    action = jnp.concatenate([translate, rotate, hand])
+
+    timer = jnp.where(phase == EXPLORE, timer + 1, 0)
+    finished = (phase == EXPLORE) & (timer >= config.explore_steps)
+    slot = jnp.argmin(state.explored_mask)  # first free slot (or 0 when full: overwrite oldest)
+    slot = jnp.where(jnp.all(state.explored_mask), jnp.int32(0), slot)
+    explored = jnp.where(finished, state.explored.at[slot].set(contact), state.explored)
+    explored_mask = jnp.where(finished, state.explored_mask.at[slot].set(True), state.explored_mask)
+    phase = jnp.where(finished, SWEEP, phase)
+    new = HeuristicState(phase.astype(jnp.int32), waypoint.astype(jnp.int32), timer.astype(jnp.int32), contact,
+                         explored, explored_mask)  # fmt: skip
+    return jnp.clip(action, -1.0, 1.0), new
+
+
+def make_heuristic(env) -> HeuristicConfig:
+    """The heuristic's static config for a `BinSearchEnv` (workspace box, history, step size)."""
+    cfg = env.config
+    return HeuristicConfig(
+        workspace_lower=tuple(float(x) for x in env.workspace_lower),
+        workspace_upper=tuple(float(x) for x in env.workspace_upper),
+        history=cfg.history,
+        max_translation_m=cfg.scene.max_translation_m,
+    )

@@ -1,0 +1,127 @@
+"""Batched episodes with any policy: evaluation results and demonstration datasets.
+
+A policy is `(policy_state, obs_state [k*D + k], key) -> (action, policy_state)`; the heuristic
+carries memory, a learned actor carries none. `run_episodes` steps `num_envs` scenes for `steps`
+control steps (no auto-reset: each scene runs one episode and then holds), returning each
+episode's outcome and, with `record=True`, a compact demonstration record.
+
+Demonstrations store each step's *newest* observation o_t (2171) and the critic's extra values,
+not the k-long windows (10x smaller); `Demos.windows()` rebuilds exactly the env's flat
+observations from them, so BC trains on what the policy will see.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from tactful_jax.envs.bin_search import OBS_SIZE
+
+
+@struct.dataclass
+class EpisodeResults:
+    """One episode per scene, [num_envs] each."""
+
+    success: jax.Array
+    failure: jax.Array  # misidentified or safety
+    chamfer_m: jax.Array  # target reconstruction Chamfer at the episode's end (-1: no points)
+    init_distance_m: jax.Array
+    target: jax.Array
+    steps: jax.Array
+    points: jax.Array
+
+
+@struct.dataclass
+class Demos:
+    """Steps of finished-or-running episodes, flattened over (scene, time) in time order per scene."""
+
+    obs: np.ndarray  # [N, 2171] newest observation
+    extra: np.ndarray  # [N, E] privileged extras (target pose)
+    action: np.ndarray  # [N, A]
+    episode: np.ndarray  # [N] int episode id
+    t: np.ndarray  # [N] int step within the episode (0 = first action)
+    history: int = struct.field(pytree_node=False)
+
+    def windows(self, index: np.ndarray | None = None) -> np.ndarray:
+        """The env's flat privileged observations [n, k*2171 + k + E] for the given samples."""
+        index = np.arange(len(self.t)) if index is None else np.asarray(index)
+        k = self.history
+        out = np.zeros((len(index), k * OBS_SIZE + k + self.extra.shape[1]), np.float32)
+        for slot in range(k):
+            lag = k - 1 - slot
+            src = index - lag
+            ok = (self.t[index] - lag >= 0) & (src >= 0)
+            ok[ok] &= self.episode[src[ok]] == self.episode[index[ok]]
+            out[ok, slot * OBS_SIZE : (slot + 1) * OBS_SIZE] = self.obs[src[ok]]
+            out[:, k * OBS_SIZE + slot] = ok
+        out[:, k * OBS_SIZE + k :] = self.extra[index]
+        return out
+
+    def save(self, path) -> None:
+        np.savez_compressed(path, obs=self.obs, extra=self.extra, action=self.action, episode=self.episode, t=self.t,
+                            history=self.history)  # fmt: skip
+
+    @staticmethod
+    def load(path) -> Demos:
+        with np.load(path) as z:
+            missing = {"obs", "extra", "action", "episode", "t", "history"} - set(z.files)
+            if missing:
+                raise ValueError(f"{path} is not a demonstration file (missing {sorted(missing)})")
+            return Demos(z["obs"], z["extra"], z["action"], z["episode"], z["t"], int(z["history"]))
+
+
+def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.Array, record: bool = False):
+    """(EpisodeResults, Demos | None). `policy_state` is one scene's (broadcast to the batch)."""
+    k_reset, k_run = jax.random.split(key)
+    reset = jax.jit(jax.vmap(env.reset))
+    state = reset(jax.random.split(k_reset, num_envs))
+    pstate = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_envs, *jnp.shape(x))), policy_state)
+    k = env.config.history
+    n_extra = env.observation_size["privileged_state"][0] - env.observation_size["state"][0]
+
+    @jax.jit
+    def one(carry, key):
+        state, pstate, finished, last = carry
+        action, pstate = jax.vmap(policy)(pstate, state.obs["state"], jax.random.split(key, num_envs))
+        nxt = jax.vmap(env.step)(state, action)
+        # A finished scene holds: keep its state and outcome.
+        hold = lambda new, old: jax.tree.map(  # noqa: E731
+            lambda a, b: jnp.where(finished.reshape(-1, *([1] * (a.ndim - 1))), b, a), new, old)  # fmt: skip
+        nxt = hold(nxt, state)
+        done = (nxt.done > 0) | finished
+        record_t = {
+            "obs": state.obs["state"][:, (k - 1) * OBS_SIZE : k * OBS_SIZE],
+            "extra": state.obs["privileged_state"][:, -n_extra:] if n_extra else jnp.zeros((num_envs, 0)),
+            "action": action,
+            "active": ~finished,
+        }
+        return (nxt, pstate, done, nxt.metrics), record_t
+
+    carry = (state, pstate, jnp.zeros(num_envs, bool), state.metrics)
+    records = []
+    for kk in jax.random.split(k_run, steps):
+        carry, rec = one(carry, kk)
+        if record:
+            records.append(jax.device_get(rec))
+        if bool(jnp.all(carry[2])):
+            break
+    m = carry[3]
+    results = EpisodeResults(
+        success=np.asarray(m["success"]),
+        failure=np.asarray(m["failure_misidentified"] + m["failure_safety"]),
+        chamfer_m=np.asarray(m["chamfer_m"]),
+        init_distance_m=np.asarray(m["init_distance_m"]),
+        target=np.asarray(carry[0].pipeline_state.target),
+        steps=np.asarray(m["steps"]),
+        points=np.asarray(m["points"]),
+    )
+    if not record:
+        return results, None
+    active = np.stack([r["active"] for r in records], axis=1)  # [B, T]
+    stack = lambda name: np.stack([r[name] for r in records], axis=1)[active]  # noqa: E731
+    t_idx = np.broadcast_to(np.arange(active.shape[1]), active.shape)[active]
+    ep = np.broadcast_to(np.arange(num_envs)[:, None], active.shape)[active]
+    demos = Demos(stack("obs"), stack("extra"), stack("action"), ep, t_idx, k)
+    return results, demos

@@ -1,0 +1,298 @@
+"""`tactful collect-demos | pretrain-bc | train | eval`: the learning pipeline's jobs.
+
+Each writes into `--out` (a run folder): the resolved `experiment.json`, its outputs, and for
+`train` orbax checkpoints every `checkpoint_every` updates plus `metrics.jsonl` (one line per
+update) and TensorBoard event files; `train --resume` continues exactly from the newest
+checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+import time
+from pathlib import Path
+
+HEURISTIC = "heuristic"
+
+
+def _experiment(args):
+    from tactful_jax.agents.experiment import ExperimentConfig
+    from tactful_jax.cli.config import load_config
+
+    overrides = json.loads(args.set) if args.set else {}
+    return load_config(args.config, overrides, cls=ExperimentConfig)
+
+
+def _env(exp):
+    from tactful_jax.agents import make_env
+    from tactful_jax.cli.config import load_config
+    from tactful_jax.envs.rewards import RewardWeights
+
+    task = load_config(exp.task, {"shape_completion": exp.shape_completion and exp.perception is not None})
+    weights = RewardWeights(
+        n_max=float(task.taxels.max_points),
+        use_contact=float("contact" in exp.reward_pair),
+        use_explore=float("explore" in exp.reward_pair),
+        use_recon=float("recon" in exp.reward_pair),
+    )
+    return make_env(task, perception=exp.perception, reward_weights=weights)
+
+
+def _save_config(out: Path, exp) -> None:
+    from tactful_jax.checkpoints import config_to_dict
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "experiment.json").write_text(json.dumps(config_to_dict(exp), indent=2))
+
+
+def _heuristic_policy(env):
+    from tactful_jax.agents import heuristic
+
+    hcfg = heuristic.make_heuristic(env)
+    return (lambda s, obs, key: heuristic.act(hcfg, s, obs)), heuristic.init_state(hcfg)
+
+
+def cmd_collect_demos(args) -> int:
+    import jax
+
+    from tactful_jax.agents.rollout import run_episodes
+
+    exp = _experiment(args)
+    out = Path(args.out)
+    _save_config(out, exp)
+    env = _env(exp)
+    policy, pstate = _heuristic_policy(env)
+    t0 = time.perf_counter()
+    results, demos = run_episodes(env, policy, pstate, exp.demo_envs, exp.demo_steps,
+                                  jax.random.PRNGKey(exp.seed), record=True)  # fmt: skip
+    demos.save(out / "demos.npz")
+    summary = {"samples": int(len(demos.t)), "episodes": exp.demo_envs, "success_rate": float(results.success.mean()),
+               "wall_s": round(time.perf_counter() - t0, 1)}  # fmt: skip
+    (out / "demos.json").write_text(json.dumps(summary, indent=2))
+    print(json.dumps(summary))
+    return 0
+
+
+def _networks(env, exp):
+    from tactful_jax.envs.bin_search import OBS_SIZE
+    from tactful_jax.networks import make_policy_networks
+
+    extra = env.observation_size["privileged_state"][0] - env.observation_size["state"][0]
+    return make_policy_networks(exp.ppo.policy, env.config.history, OBS_SIZE, env.action_size, extra)
+
+
+def cmd_pretrain_bc(args) -> int:
+    import jax.numpy as jnp
+
+    from tactful_jax import checkpoints
+    from tactful_jax.agents.bc import train_bc
+    from tactful_jax.agents.rollout import Demos
+
+    exp = _experiment(args)
+    out = Path(args.out)
+    demos_path = Path(args.demos)
+    if not demos_path.is_file():
+        raise ValueError(f"demonstrations {demos_path} not found (run `tactful collect-demos` first)")
+    demos = Demos.load(demos_path)
+    _save_config(out, exp)
+    env = _env(exp)
+    if demos.history != env.config.history:
+        raise ValueError(f"demos were recorded with k = {demos.history}, the task has k = {env.config.history}")
+    nets = _networks(env, exp)
+    bc_cfg = dataclasses.replace(exp.bc, policy=exp.ppo.policy)
+    res = train_bc(nets, jnp.asarray(demos.windows()), jnp.asarray(demos.action), bc_cfg)
+    checkpoints.save(out / "bc", 0, {"params": res.params, "normalizer": res.normalizer}, exp)
+    log = [{"epoch": i, "train_loss": float(a), "val_loss": float(b)}
+           for i, (a, b) in enumerate(zip(res.train_loss, res.val_loss, strict=True))]  # fmt: skip
+    (out / "bc_metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in log))
+    print(json.dumps({"bc": str(out / "bc"), **log[-1]}))
+    return 0
+
+
+def _bc_init(path: str, nets, env):
+    import jax
+
+    from tactful_jax import checkpoints
+    from tactful_jax.agents.ppo import init_normalizer
+
+    template = {"params": nets.init(jax.random.PRNGKey(0)), "normalizer": init_normalizer(nets.critic_obs_size)}
+    _, restored = checkpoints.restore_latest(path, template)
+    return {"actor": restored["params"]["actor"]}, restored["normalizer"]
+
+
+def cmd_train(args) -> int:
+    import jax
+    import numpy as np
+
+    from tactful_jax import checkpoints
+    from tactful_jax.agents.ppo import make_ppo
+    from tactful_jax.config_utils import build_config
+    from tactful_jax.envs.bin_search import OBS_SIZE
+
+    out = Path(args.out)
+    if args.resume:
+        from tactful_jax.agents.experiment import ExperimentConfig
+        from tactful_jax.cli.config import _deep_merge
+
+        if not (out / "experiment.json").is_file():
+            raise ValueError(f"{out} is not a training run (no experiment.json) to resume")
+        extra = json.loads(args.set) if args.set else {}
+        if set(extra) - {"ppo", "checkpoint_every"} or set(extra.get("ppo", {})) - {"total_updates"}:
+            raise ValueError(f"--resume takes only ppo.total_updates and checkpoint_every in --set, got {extra}")
+        raw = _deep_merge(json.loads((out / "experiment.json").read_text()), extra)
+        exp = build_config(ExperimentConfig, raw)
+        _save_config(out, exp)
+    else:
+        if checkpoints.latest_step(out) is not None:
+            raise ValueError(f"{out} already holds checkpoints: pass --resume, or another --out")
+        exp = _experiment(args)
+        _save_config(out, exp)
+    env = _env(exp)
+    nets = _networks(env, exp)
+    init_params, init_norm = _bc_init(args.bc, nets, env) if args.bc else (None, None)
+    ppo = make_ppo(env, exp.ppo, env.config.history, OBS_SIZE, init_params=init_params,
+                   init_normalizer_state=init_norm)  # fmt: skip
+    state = ppo.init(jax.random.PRNGKey(exp.seed))
+    if args.resume:
+        step, state = checkpoints.restore_latest(out, state)
+        print(f"resumed {out} at update {step}", file=sys.stderr)
+    writer = _tensorboard(out)
+    t0, start = time.perf_counter(), int(state.update)
+    with (out / "metrics.jsonl").open("a") as log:
+        while int(state.update) < exp.ppo.total_updates:
+            state, metrics = ppo.update(state)
+            u = int(state.update)
+            rec = {"update": u, "env_steps": float(state.env_steps), **{k: float(v) for k, v in metrics.items()}}
+            if u == start + 1:  # the first update includes compilation: time from its end
+                t0 = time.perf_counter()
+            rate = (u - start - 1) * exp.ppo.num_envs * exp.ppo.unroll_length / max(time.perf_counter() - t0, 1e-9)
+            rec["env_steps_per_s"] = rate if u > start + 1 else float("nan")
+            log.write(json.dumps(rec) + "\n")
+            log.flush()
+            for k, v in rec.items():
+                if writer is not None and isinstance(v, float) and np.isfinite(v):
+                    writer.add_scalar(k, v, u)
+            print(f"\r[{u}/{exp.ppo.total_updates}] reward/step {rec['reward_per_step']:.4f} "
+                  f"kl {rec['approx_kl']:.4f} {rec['env_steps_per_s']:.0f} env steps/s", end="", file=sys.stderr)  # fmt: skip
+            if u % exp.checkpoint_every == 0 or u == exp.ppo.total_updates:
+                checkpoints.save(out, u, state, exp)
+    if writer is not None:
+        writer.close()
+    print(file=sys.stderr)
+    print(json.dumps({"run": str(out), "updates": int(state.update), "env_steps": float(state.env_steps)}))
+    return 0
+
+
+def _tensorboard(out: Path):
+    try:
+        from tensorboardX import SummaryWriter
+    except ImportError:  # optional: metrics.jsonl is always written
+        return None
+    return SummaryWriter(str(out / "tb"))
+
+
+def cmd_eval(args) -> int:
+    import jax
+
+    from tactful_jax import checkpoints
+    from tactful_jax.agents.ppo import make_ppo
+    from tactful_jax.agents.rollout import run_episodes
+    from tactful_jax.config_utils import build_config
+
+    run = Path(args.run)
+    is_bc = (
+        args.run != HEURISTIC and not (run / "experiment.json").is_file() and (run.parent / "experiment.json").is_file()
+    )
+    if args.run == HEURISTIC:
+        exp = _experiment(args)
+    else:
+        from tactful_jax.agents.experiment import ExperimentConfig
+
+        path = run.parent / "experiment.json" if is_bc else run / "experiment.json"
+        if not path.is_file():
+            raise ValueError(f"{args.run} is not a training or BC run (no experiment.json); or pass --run heuristic")
+        exp = build_config(ExperimentConfig, json.loads(path.read_text()))
+    env = _env(exp)
+    if args.run == HEURISTIC:
+        policy, pstate = _heuristic_policy(env)
+        method = HEURISTIC
+    else:
+        from tactful_jax.envs.bin_search import OBS_SIZE
+
+        nets = _networks(env, exp)
+        ppo = make_ppo(env, exp.ppo, env.config.history, OBS_SIZE)  # the template matches the run
+        if is_bc:
+            actor, norm = _bc_init(args.run, nets, env)
+            params = {**nets.init(jax.random.PRNGKey(0)), **actor}
+        else:
+            _, state = checkpoints.restore_latest(args.run, ppo.init(jax.random.PRNGKey(0)))
+            params, norm = state.params, state.normalizer
+
+        def policy(s, obs, key):
+            priv_like = jax.numpy.concatenate([obs, jax.numpy.zeros(nets.critic_obs_size - obs.shape[-1])])
+            return nets.mode(params, ppo.policy_obs(norm, priv_like)), s
+
+        pstate = jax.numpy.zeros(())
+        method = args.method
+    if args.envs < 0 or args.steps < 0:
+        raise ValueError("--envs and --steps must be >= 0 (0: the config's)")
+    results, _ = run_episodes(env, policy, pstate, args.envs or exp.eval_envs, args.steps or exp.eval_steps,
+                              jax.random.PRNGKey(args.seed))  # fmt: skip
+    rows = evaluation_table(env, results, method)
+    out = Path(args.out) if args.out else None
+    if out:
+        out.mkdir(parents=True, exist_ok=True)
+        (out / f"eval_{method}.json").write_text(json.dumps(rows, indent=2))
+    print(json.dumps(rows, indent=2))
+    return 0
+
+
+def evaluation_table(env, results, method: str) -> list[dict]:
+    """Per target object: success rate, Chamfer mean/std over episodes that gathered points, Init Δ."""
+
+    rows = []
+    for i, name in enumerate(env.config.scene.objects):
+        sel = results.target == i
+        if not sel.any():
+            continue
+        ch = results.chamfer_m[sel]
+        ch = ch[ch >= 0]
+        rows.append({
+            "method": method, "object": name, "episodes": int(sel.sum()),
+            "success_rate": float(results.success[sel].mean()),
+            "chamfer_m": float(ch.mean()) if len(ch) else None, "chamfer_std_m": float(ch.std()) if len(ch) else None,
+            "init_distance_m": float(results.init_distance_m[sel].mean()),
+            "failure_rate": float(results.failure[sel].mean()),
+        })  # fmt: skip
+    return rows
+
+
+def add_parsers(sub, cache_arg) -> None:
+    def common(p, default_config="experiment_smoke"):
+        p.add_argument("--config", default=default_config, help="experiment config in configs/ or a JSON path")
+        p.add_argument("--set", default="", help='JSON overrides, e.g. \'{"ppo": {"total_updates": 5}}\'')
+        p.add_argument("--out", default="runs/experiment", help="run folder")
+        cache_arg(p)
+
+    d = sub.add_parser("collect-demos", help="record the heuristic expert in parallel scenes (demos.npz)")
+    common(d)
+    d.set_defaults(fn=cmd_collect_demos)
+    b = sub.add_parser("pretrain-bc", help="behaviour cloning on recorded demonstrations")
+    common(b)
+    b.add_argument("--demos", default="runs/experiment/demos.npz")
+    b.set_defaults(fn=cmd_pretrain_bc)
+    t = sub.add_parser("train", help="PPO (asymmetric transformer critic), optionally from a BC actor")
+    common(t)
+    t.add_argument("--bc", default="", help="BC folder (…/bc) whose actor and normaliser initialise PPO")
+    t.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
+    t.set_defaults(fn=cmd_train)
+    e = sub.add_parser("eval", help="per-object success, Chamfer mean/std, Init Δ for a run or the heuristic")
+    common(e)
+    e.add_argument("--run", default=HEURISTIC, help="a training run folder, a BC folder (…/bc), or 'heuristic'")
+    e.add_argument("--method", default="ours", help="label in the table (ours, bc, rl_no_bc)")
+    e.add_argument("--envs", type=int, default=0, help="episodes (default: the config's eval_envs)")
+    e.add_argument("--steps", type=int, default=0, help="steps per episode at most (default: eval_steps)")
+    e.add_argument("--seed", type=int, default=123)
+    e.set_defaults(fn=cmd_eval)

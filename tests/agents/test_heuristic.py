@@ -1,0 +1,90 @@
+"""The heuristic expert on synthetic observations, and demonstration windows."""
+
+import jax.numpy as jnp
+import numpy as np
+
+from tactful_jax.agents import heuristic as h
+from tactful_jax.agents.rollout import Demos
+from tactful_jax.envs.bin_search import OBS_SIZE
+
+LO, HI = (0.35, -0.3, -0.02), (1.05, 0.3, 0.55)
+CFG = h.HeuristicConfig(workspace_lower=LO, workspace_upper=HI, history=2)
+
+
+def _obs(ee, touch=0.0):
+    lo, hi = np.array(LO), np.array(HI)
+    o = np.zeros(OBS_SIZE, np.float32)
+    o[:3] = 2 * (np.asarray(ee) - lo) / (hi - lo) - 1
+    o[CFG.taxel_offset + 100] = touch
+    flat = np.zeros(2 * OBS_SIZE + 2, np.float32)
+    flat[OBS_SIZE : 2 * OBS_SIZE] = o
+    flat[-2:] = [0, 1]
+    return jnp.asarray(flat)
+
+
+def test_raster_covers_the_bin_inside_the_margin():
+    wp = h.raster(CFG)
+    assert wp.shape[1] == 3 and len(wp) % 2 == 0
+    assert wp[:, 0].min() >= LO[0] + CFG.sweep_margin_m - 1e-6 and wp[:, 0].max() <= HI[0] - CFG.sweep_margin_m + 1e-6
+    ys = np.unique(np.round(wp[:, 1], 6))
+    np.testing.assert_allclose(np.diff(ys), CFG.row_spacing_m, atol=1e-6)
+
+
+def test_sweep_heads_for_the_waypoint_then_explores_a_contact_then_resumes():
+    s = h.init_state(CFG)
+    wp0 = h.raster(CFG)[0]
+    a, s = h.act(CFG, s, _obs(wp0 + np.array([0.05, 0.0, 0.0])))
+    assert int(s.phase) == h.SWEEP
+    assert a[0] == -1.0 and abs(float(a[1])) < 1e-5  # full speed back towards the waypoint in x
+    contact = np.array([0.6, 0.0, 0.05])
+    a, s = h.act(CFG, s, _obs(contact, touch=0.5))
+    assert int(s.phase) == h.EXPLORE
+    np.testing.assert_allclose(s.contact, contact, atol=1e-5)
+    for _ in range(CFG.explore_steps):
+        a, s = h.act(CFG, s, _obs(contact))
+        assert np.all(np.abs(np.asarray(a)) <= 1.0)
+    assert int(s.phase) == h.SWEEP and bool(s.explored_mask[0])
+    # Touching the explored place again does not restart the exploration.
+    _, s2 = h.act(CFG, s, _obs(contact + np.array([0.02, 0.0, 0.0]), touch=0.5))
+    assert int(s2.phase) == h.SWEEP
+    _, s3 = h.act(CFG, s, _obs(contact + np.array([0.2, 0.0, 0.0]), touch=0.5))
+    assert int(s3.phase) == h.EXPLORE
+
+
+def test_heuristic_reads_only_the_policy_observation():
+    """Perturbing everything the heuristic must not see (privileged pose, object poses) is moot by
+    construction: `act` takes the policy observation alone; the same observation gives the same
+    action whatever the hidden state."""
+    s = h.init_state(CFG)
+    obs = _obs(np.array([0.6, 0.1, 0.05]), touch=0.3)
+    a1, _ = h.act(CFG, s, obs)
+    a2, _ = h.act(CFG, s, obs + 0.0)
+    np.testing.assert_array_equal(a1, a2)
+    import inspect
+
+    assert list(inspect.signature(h.act).parameters) == ["config", "state", "policy_obs"]
+
+
+def test_demo_windows_rebuild_the_env_history():
+    k, n_extra = 3, 2
+    rng = np.random.default_rng(0)
+    lengths = [4, 2]
+    obs, extra, ep, t = [], [], [], []
+    for e, n in enumerate(lengths):
+        for i in range(n):
+            obs.append(rng.normal(size=OBS_SIZE).astype(np.float32))
+            extra.append(rng.normal(size=n_extra).astype(np.float32))
+            ep.append(e)
+            t.append(i)
+    demos = Demos(np.stack(obs), np.stack(extra), np.zeros((len(t), 12)), np.array(ep), np.array(t), k)
+    w = demos.windows()
+    # Manual ring buffer like the env's: newest last, mask of valid slots.
+    idx = 0
+    for n in lengths:
+        hist, mask = np.zeros((k, OBS_SIZE)), np.zeros(k)
+        for i in range(n):
+            hist = np.concatenate([hist[1:], obs[idx][None]])
+            mask = np.concatenate([mask[1:], [1.0]])
+            want = np.concatenate([hist.reshape(-1), mask, extra[idx]])
+            np.testing.assert_allclose(w[idx], want, atol=0)
+            idx += 1

@@ -1,0 +1,45 @@
+"""The learning pipeline end to end on CPU: demos -> BC -> PPO (with resume) -> eval."""
+
+import json
+import math
+
+import pytest
+
+from tactful_jax.cli.main import main
+
+SMALL = json.dumps({"demo_envs": 2, "demo_steps": 8, "eval_envs": 2, "eval_steps": 6,
+                    "ppo": {"num_envs": 2, "unroll_length": 2, "num_minibatches": 1, "total_updates": 2},
+                    "checkpoint_every": 1})  # fmt: skip
+
+
+@pytest.mark.slow
+def test_demos_bc_ppo_resume_eval(tmp_path, capsys):
+    out = str(tmp_path / "exp")
+    assert main(["collect-demos", "--set", SMALL, "--out", out]) == 0
+    demos = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert demos["samples"] > 0
+    assert main(["pretrain-bc", "--set", SMALL, "--out", out, "--demos", f"{out}/demos.npz"]) == 0
+    bc = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert math.isfinite(bc["train_loss"]) and math.isfinite(bc["val_loss"])
+    run = f"{out}/ppo"
+    assert main(["train", "--set", SMALL, "--out", run, "--bc", f"{out}/bc"]) == 0
+    capsys.readouterr()
+    # A second fresh start into the same folder would lose the run: refused.
+    assert main(["train", "--set", SMALL, "--out", run]) == 2
+    assert "already holds checkpoints" in capsys.readouterr().err
+    assert main(["train", "--out", run, "--resume", "--set", json.dumps({"ppo": {"total_updates": 3}})]) == 0
+    capsys.readouterr()
+    lines = [json.loads(x) for x in open(f"{run}/metrics.jsonl")]
+    assert [r["update"] for r in lines] == [1, 2, 3]
+    assert all(math.isfinite(r["policy_loss"]) and math.isfinite(r["reward_per_step"]) for r in lines)
+    for who, method in ((run, "ours"), (f"{out}/bc", "bc"), ("heuristic", "heuristic")):
+        args = ["eval", "--run", who, "--method", method, "--out", out]
+        if who == "heuristic":
+            args += ["--set", SMALL]
+        assert main(args) == 0
+        rows = json.loads(capsys.readouterr().out)
+        assert rows and all(r["method"] == method and 0.0 <= r["success_rate"] <= 1.0 for r in rows)
+        assert sum(r["episodes"] for r in rows) == 2
+        assert all(math.isfinite(r["init_distance_m"]) for r in rows)
+    assert main(["eval", "--run", str(tmp_path / "nothing")]) == 2
+    assert "not a training or BC run" in capsys.readouterr().err
