@@ -174,8 +174,8 @@ def cmd_train(args) -> int:
             for k, v in rec.items():
                 if writer is not None and isinstance(v, float) and np.isfinite(v):
                     writer.add_scalar(k, v, u)
-            print(f"\r[{u}/{exp.ppo.total_updates}] reward/step {rec['reward_per_step']:.4f} "
-                  f"kl {rec['approx_kl']:.4f} {rec['env_steps_per_s']:.0f} env steps/s", end="", file=sys.stderr)  # fmt: skip
+            msg = f"[{u}/{exp.ppo.total_updates}] reward/step {rec['reward_per_step']:.4f} kl {rec['approx_kl']:.4f}"
+            print(f"\r{msg} {rec['env_steps_per_s']:.0f} env steps/s", end="", file=sys.stderr)
             if u % exp.checkpoint_every == 0 or u == exp.ppo.total_updates:
                 checkpoints.save(out, u, state, exp)
     if writer is not None:

@@ -82,7 +82,7 @@ def test_demo_windows_rebuild_the_env_history():
     idx = 0
     for n in lengths:
         hist, mask = np.zeros((k, OBS_SIZE)), np.zeros(k)
-        for i in range(n):
+        for _ in range(n):
             hist = np.concatenate([hist[1:], obs[idx][None]])
             mask = np.concatenate([mask[1:], [1.0]])
             want = np.concatenate([hist.reshape(-1), mask, extra[idx]])
