@@ -10,12 +10,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import jax
-import jax.numpy as jnp
 
 from tactful_jax import checkpoints
 from tactful_jax.config_utils import build_config
-from tactful_jax.perception.networks import CompletionModel
-from tactful_jax.perception.train import PerceptionConfig
+from tactful_jax.perception.train import PerceptionConfig, init_params
 
 PRETRAINED_DIR = Path(__file__).resolve().parent / "pretrained"
 DEFAULT_WEIGHTS = "default"
@@ -25,18 +23,11 @@ def available() -> list[str]:
     return sorted(p.name for p in PRETRAINED_DIR.glob("*") if (p / "config.json").is_file())
 
 
-def init_params(config: PerceptionConfig, key: jax.Array | None = None):
-    model = CompletionModel(config.network)
-    n, g = config.views.partial_points, config.views.gt_points
-    key = jax.random.PRNGKey(0) if key is None else key
-    return model.init(key, jnp.zeros((1, n, 3)), jnp.ones((1, n), bool), jnp.zeros((1, g, 3)), jnp.zeros(1))
-
-
 def load_weights(path: str | Path) -> tuple[PerceptionConfig, dict]:
     """(config, EMA params) from a weights folder written by `perception-export`."""
     path = Path(path)
     config = build_config(PerceptionConfig, checkpoints.read_config(path))
-    _, params = checkpoints.restore_latest(path, init_params(config))
+    _, params = checkpoints.restore_latest(path, init_params(config, jax.random.PRNGKey(0)))
     return config, params
 
 

@@ -77,12 +77,17 @@ def make_optimizer(config: PerceptionConfig) -> optax.GradientTransformation:
     )
 
 
+def init_params(config: PerceptionConfig, key: jax.Array) -> dict:
+    """Fresh encoder + denoiser parameters for this config's sizes."""
+    n, g = config.views.partial_points, config.views.gt_points
+    dummy = (jnp.zeros((1, n, 3)), jnp.ones((1, n), bool), jnp.zeros((1, g, 3)), jnp.zeros(1))
+    return CompletionModel(config.network).init(key, *dummy)
+
+
 def init_state(config: PerceptionConfig, key: jax.Array | None = None) -> TrainState:
     key = jax.random.PRNGKey(config.seed) if key is None else key
     k_init, k_next = jax.random.split(key)
-    model = CompletionModel(config.network)
-    n, g = config.views.partial_points, config.views.gt_points
-    params = model.init(k_init, jnp.zeros((1, n, 3)), jnp.ones((1, n), bool), jnp.zeros((1, g, 3)), jnp.zeros(1))
+    params = init_params(config, k_init)
     opt_state = make_optimizer(config).init(params)
     return TrainState(params, params, opt_state, jnp.zeros((), jnp.int32), k_next)
 
