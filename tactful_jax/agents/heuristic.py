@@ -41,7 +41,12 @@ class HeuristicConfig:
     sweep_height_m: float = 0.06
     row_spacing_m: float = 0.08
     sweep_margin_m: float = 0.06
-    """Keep the raster this far inside the workspace box in x and y."""
+    """Keep the raster this far inside the bin (or, without bin bounds, the workspace box)."""
+    bin_lower_m: tuple[float, float] | None = None
+    bin_upper_m: tuple[float, float] | None = None
+    """The bin's inner walls in x, y (the raster is laid out inside them when given)."""
+    wall_height_m: float = 0.15
+    """Travel between distant targets happens above this height, so the hand clears the walls."""
     contact_threshold: float = 0.02
     explore_steps: int = 120
     probes: int = 6
@@ -63,8 +68,12 @@ class HeuristicState:
 
 def raster(config: HeuristicConfig) -> np.ndarray:
     """Lawn-mower waypoints over the bin (NumPy, static): [n, 3] metres."""
-    lo = np.asarray(config.workspace_lower) + config.sweep_margin_m
-    hi = np.asarray(config.workspace_upper) - config.sweep_margin_m
+    if config.bin_lower_m is not None:
+        lo = np.asarray(config.bin_lower_m[:2]) + config.sweep_margin_m
+        hi = np.asarray(config.bin_upper_m[:2]) - config.sweep_margin_m
+    else:
+        lo = np.asarray(config.workspace_lower[:2]) + config.sweep_margin_m
+        hi = np.asarray(config.workspace_upper[:2]) - config.sweep_margin_m
     ys = np.arange(lo[1], hi[1] + 1e-9, config.row_spacing_m)
     pts = []
     for i, y in enumerate(ys):
@@ -125,6 +134,9 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     )
     probe_target = probe_target.at[2].set(z)
     target = jnp.where(phase == EXPLORE, probe_target, waypoints[waypoint % n_wp])
+    # Far from the target (more than one probe ring away in x, y): travel above the walls first.
+    far = jnp.linalg.norm(target[:2] - ee[:2]) > 2 * config.probe_radius_m
+    target = target.at[2].set(jnp.where(far, jnp.maximum(target[2], config.wall_height_m + 0.12), target[2]))
     step = (target - ee) / config.max_translation_m
     translate = jnp.clip(step, -1.0, 1.0)
 
@@ -158,4 +170,8 @@ def make_heuristic(env) -> HeuristicConfig:
         workspace_upper=tuple(float(x) for x in env.workspace_upper),
         history=cfg.history,
         max_translation_m=cfg.scene.max_translation_m,
+        bin_lower_m=tuple(float(x) for x in cfg.scene.bin.lower_m[:2]),
+        bin_upper_m=tuple(float(x) for x in cfg.scene.bin.upper_m[:2]),
+        wall_height_m=float(cfg.scene.bin.wall_height_m),
+        sweep_margin_m=0.08,
     )
