@@ -26,32 +26,21 @@ import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 from _common import emit, timed  # noqa: E402
 
-from tactful_jax import checkpoints  # noqa: E402
-from tactful_jax.config_utils import build_config  # noqa: E402
 from tactful_jax.perception import (  # noqa: E402
     IdentifyConfig,
-    PerceptionConfig,
     complete,
     evaluate,
     identify,
-    init_state,
     make_library,
     make_object_bank,
     sample_view,
 )
-from tactful_jax.perception.pretrained import load_pretrained, load_weights  # noqa: E402
+from tactful_jax.perception.pretrained import load_pretrained, load_run_or_weights  # noqa: E402
 from tactful_jax.sim.objects import HELD_OUT_OBJECTS, OBJECT_NAMES, PAPER_OBJECTS  # noqa: E402
 
 
 def load(args):
-    if not args.run:
-        return load_pretrained(args.weights)
-    run = args.run
-    if os.path.isfile(os.path.join(run, "metrics.jsonl")):
-        config = build_config(PerceptionConfig, checkpoints.read_config(run))
-        _, state = checkpoints.restore_latest(run, init_state(config))
-        return config, state.ema_params
-    return load_weights(run)
+    return load_run_or_weights(args.run) if args.run else load_pretrained(args.weights)
 
 
 def identification(config, params, names, library_names, views, steps, key):

@@ -111,7 +111,7 @@ def cmd_pretrain_bc(args) -> int:
     return 0
 
 
-def _bc_init(path: str, nets, env):
+def _bc_init(path: str, nets):
     import jax
 
     from tactful_jax import checkpoints
@@ -151,7 +151,7 @@ def cmd_train(args) -> int:
         _save_config(out, exp)
     env = _env(exp)
     nets = _networks(env, exp)
-    init_params, init_norm = _bc_init(args.bc, nets, env) if args.bc else (None, None)
+    init_params, init_norm = _bc_init(args.bc, nets) if args.bc else (None, None)
     ppo = make_ppo(env, exp.ppo, env.config.history, OBS_SIZE, init_params=init_params,
                    init_normalizer_state=init_norm)  # fmt: skip
     state = ppo.init(jax.random.PRNGKey(exp.seed))
@@ -224,7 +224,7 @@ def cmd_eval(args) -> int:
         nets = _networks(env, exp)
         ppo = make_ppo(env, exp.ppo, env.config.history, OBS_SIZE)  # the template matches the run
         if is_bc:
-            actor, norm = _bc_init(args.run, nets, env)
+            actor, norm = _bc_init(args.run, nets)
             params = {**nets.init(jax.random.PRNGKey(0)), **actor}
         else:
             _, state = checkpoints.restore_latest(args.run, ppo.init(jax.random.PRNGKey(0)))

@@ -81,19 +81,9 @@ def cmd_train(args) -> int:
 
 
 def _load_params(args):
-    from tactful_jax import checkpoints
-    from tactful_jax.config_utils import build_config
-    from tactful_jax.perception import PerceptionConfig, init_state
-    from tactful_jax.perception.pretrained import load_pretrained, load_weights
+    from tactful_jax.perception.pretrained import load_pretrained, load_run_or_weights
 
-    if args.run:
-        run = Path(args.run)
-        if (run / "manifest.json").is_file() and not (run / "metrics.jsonl").is_file():
-            return load_weights(run)  # an exported weights folder
-        config = build_config(PerceptionConfig, checkpoints.read_config(run))
-        _, state = checkpoints.restore_latest(run, init_state(config))
-        return config, state.ema_params
-    return load_pretrained(args.weights)
+    return load_run_or_weights(args.run) if args.run else load_pretrained(args.weights)
 
 
 def cmd_eval(args) -> int:

@@ -46,3 +46,16 @@ def manifest(path: str | Path) -> dict:
     if "command" in trained and "commands" not in trained:
         made["trained_by"] = {"commands": [trained["command"]], **{k: v for k, v in trained.items() if k != "command"}}
     return made
+
+
+def load_run_or_weights(path: str | Path) -> tuple[PerceptionConfig, dict]:
+    """(config, EMA params) from a `perception-train` run folder (its newest checkpoint) or from an
+    exported weights folder."""
+    path = Path(path)
+    if not (path / "metrics.jsonl").is_file():
+        return load_weights(path)
+    from tactful_jax.perception.train import init_state
+
+    config = build_config(PerceptionConfig, checkpoints.read_config(path))
+    _, state = checkpoints.restore_latest(path, init_state(config))
+    return config, state.ema_params
