@@ -35,7 +35,8 @@ def main() -> None:
     task_step = jax.jit(jax.vmap(env.step))
     physics_step = jax.jit(jax.vmap(lambda s, a: sim.step(env.scene, s, a)))
     fields = dict(config=args.config, history=env.config.history, point_capacity=env.config.point_capacity,
-                  gt_points=env.config.gt_points, recon_every=env.config.recon_every)  # fmt: skip
+                  gt_points=env.config.gt_points, identify_gt_points=env.config.identify_gt_points,
+                  recon_every=env.config.recon_every)  # fmt: skip
     for b in args.batch:
         state = reset(jax.random.split(jax.random.PRNGKey(0), b))
         action = jnp.zeros((b, 12)).at[:, 2].set(-0.5)

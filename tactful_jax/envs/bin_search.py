@@ -20,8 +20,9 @@ Reconstruction: the accumulated cloud, or with `shape_completion` its completion
 `completer` (once the cloud has `completion_min_points`), compared every `recon_every` steps
 with the target's ground-truth surface at its true pose. The whole cloud is completed as one, as
 in the paper's loop; per-object clusters are for identification (`tactful_jax.perception`).
-Identification (until perception lands, privileged): the object whose ground truth at its true
-pose is nearest the cloud in Chamfer, with confidence margin `identify_margin_m` over the next.
+Identification (privileged, for the failure rule): the object whose ground truth at its true pose
+is nearest the cloud in Chamfer, with confidence margin `identify_margin_m` over the next; every
+object is scored at the coarser `identify_gt_points`, the target's reward at `gt_points`.
 """
 
 from __future__ import annotations
@@ -85,7 +86,11 @@ class TaskConfig:
     novelty_m: float = 0.005
     voxel_m: float = 0.01
     gt_points: int = 1024
-    """Ground-truth surface points per object used for Chamfer."""
+    """Ground-truth surface points of the target used for its Chamfer (reward, success, metric)."""
+    identify_gt_points: int = 256
+    """Ground-truth points per object (target included, so all compete at one resolution) for the
+    identification test behind the failure rule. Coarser than `gt_points` because it is scored
+    against every object each step: it is what makes the full step cheap next to physics."""
     recon_every: int = 1
     """Recompute the reconstruction's Chamfer every n steps (kept in between). Under `vmap` the
     `lax.cond` becomes a select and both branches run, so this saves time only unbatched."""
@@ -116,8 +121,8 @@ class TaskConfig:
             errors.append(f"history (k) must be >= 1, got {self.history}")
         if self.horizon < 1:
             errors.append(f"horizon must be >= 1, got {self.horizon}")
-        if self.point_capacity < 1 or self.gt_points < 1:
-            errors.append("point_capacity and gt_points must be >= 1")
+        if self.point_capacity < 1 or self.gt_points < 1 or self.identify_gt_points < 1:
+            errors.append("point_capacity, gt_points and identify_gt_points must be >= 1")
         if self.completion_min_points < 1:
             errors.append(f"completion_min_points must be >= 1, got {self.completion_min_points}")
         if self.recon_every < 1 or self.success_steps < 1:
@@ -150,7 +155,8 @@ class TaskState:
     target: jax.Array  # [] int32 object index
     target_pose_noisy: jax.Array  # [7] what the critic sees
     step: jax.Array  # [] int32
-    chamfer_m: jax.Array  # [n_obj] reconstruction Chamfer to each object's ground truth
+    chamfer_m: jax.Array  # [] reconstruction Chamfer to the target (gt_points)
+    identify_chamfer_m: jax.Array  # [n_obj] reconstruction Chamfer to each object (identify_gt_points)
     success_count: jax.Array  # [] consecutive steps with target Chamfer < threshold
     wrong_count: jax.Array  # [] consecutive steps with a distractor confidently identified
     sensor_params: tx.SensorParams
@@ -213,12 +219,15 @@ class BinSearchEnv(Env):
         hi = np.array([*(b.upper_m[:2] + config.workspace_margin_m), config.workspace_top_m])
         self.workspace_lower, self.workspace_upper = lo.astype(np.float32), hi.astype(np.float32)
         self.voxel_spec = VoxelGridSpec(tuple(lo), tuple(hi), config.voxel_m)
-        gts = []
-        for name in config.scene.objects:
-            pts = load_object(name).surface_points
-            idx = np.random.default_rng(0).choice(len(pts), config.gt_points, replace=len(pts) < config.gt_points)
-            gts.append(pts[idx])
-        self.gt_points = np.stack(gts).astype(np.float32)  # [n_obj, G, 3] object frames
+
+        def subsample(pts, n):
+            return pts[np.random.default_rng(0).choice(len(pts), n, replace=len(pts) < n)]
+
+        surfaces = [load_object(name).surface_points for name in config.scene.objects]
+        self.gt_points = np.stack([subsample(p, config.gt_points) for p in surfaces]).astype(np.float32)
+        """[n_obj, G, 3] object frames; only the target's row is scored at this resolution."""
+        self.identify_points = np.stack([subsample(p, config.identify_gt_points) for p in surfaces]).astype(np.float32)
+        """[n_obj, Gi, 3] object frames, for the identification test."""
         self.weights = reward_weights or RewardWeights(n_max=float(config.taxels.max_points), v_max=1.0)
         rf = np.random.default_rng(0)
         self._rff_w = (rf.normal(size=(3, OBS_SIZES["c"] // 2)) * 8.0).astype(np.float32)
@@ -262,7 +271,8 @@ class BinSearchEnv(Env):
             target=target.astype(jnp.int32),
             target_pose_noisy=self._noisy_target_pose(s, target, k_noise),
             step=jnp.zeros((), jnp.int32),
-            chamfer_m=jnp.full((n_obj,), jnp.inf, jnp.float32),
+            chamfer_m=jnp.full((), jnp.inf, jnp.float32),
+            identify_chamfer_m=jnp.full((n_obj,), jnp.inf, jnp.float32),
             success_count=jnp.zeros((), jnp.int32),
             wrong_count=jnp.zeros((), jnp.int32),
             sensor_params=sensor_params,
@@ -297,9 +307,10 @@ class BinSearchEnv(Env):
             due = (ts.step % cfg.recon_every) == 0
             k_recon, k_next = jax.random.split(ts.rng)
             ts = ts.replace(rng=k_next)
-            chamfer = jax.lax.cond(due, lambda: self._chamfer_to_objects(ts, k_recon), lambda: ts.chamfer_m)
-        ts = ts.replace(chamfer_m=chamfer)
-        target_chamfer = chamfer[ts.target]
+            target_chamfer, chamfer = jax.lax.cond(
+                due, lambda: self._chamfers(ts, k_recon), lambda: (ts.chamfer_m, ts.identify_chamfer_m)
+            )
+        ts = ts.replace(chamfer_m=target_chamfer, identify_chamfer_m=chamfer)
         best = jnp.argmin(chamfer)
         second = jnp.sort(chamfer)[1] if chamfer.shape[0] > 1 else jnp.inf
         confident_wrong = (
@@ -374,12 +385,19 @@ class BinSearchEnv(Env):
         mask = jnp.where(enough, pad(jnp.ones(dense.shape[0], bool), False), pad(raw_mask, False))
         return pts, mask
 
-    def _chamfer_to_objects(self, ts: TaskState, key: jax.Array) -> jax.Array:
+    def _chamfers(self, ts: TaskState, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """(Chamfer to the target at `gt_points` [], Chamfer to every object at `identify_gt_points`
+        [n_obj]), both against the objects' true current poses."""
         obj_pos = sim.object_positions(self.scene, ts.sim)
         obj_quat = sim.object_quats(self.scene, ts.sim)
-        gt_world = jax.vmap(lambda p, q, g: quat_rotate(q[None], g) + p)(obj_pos, obj_quat, jnp.asarray(self.gt_points))
         pts, mask = self.reconstruction(ts.points, key)
-        return jax.vmap(lambda g: chamfer_distance(pts, g, mask).total)(gt_world)
+        target_gt = quat_rotate(obj_quat[ts.target][None], jnp.asarray(self.gt_points)[ts.target]) + obj_pos[ts.target]
+        ident_gt = jax.vmap(lambda p, q, g: quat_rotate(q[None], g) + p)(
+            obj_pos, obj_quat, jnp.asarray(self.identify_points)
+        )
+        target = chamfer_distance(pts, target_gt, mask).total
+        every = jax.vmap(lambda g: chamfer_distance(pts, g, mask).total)(ident_gt)
+        return target, every
 
     def _safety_violation(self, ts: TaskState, link_force_n: jax.Array) -> jax.Array:
         ee = sim.ee_center(self.scene, ts.sim)
@@ -448,7 +466,7 @@ class BinSearchEnv(Env):
             "failure_safety": f32(safety),
             "timeout": f32(timeout),
             "unstable": f32(unstable),
-            "chamfer_m": f32(jnp.where(jnp.isfinite(ts.chamfer_m[ts.target]), ts.chamfer_m[ts.target], -1.0)),
+            "chamfer_m": f32(jnp.where(jnp.isfinite(ts.chamfer_m), ts.chamfer_m, -1.0)),
             "init_distance_m": f32(ts.stats.init_distance_m),
             "steps": f32(ts.step),
             "new_points": f32(ts.stats.new_points),

@@ -118,6 +118,29 @@ def test_pressing_into_the_target_gives_points_falling_chamfer_and_success(env, 
         c = chamfers[:, b][chamfers[:, b] > 0]
         assert len(c) > 2 and c[-1] < c[0]  # the reconstruction improves
     assert succeeded.all()
+    _check_chamfers_against_brute_force(env, s.pipeline_state)
+
+
+def _check_chamfers_against_brute_force(env, ts):
+    """The env's Chamfers (target at gt_points, every object at identify_gt_points) equal a NumPy
+    brute force over the same cloud and the objects' true poses."""
+    from scipy.spatial.transform import Rotation
+
+    def chamfer(p, q):
+        d = np.linalg.norm(p[:, None] - q[None], axis=-1)
+        return d.min(1).mean() + d.min(0).mean()
+
+    pos = np.asarray(jax.vmap(lambda s: sim.object_positions(env.scene, s))(ts.sim))
+    quat = np.asarray(jax.vmap(lambda s: sim.object_quats(env.scene, s))(ts.sim))
+    assert env.gt_points.shape[1] == env.config.gt_points
+    assert env.identify_points.shape[1] == env.config.identify_gt_points
+    for b in range(B):
+        cloud = np.asarray(ts.points.points[b])[: int(ts.points.count[b])]
+        world = lambda g, o, b=b: Rotation.from_quat(quat[b, o][[1, 2, 3, 0]]).apply(g) + pos[b, o]  # noqa: E731
+        t = int(ts.target[b])
+        np.testing.assert_allclose(ts.chamfer_m[b], chamfer(cloud, world(env.gt_points[t], t)), rtol=1e-4)
+        ref = [chamfer(cloud, world(env.identify_points[o], o)) for o in range(len(env.identify_points))]
+        np.testing.assert_allclose(ts.identify_chamfer_m[b], ref, rtol=1e-4)
 
 
 def test_leaving_the_workspace_is_a_safety_failure(env, fns):
