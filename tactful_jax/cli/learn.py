@@ -25,12 +25,13 @@ def _experiment(args):
     return load_config(args.config, overrides, cls=ExperimentConfig)
 
 
-def _env(exp):
+def _env(exp, task_overrides: dict | None = None):
     from tactful_jax.agents import make_env
     from tactful_jax.cli.config import load_config
     from tactful_jax.envs.rewards import RewardWeights
 
-    task = load_config(exp.task, {"shape_completion": exp.shape_completion and exp.perception is not None})
+    overrides = {"shape_completion": exp.shape_completion and exp.perception is not None, **(task_overrides or {})}
+    task = load_config(exp.task, overrides)
     weights = RewardWeights(
         n_max=float(task.taxels.max_points),
         use_contact=float("contact" in exp.reward_pair),
@@ -193,49 +194,57 @@ def _tensorboard(out: Path):
     return SummaryWriter(str(out / "tb"))
 
 
-def cmd_eval(args) -> int:
+def load_policy(run_arg: str, args):
+    """(experiment, env, policy, policy_state, method) for a training run, a BC folder (…/bc) or
+    'heuristic' (which uses --config/--set). The policy is `(state, obs_state, key) -> (action, state)`."""
     import jax
 
     from tactful_jax import checkpoints
     from tactful_jax.agents.ppo import make_ppo
-    from tactful_jax.agents.rollout import run_episodes
     from tactful_jax.config_utils import build_config
 
-    run = Path(args.run)
+    run = Path(run_arg)
     is_bc = (
-        args.run != HEURISTIC and not (run / "experiment.json").is_file() and (run.parent / "experiment.json").is_file()
+        run_arg != HEURISTIC and not (run / "experiment.json").is_file() and (run.parent / "experiment.json").is_file()
     )
-    if args.run == HEURISTIC:
+    if run_arg == HEURISTIC:
         exp = _experiment(args)
     else:
         from tactful_jax.agents.experiment import ExperimentConfig
 
         path = run.parent / "experiment.json" if is_bc else run / "experiment.json"
         if not path.is_file():
-            raise ValueError(f"{args.run} is not a training or BC run (no experiment.json); or pass --run heuristic")
+            raise ValueError(f"{run_arg} is not a training or BC run (no experiment.json); or pass 'heuristic'")
         exp = build_config(ExperimentConfig, json.loads(path.read_text()))
     env = _env(exp)
-    if args.run == HEURISTIC:
+    if run_arg == HEURISTIC:
         policy, pstate = _heuristic_policy(env)
-        method = HEURISTIC
+        return exp, env, policy, pstate, HEURISTIC
+    from tactful_jax.envs.bin_search import OBS_SIZE
+
+    nets = _networks(env, exp)
+    ppo = make_ppo(env, exp.ppo, env.config.history, OBS_SIZE)  # the template matches the run
+    if is_bc:
+        actor, norm = _bc_init(run_arg, nets)
+        params = {**nets.init(jax.random.PRNGKey(0)), **actor}
     else:
-        from tactful_jax.envs.bin_search import OBS_SIZE
+        _, state = checkpoints.restore_latest(run_arg, ppo.init(jax.random.PRNGKey(0)))
+        params, norm = state.params, state.normalizer
 
-        nets = _networks(env, exp)
-        ppo = make_ppo(env, exp.ppo, env.config.history, OBS_SIZE)  # the template matches the run
-        if is_bc:
-            actor, norm = _bc_init(args.run, nets)
-            params = {**nets.init(jax.random.PRNGKey(0)), **actor}
-        else:
-            _, state = checkpoints.restore_latest(args.run, ppo.init(jax.random.PRNGKey(0)))
-            params, norm = state.params, state.normalizer
+    def policy(s, obs, key):
+        priv_like = jax.numpy.concatenate([obs, jax.numpy.zeros(nets.critic_obs_size - obs.shape[-1])])
+        return nets.mode(params, ppo.policy_obs(norm, priv_like)), s
 
-        def policy(s, obs, key):
-            priv_like = jax.numpy.concatenate([obs, jax.numpy.zeros(nets.critic_obs_size - obs.shape[-1])])
-            return nets.mode(params, ppo.policy_obs(norm, priv_like)), s
+    return exp, env, policy, jax.numpy.zeros(()), "bc" if is_bc else "ppo"
 
-        pstate = jax.numpy.zeros(())
-        method = args.method
+
+def cmd_eval(args) -> int:
+    import jax
+
+    from tactful_jax.agents.rollout import run_episodes
+
+    exp, env, policy, pstate, kind = load_policy(args.run, args)
+    method = HEURISTIC if kind == HEURISTIC else args.method
     if args.envs < 0 or args.steps < 0:
         raise ValueError("--envs and --steps must be >= 0 (0: the config's)")
     results, _ = run_episodes(env, policy, pstate, args.envs or exp.eval_envs, args.steps or exp.eval_steps,

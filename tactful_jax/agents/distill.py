@@ -1,0 +1,330 @@
+"""Distil the teacher into a small student that sees only what the hardware gives (DAgger).
+
+The student (`tactful_jax.deploy.student` documents its input and runs it in NumPy) sees the
+last `frames` hardware frames: tool pose, arm and hand joints, the raw 12-bit taxel frame in
+the vendor's order and features of the tactile cloud it builds itself. It never sees the learned
+point-cloud embedding, the critic's pose or anything privileged.
+
+DAgger (Ross et al. 2011): in round i, each scene's episode is driven by the teacher with
+probability beta_i = beta * beta_decay**i and by the student otherwise; at every step the
+teacher labels what the student saw with its own action; the student is refitted (MSE on the
+tanh outputs) on everything gathered so far. Sensor randomisation: the env's sensor model draws
+gain, offset, noise and dead taxels per episode (`TaskConfig.randomize_sensor`), frames are
+12-bit quantised, and with `randomize_latency` every episode sees its frames a random 0..
+`max_latency_steps` control steps late.
+
+The teacher is any policy `(policy_state, obs_state, key) -> (action, policy_state)` on the env's
+own observation: a trained PPO actor, BC, or the heuristic.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from tactful_jax.deploy import student as np_student
+from tactful_jax.envs.bin_search import OBS_SIZE, BinSearchEnv
+from tactful_jax.sim import hand as hand_lib
+from tactful_jax.sim import taxels as tx
+from tactful_jax.sim.scene import BinSpec
+
+HARDWARE_OBS = np_student.PROPRIO_SIZE + np_student.NUM_TAXELS
+"""The first 1083 values of o_t (p, j, h, f) are what the hardware gives."""
+
+
+@dataclasses.dataclass(frozen=True)
+class StudentConfig:
+    frames: int = 3
+    """Hardware frames the student sees (oldest first)."""
+    hidden: tuple[int, ...] = (256, 256)
+    cloud_features: int = 32
+    """F: random Fourier features of the cloud (mean- and max-pooled: 2F values, plus 7)."""
+    rff_scale: float = 3.0
+    bin_margin_m: float = 0.003
+    """On the robot, contact points this close to the known bin are dropped."""
+    max_latency_steps: int = 2
+
+    def __post_init__(self):
+        if self.frames < 1 or self.cloud_features < 1 or not self.hidden or min(self.hidden) < 1:
+            raise ValueError(f"bad student config: frames, cloud_features and hidden sizes must be >= 1: {self}")
+        if self.max_latency_steps < 0:
+            raise ValueError(f"max_latency_steps must be >= 0, got {self.max_latency_steps}")
+
+
+@dataclasses.dataclass(frozen=True)
+class DistillConfig:
+    student: StudentConfig = StudentConfig()
+    rounds: int = 4
+    envs: int = 16
+    steps: int = 40
+    """Control steps per episode and round."""
+    beta: float = 1.0
+    """Probability that the teacher drives a scene in round 0 (then x beta_decay per round)."""
+    beta_decay: float = 0.5
+    epochs: int = 20
+    batch_size: int = 256
+    learning_rate: float = 1e-3
+    randomize_latency: bool = True
+    eval_envs: int = 16
+    seed: int = 0
+
+    def __post_init__(self):
+        if min(self.rounds, self.envs, self.steps, self.epochs, self.batch_size, self.eval_envs) < 1:
+            raise ValueError(
+                f"bad distill config: rounds, envs, steps, epochs, batch_size, eval_envs must be >= 1: {self}"
+            )
+        if not 0 <= self.beta <= 1 or not 0 <= self.beta_decay <= 1:
+            raise ValueError(f"beta and beta_decay must be in [0, 1], got {self.beta}, {self.beta_decay}")
+
+
+# ----------------------------------------------------------------------------- the student
+
+
+@dataclasses.dataclass(frozen=True)
+class Student:
+    """The student's static parts for one env: feature constants and sizes."""
+
+    config: StudentConfig
+    rff_w: np.ndarray  # [3, F]
+    rff_b: np.ndarray  # [F]
+    workspace_lower: np.ndarray
+    workspace_upper: np.ndarray
+    capacity: int
+
+    @property
+    def frame_size(self) -> int:
+        return HARDWARE_OBS + 2 * self.config.cloud_features + 7
+
+    @property
+    def input_size(self) -> int:
+        return self.config.frames * self.frame_size
+
+
+def make_student(env: BinSearchEnv, config: StudentConfig = StudentConfig()) -> Student:
+    rng = np.random.default_rng(1)
+    w = (rng.normal(size=(3, config.cloud_features)) * config.rff_scale).astype(np.float32)
+    b = rng.uniform(0, 2 * np.pi, config.cloud_features).astype(np.float32)
+    return Student(config, w, b, env.workspace_lower, env.workspace_upper, env.config.point_capacity)
+
+
+def init_params(student: Student, key: jax.Array) -> list[dict]:
+    sizes = (student.input_size, *student.config.hidden, 12)
+    params = []
+    for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
+        key, k = jax.random.split(key)
+        std = np.sqrt(2.0 / n_in) if i < len(sizes) - 2 else 0.01 / np.sqrt(n_in)
+        params.append({"w": std * jax.random.normal(k, (n_in, n_out)), "b": jnp.zeros(n_out)})
+    return params
+
+
+def apply(params: list[dict], x: jax.Array) -> jax.Array:
+    """The MLP of `deploy.student.mlp_forward`, in JAX: [..., input_size] -> [..., 12] in [-1, 1]."""
+    h = x
+    for i, layer in enumerate(params):
+        h = h @ layer["w"] + layer["b"]
+        h = jnp.tanh(h) if i == len(params) - 1 else jax.nn.relu(h)
+    return h
+
+
+def cloud_features(student: Student, points: jax.Array, mask: jax.Array) -> jax.Array:
+    """JAX twin of `deploy.student.cloud_features` on a masked cloud [C, 3]."""
+    lo, hi = jnp.asarray(student.workspace_lower), jnp.asarray(student.workspace_upper)
+    u = 2 * (points - lo) / (hi - lo) - 1
+    feat = jnp.cos(u @ jnp.asarray(student.rff_w) + jnp.asarray(student.rff_b))
+    m = mask[:, None]
+    count = jnp.sum(mask)
+    n = jnp.maximum(count, 1)
+    mean = jnp.sum(jnp.where(m, feat, 0.0), 0) / n
+    mx = jnp.max(jnp.where(m, feat, -jnp.inf), 0)
+    centroid = jnp.sum(jnp.where(m, u, 0.0), 0) / n
+    spread = jnp.sqrt(jnp.maximum(jnp.sum(jnp.where(m, u * u, 0.0), 0) / n - centroid**2, 0.0))
+    nn = jnp.log1p(count) / np.log1p(student.capacity)
+    g = jnp.concatenate([mean, mx, nn[None], centroid, spread])
+    return jnp.where(count > 0, g, 0.0)
+
+
+def hardware_frame(student: Student, state) -> jax.Array:
+    """The frame the student sees for an env state (its newest observation's p, j, h, f)."""
+    ts = state.pipeline_state
+    newest = ts.history[-1, :HARDWARE_OBS]
+    return jnp.concatenate([newest, cloud_features(student, ts.points.points, ts.points.mask)])
+
+
+# ----------------------------------------------------------------------------- DAgger
+
+
+def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, latency: bool):
+    """A jitted step of the DAgger rollout over `num_envs` scenes (each runs one episode, then holds).
+
+    carry: (env state, teacher state, frames [B, frames + L, D] newest last, delay [B],
+    teacher_drives [B], finished [B]). Returns (carry, record) with what the student saw, the
+    teacher's label and whether the scene was still running.
+    """
+    frames, lag = student.config.frames, student.config.max_latency_steps
+
+    def init(key, teacher_state, beta):
+        k_reset, k_delay, k_drive = jax.random.split(key, 3)
+        state = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
+        f0 = jax.vmap(lambda s: hardware_frame(student, s))(state)
+        ring = jnp.repeat(f0[:, None], frames + lag, axis=1)
+        delay = jax.random.randint(k_delay, (num_envs,), 0, lag + 1) if latency else jnp.zeros(num_envs, jnp.int32)
+        drive = jax.random.uniform(k_drive, (num_envs,)) < beta
+        tstate = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_envs, *jnp.shape(x))), teacher_state)
+        return state, tstate, ring, delay, drive, jnp.zeros(num_envs, bool)
+
+    def window(ring, delay):
+        start = ring.shape[0] - frames - delay
+        return jax.lax.dynamic_slice_in_dim(ring, start, frames, 0).reshape(-1)
+
+    @jax.jit
+    def step(params, carry, key):
+        state, tstate, ring, delay, drive, finished = carry
+        x = jax.vmap(window)(ring, delay)
+        a_student = apply(params, x)
+        a_teacher, tstate = jax.vmap(teacher)(tstate, state.obs["state"], jax.random.split(key, num_envs))
+        action = jnp.where(drive[:, None], a_teacher, a_student)
+        nxt = jax.vmap(env.step)(state, action)
+        hold = lambda new, old: jax.tree.map(  # noqa: E731
+            lambda a, b: jnp.where(finished.reshape(-1, *([1] * (a.ndim - 1))), b, a), new, old)  # fmt: skip
+        nxt = hold(nxt, state)
+        f = jax.vmap(lambda s: hardware_frame(student, s))(nxt)
+        ring = jnp.concatenate([ring[:, 1:], f[:, None]], axis=1)
+        record = {"x": x, "label": jnp.clip(a_teacher, -1.0, 1.0), "active": ~finished}
+        return (nxt, tstate, ring, delay, drive, finished | (nxt.done > 0)), record
+
+    return jax.jit(init), step
+
+
+def run_round(rollout, params, teacher_state, beta: float, steps: int, key: jax.Array):
+    """(inputs [N, input], labels [N, 12], final metrics {name: [B]}) of one round."""
+    init, step = rollout
+    k_init, k_run = jax.random.split(key)
+    carry = init(k_init, teacher_state, beta)
+    xs, ys = [], []
+    for k in jax.random.split(k_run, steps):
+        carry, rec = step(params, carry, k)
+        active = np.asarray(rec["active"])
+        xs.append(np.asarray(rec["x"])[active])
+        ys.append(np.asarray(rec["label"])[active])
+        if bool(np.all(np.asarray(carry[5]))):
+            break
+    return np.concatenate(xs), np.concatenate(ys), {k: np.asarray(v) for k, v in carry[0].metrics.items()}
+
+
+def fit(params, x: np.ndarray, y: np.ndarray, config: DistillConfig, key: jax.Array):
+    """Refit the student on (x, y) for `epochs`; returns (params, final mean loss)."""
+    opt = optax.adam(config.learning_rate)
+    opt_state = opt.init(params)
+    n = len(x)
+    bs = min(config.batch_size, n)
+
+    @jax.jit
+    def update(params, opt_state, xb, yb):
+        loss, g = jax.value_and_grad(lambda p: jnp.mean((apply(p, xb) - yb) ** 2))(params)
+        updates, opt_state = opt.update(g, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, loss
+
+    losses = []
+    for k in jax.random.split(key, config.epochs):
+        perm = np.asarray(jax.random.permutation(k, n))
+        losses = []
+        for i in range(n // bs):
+            idx = perm[i * bs : (i + 1) * bs]
+            params, opt_state, loss = update(params, opt_state, jnp.asarray(x[idx]), jnp.asarray(y[idx]))
+            losses.append(float(loss))
+    return params, float(np.mean(losses))
+
+
+def imitation_loss(params, x, y) -> float:
+    return float(jnp.mean((apply(params, jnp.asarray(x)) - jnp.asarray(y)) ** 2))
+
+
+def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = DistillConfig(), log=print):
+    """DAgger. Returns (student, params, history: one dict per round)."""
+    student = make_student(env, config.student)
+    key = jax.random.PRNGKey(config.seed)
+    key, k_init = jax.random.split(key)
+    params = init_params(student, k_init)
+    rollout = make_rollout(env, student, teacher, config.envs, config.randomize_latency)
+    xs, ys, history = [], [], []
+    for r in range(config.rounds):
+        t0 = time.perf_counter()
+        key, k_roll, k_fit = jax.random.split(key, 3)
+        beta = config.beta * config.beta_decay**r
+        x, y, m = run_round(rollout, params, teacher_state, beta, config.steps, k_roll)
+        loss_before = imitation_loss(params, x, y)  # on the states this student (mix) visited
+        xs.append(x)
+        ys.append(y)
+        params, loss = fit(params, np.concatenate(xs), np.concatenate(ys), config, k_fit)
+        row = {"round": r, "beta": beta, "samples": int(sum(len(a) for a in xs)), "loss_before": loss_before,
+               "train_loss": loss, "success": float(m["success"].mean()),
+               "seconds": time.perf_counter() - t0}  # fmt: skip
+        history.append(row)
+        log(row)
+    return student, params, history
+
+
+def evaluate(env, student: Student, params, teacher, teacher_state, config: DistillConfig, key, drive_teacher: bool,
+             latency: bool):  # fmt: skip
+    """Success and Chamfer of the student (or the teacher) on `eval_envs` episodes."""
+    rollout = make_rollout(env, student, teacher, config.eval_envs, latency)
+    _, _, m = run_round(rollout, params, teacher_state, 1.0 if drive_teacher else 0.0, config.steps, key)
+    ch = m["chamfer_m"]
+    got = ch >= 0
+    return {"success_rate": float(m["success"].mean()), "chamfer_m": float(ch[got].mean()) if got.any() else None,
+            "episodes": int(len(ch))}  # fmt: skip
+
+
+# ----------------------------------------------------------------------------- export
+
+
+def taxel_order() -> list[str]:
+    """The vendor's taxel order as `patch[row,col]` names (1062)."""
+    from tactful_jax.assets import mjcf_path
+
+    layout = hand_lib.load_taxel_layout(mjcf_path("rh56_taxels.csv"))
+    names = [p.name for p in hand_lib.vendor_patches()]
+    return [f"{names[p]}[{r},{c}]" for p, r, c in zip(layout.patch, layout.row, layout.col, strict=True)]
+
+
+def export(path, env: BinSearchEnv, student: Student, params, provenance: dict | None = None) -> Path:
+    """Write the NumPy artefact (see `tactful_jax.deploy.student`)."""
+    cfg = env.config
+    b: BinSpec = cfg.scene.bin
+    full_scale = float(tx.nominal_sensor_params().full_scale_n)
+    config = {
+        "frames": student.config.frames,
+        "workspace_lower": [float(v) for v in student.workspace_lower],
+        "workspace_upper": [float(v) for v in student.workspace_upper],
+        "hand_ranges": [list(map(float, r)) for r in hand_lib.ACTUATOR_RANGES],
+        "hand_target_ranges": [
+            [float(lo), float(hi)] for lo, hi in zip(env.scene.actuator_lower, env.scene.actuator_upper, strict=True)
+        ],
+        "action_scale": [cfg.scene.max_translation_m, cfg.scene.max_rotation_rad, cfg.scene.max_hand_rad],
+        "control_dt_s": cfg.scene.control_dt_s,
+        "cloud_capacity": student.capacity,
+        "novelty_m": cfg.novelty_m,
+        "threshold_counts": cfg.taxels.active_threshold_n / full_scale * tx.FULL_SCALE_COUNTS,
+        "bin": {
+            "center_m": list(b.center_m),
+            "inner_half_m": list(b.inner_half_m),
+            "wall_height_m": b.wall_height_m,
+            "wall_thickness_m": b.wall_thickness_m,
+        },  # fmt: skip
+        "bin_margin_m": student.config.bin_margin_m,
+        "taxel_order": taxel_order(),
+        "observation": "p 9, j 6, h 6, raw taxel frame 1062 / 4095, cloud features 2F + 7 (deploy/student.py)",
+        "provenance": provenance or {},
+    }
+    layers = [(np.asarray(p["w"]), np.asarray(p["b"])) for p in params]
+    return np_student.save_artefact(path, config, layers, student.rff_w, student.rff_b)
+
+
+__all__ = ["OBS_SIZE", "DistillConfig", "Student", "StudentConfig", "apply", "cloud_features", "distill", "evaluate",
+           "export", "hardware_frame", "init_params", "make_student"]  # fmt: skip

@@ -1,0 +1,168 @@
+"""`tactful distill | export-student | run`: the hardware student and its loop.
+
+distill         DAgger from a teacher (a training run, a BC folder or 'heuristic') into a small
+                student that sees only what the robot gives; writes the student's checkpoint,
+                `distill_metrics.jsonl`, the NumPy artefact (`student/`) and `distill_eval.json`
+                (student vs teacher, with and without sensor randomisation)
+export-student  re-export the NumPy artefact from a distill run's checkpoint
+run             drive the fixed-rate hardware loop with an artefact against the simulated robot
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+def _distill_config(args):
+    from tactful_jax.agents.distill import DistillConfig
+    from tactful_jax.cli.config import load_config
+
+    return load_config(args.distill_config, json.loads(args.distill_set) if args.distill_set else {}, cls=DistillConfig)
+
+
+def compare(exp, student, params, teacher, tstate, dcfg, seed: int = 7) -> list[dict]:
+    """Student vs teacher success and Chamfer, with and without sensor randomisation (same scenes)."""
+    import jax
+
+    from tactful_jax.agents import distill as ds
+    from tactful_jax.cli.learn import _env
+
+    rows = []
+    for randomised in (False, True):
+        env = _env(exp, {"randomize_sensor": randomised})
+        key = jax.random.PRNGKey(seed)
+        res = {who: ds.evaluate(env, student, params, teacher, tstate, dcfg, key, drive_teacher=who == "teacher",
+                                latency=randomised and dcfg.randomize_latency)
+               for who in ("teacher", "student")}  # fmt: skip
+        t, s = res["teacher"]["success_rate"], res["student"]["success_rate"]
+        for who, r in res.items():
+            rows.append({"method": who, "sensor_randomisation": randomised, **r})
+        rows.append({"method": "student", "sensor_randomisation": randomised, "metric": "student_success_ratio",
+                     "value": s / t if t > 0 else None, "teacher_success_rate": t})  # fmt: skip
+    return rows
+
+
+def cmd_distill(args) -> int:
+    from tactful_jax import checkpoints
+    from tactful_jax.agents import distill as ds
+    from tactful_jax.cli.learn import load_policy
+
+    out = Path(args.out)
+    exp, env, teacher, tstate, kind = load_policy(args.teacher, args)
+    dcfg = _distill_config(args)
+    out.mkdir(parents=True, exist_ok=True)
+    log = (out / "distill_metrics.jsonl").open("w")
+
+    def record(row):
+        log.write(json.dumps(row) + "\n")
+        log.flush()
+        print(json.dumps(row), flush=True)
+
+    student, params, _ = ds.distill(env, teacher, tstate, dcfg, log=record)
+    log.close()
+    provenance = {"teacher": args.teacher, "teacher_kind": kind, "task": exp.task}
+    checkpoints.save(out / "checkpoint", dcfg.rounds, {"params": params}, dcfg, extra=provenance)
+    (out / "experiment.json").write_text(json.dumps(checkpoints.config_to_dict(exp), indent=2))
+    ds.export(out / "student", env, student, params, provenance)
+    rows = compare(exp, student, params, teacher, tstate, dcfg)
+    (out / "distill_eval.json").write_text(json.dumps(rows, indent=2))
+    print(json.dumps({"student": str(out / "student"), "eval": rows}, indent=2))
+    return 0
+
+
+def _restore(run: Path):
+    import jax
+
+    from tactful_jax import checkpoints
+    from tactful_jax.agents import distill as ds
+    from tactful_jax.agents.experiment import ExperimentConfig
+    from tactful_jax.cli.learn import _env
+    from tactful_jax.config_utils import build_config
+
+    if not (run / "experiment.json").is_file():
+        raise ValueError(f"{run} is not a distill run (no experiment.json; run `tactful distill` first)")
+    exp = build_config(ExperimentConfig, json.loads((run / "experiment.json").read_text()))
+    dcfg = build_config(ds.DistillConfig, checkpoints.read_config(run / "checkpoint"))
+    env = _env(exp)
+    student = ds.make_student(env, dcfg.student)
+    _, state = checkpoints.restore_latest(
+        run / "checkpoint", {"params": ds.init_params(student, jax.random.PRNGKey(0))}
+    )
+    return exp, env, student, state["params"], checkpoints.read_manifest(run / "checkpoint")
+
+
+def cmd_export_student(args) -> int:
+    from tactful_jax.agents import distill as ds
+
+    _, env, student, params, provenance = _restore(Path(args.run))
+    path = ds.export(args.out, env, student, params, provenance)
+    print(json.dumps({"student": str(path), "files": sorted(p.name for p in path.iterdir())}))
+    return 0
+
+
+def cmd_run(args) -> int:
+    import jax
+    import numpy as np
+
+    from tactful_jax.cli.config import load_config
+    from tactful_jax.deploy import runtime as rt
+    from tactful_jax.deploy import student as nps
+    from tactful_jax.deploy.interfaces import RobotStop
+    from tactful_jax.deploy.sim_robot import SimRobot
+    from tactful_jax.envs import BinSearchEnv
+
+    student = nps.load_artefact(args.student)
+    task = load_config(args.config, json.loads(args.set) if args.set else {})
+    env = BinSearchEnv(task)
+    for name in ("workspace_lower", "workspace_upper"):
+        if not np.allclose(student.config[name], getattr(env, name), atol=1e-6):
+            raise ValueError(f"the student was exported for another workspace ({name} {student.config[name]} "
+                             f"vs the task's {getattr(env, name).tolist()})")  # fmt: skip
+    robot = SimRobot(env, jax.random.PRNGKey(args.seed), period_s=1.0 / args.rate)
+    loop = rt.ControlLoop(student, robot.arm, robot.hand, robot.tactile, robot.kinematics, rate_hz=args.rate,
+                          clock=robot.clock)  # fmt: skip
+    stopped = None
+    try:
+        loop.run(args.ticks or task.horizon, done=lambda: robot.done)
+    except RobotStop as e:
+        stopped = str(e)
+    rep = loop.report
+    ms = np.asarray(rep.step_ms) if rep.step_ms else np.zeros(1)
+    summary = {"ticks": rep.ticks, "stopped": rep.stopped, "episode_done": robot.done,
+               "step_ms_mean": round(float(ms.mean()), 3), "step_ms_max": round(float(ms.max()), 3),
+               "new_points": rep.new_points, "clipped_hand_targets": rep.clipped_hand_targets,
+               "episode": {k: robot.metrics[k] for k in ("success", "failure_safety", "failure_misidentified",
+                                                          "timeout", "chamfer_m", "points")}}  # fmt: skip
+    if args.out:
+        Path(args.out).mkdir(parents=True, exist_ok=True)
+        (Path(args.out) / "run_report.json").write_text(json.dumps({**summary, "step_ms": rep.step_ms}, indent=2))
+    print(json.dumps(summary, indent=2))
+    return 1 if stopped else 0
+
+
+def add_parsers(sub, cache_arg) -> None:
+    d = sub.add_parser("distill", help="DAgger a hardware student from a teacher; export it for NumPy")
+    d.add_argument("--teacher", default="heuristic", help="a training run, a BC folder (…/bc) or 'heuristic'")
+    d.add_argument("--config", default="experiment_smoke", help="experiment config (for the heuristic teacher)")
+    d.add_argument("--set", default="", help="JSON overrides of the experiment config")
+    d.add_argument("--distill-config", default="distill_smoke", help="distill config in configs/ or a JSON path")
+    d.add_argument("--distill-set", default="", help="JSON overrides, e.g. '{\"rounds\": 2}'")
+    d.add_argument("--out", default="runs/distill", help="run folder")
+    cache_arg(d)
+    d.set_defaults(fn=cmd_distill)
+    e = sub.add_parser("export-student", help="write the NumPy artefact of a distill run")
+    e.add_argument("--run", default="runs/distill")
+    e.add_argument("--out", default="runs/distill/student")
+    cache_arg(e)
+    e.set_defaults(fn=cmd_export_student)
+    r = sub.add_parser("run", help="drive the hardware loop with a student artefact against the simulated robot")
+    r.add_argument("--student", default="runs/distill/student", help="artefact folder (tactful export-student)")
+    r.add_argument("--config", default="smoke", help="task config of the simulated robot")
+    r.add_argument("--set", default="", help="JSON overrides of the task config")
+    r.add_argument("--ticks", type=int, default=0, help="ticks at most (default: the task's horizon)")
+    r.add_argument("--rate", type=float, default=50.0, help="loop rate in Hz (default 50, the taxel frame rate)")
+    r.add_argument("--seed", type=int, default=0)
+    r.add_argument("--out", default="", help="folder for run_report.json")
+    cache_arg(r)
+    r.set_defaults(fn=cmd_run)

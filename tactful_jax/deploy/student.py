@@ -1,0 +1,230 @@
+"""The distilled student in plain NumPy: features, tactile cloud, forward pass, artefact I/O.
+
+This module imports NumPy and the standard library only (no JAX, no MuJoCo), so that a robot
+computer runs it from the exported artefact alone. `tactful_jax.agents.distill` trains the same
+network in JAX and checks, in the tests, that both give the same numbers.
+
+Student input. One *frame* (`frame_size` values) is what the hardware gives at a tick:
+
+  p (9)    tool-centre point (end-effector centre) in the workspace box mapped to [-1, 1] (3),
+           sin (3) and cos (3) of the flange's xyz Euler angles;
+  j (6)    UR10e joint angles / 2 pi;
+  h (6)    the hand's six actuated joint angles mapped to [0, 1] over their ranges;
+  f (1062) the raw 12-bit taxel frame / 4095, in the vendor's order;
+  g (2F+7) features of the tactile cloud the student builds itself: mean and max over points of
+           cos(u W + b) (F each), log(1 + n) / log(1 + capacity), centroid (3) and spread (3) of
+           u, where u is a point in the workspace box mapped to [-1, 1].
+
+The first 1083 values are exactly the first 1083 of the teacher's observation o_t. The network
+sees the last `frames` frames, oldest first (at the start of an episode the first frame fills
+the missing ones), through an MLP with ReLU hidden layers and a tanh output: the 12 actions in
+[-1, 1] (delta end-effector pose, delta hand targets; scaled by `action_scale`).
+
+Artefact (a folder): `student.json` (format, layer sizes, feature constants, workspace, bin,
+action scales, hand ranges, the vendor taxel order) and `student.npz` (weights).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+
+FORMAT = "tactful-student-1"
+NUM_TAXELS = 1062
+FULL_SCALE_COUNTS = 4095
+PROPRIO_SIZE = 9 + 6 + 6
+"""p, j, h: the values before the taxel frame."""
+
+
+class ArtefactError(ValueError):
+    """A student artefact is missing, incomplete or of another format."""
+
+
+# ----------------------------------------------------------------------------- geometry
+
+
+def quat_to_mat(q: np.ndarray) -> np.ndarray:
+    """[3, 3] rotation of a unit quaternion (w, x, y, z)."""
+    w, x, y, z = np.asarray(q, np.float64) / np.linalg.norm(q)
+    return np.array(
+        [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+            [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+            [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+        ]
+    )
+
+
+def euler_xyz(q: np.ndarray) -> np.ndarray:
+    """(roll, pitch, yaw) of a quaternion, as the env computes them."""
+    r = quat_to_mat(q)
+    return np.array([np.arctan2(r[2, 1], r[2, 2]), np.arcsin(np.clip(-r[2, 0], -1, 1)), np.arctan2(r[1, 0], r[0, 0])])
+
+
+def _box_sdf(p: np.ndarray, centre, half) -> np.ndarray:
+    d = np.abs(p - np.asarray(centre)) - np.asarray(half)
+    return np.linalg.norm(np.maximum(d, 0.0), axis=-1) + np.minimum(np.max(d, axis=-1), 0.0)
+
+
+def bin_sdf(bin_spec: dict, points: np.ndarray) -> np.ndarray:
+    """Signed distance (m) of points [P, 3] to the bin's floor plane (z = 0) and wall boxes."""
+    cx, cy = bin_spec["center_m"]
+    hx, hy = bin_spec["inner_half_m"]
+    h, t = bin_spec["wall_height_m"], bin_spec["wall_thickness_m"]
+    walls = [
+        ((cx + hx + t / 2, cy, h / 2), (t / 2, hy + t, h / 2)),
+        ((cx - hx - t / 2, cy, h / 2), (t / 2, hy + t, h / 2)),
+        ((cx, cy + hy + t / 2, h / 2), (hx + t, t / 2, h / 2)),
+        ((cx, cy - hy - t / 2, h / 2), (hx + t, t / 2, h / 2)),
+    ]
+    d = [points[:, 2]] + [_box_sdf(points, c, s) for c, s in walls]
+    return np.min(np.stack(d), axis=0)
+
+
+# ----------------------------------------------------------------------------- features
+
+
+def cloud_features(points: np.ndarray, count: int, lower, upper, w: np.ndarray, b: np.ndarray, capacity: int):
+    """[2F + 7] features of the cloud `points[:count]` (see the module docstring)."""
+    lower, upper = np.asarray(lower, np.float32), np.asarray(upper, np.float32)
+    u = (2 * (points[:count] - lower) / (upper - lower) - 1).astype(np.float32)
+    n_feat = w.shape[1]
+    if count == 0:
+        return np.zeros(2 * n_feat + 7, np.float32)
+    feat = np.cos(u @ w + b)
+    n = np.float32(np.log1p(count) / np.log1p(capacity))
+    centroid = u.mean(axis=0)
+    spread = np.sqrt(np.maximum((u * u).mean(axis=0) - centroid**2, 0.0))
+    return np.concatenate([feat.mean(0), feat.max(0), [n], centroid, spread]).astype(np.float32)
+
+
+class TactileCloud:
+    """The student's own tactile cloud, built on the robot as the env builds its own: taxels whose
+    counts exceed `threshold_counts` are contact points at their world positions, points within
+    `bin_margin_m` of the (known) bin are dropped, and a point joins when it is farther than
+    `novelty_m` from every stored point (first come, first kept) until `capacity`."""
+
+    def __init__(self, capacity: int, novelty_m: float, threshold_counts: float, bin_spec: dict, bin_margin_m: float):
+        self.points = np.zeros((capacity, 3), np.float32)
+        self.count = 0
+        self.capacity, self.novelty_m = capacity, novelty_m
+        self.threshold_counts, self.bin_spec, self.bin_margin_m = threshold_counts, bin_spec, bin_margin_m
+
+    def update(self, counts: np.ndarray, taxel_pos: np.ndarray) -> int:
+        """Add the frame's contact points; returns how many were new."""
+        active = counts > self.threshold_counts
+        cand = taxel_pos[active]
+        if len(cand):
+            cand = cand[bin_sdf(self.bin_spec, cand) > self.bin_margin_m]
+        added = 0
+        for p in cand.astype(np.float32):
+            if self.count >= self.capacity:
+                break
+            stored = self.points[: self.count]
+            if self.count == 0 or np.min(np.linalg.norm(stored - p, axis=1)) > self.novelty_m:
+                self.points[self.count] = p
+                self.count += 1
+                added += 1
+        return added
+
+
+# ----------------------------------------------------------------------------- the network
+
+
+def mlp_forward(layers: list[tuple[np.ndarray, np.ndarray]], x: np.ndarray) -> np.ndarray:
+    """ReLU hidden layers, tanh output; `x` [..., in]."""
+    h = np.asarray(x, np.float32)
+    for i, (w, b) in enumerate(layers):
+        h = h @ w + b
+        h = np.tanh(h) if i == len(layers) - 1 else np.maximum(h, 0.0)
+    return h
+
+
+@dataclasses.dataclass
+class NumpyStudent:
+    """A loaded artefact: `act(window)` maps [frames, frame_size] to 12 actions in [-1, 1]."""
+
+    config: dict
+    layers: list[tuple[np.ndarray, np.ndarray]]
+    rff_w: np.ndarray
+    rff_b: np.ndarray
+
+    @property
+    def frames(self) -> int:
+        return int(self.config["frames"])
+
+    @property
+    def frame_size(self) -> int:
+        return PROPRIO_SIZE + NUM_TAXELS + 2 * self.rff_w.shape[1] + 7
+
+    def act(self, window: np.ndarray) -> np.ndarray:
+        window = np.asarray(window, np.float32)
+        if window.shape != (self.frames, self.frame_size):
+            raise ValueError(f"student input must be [{self.frames}, {self.frame_size}], got {list(window.shape)}")
+        return mlp_forward(self.layers, window.reshape(-1))
+
+    def frame(self, tcp_pos, flange_quat, arm_joints, hand_joints, counts, cloud: TactileCloud) -> np.ndarray:
+        """One frame from hardware readings (see the module docstring)."""
+        c = self.config
+        lo, hi = np.asarray(c["workspace_lower"], np.float32), np.asarray(c["workspace_upper"], np.float32)
+        e = euler_xyz(flange_quat)
+        p = np.concatenate([2 * (np.asarray(tcp_pos) - lo) / (hi - lo) - 1, np.sin(e), np.cos(e)])
+        j = np.asarray(arm_joints) / (2 * np.pi)
+        r = np.asarray(c["hand_ranges"], np.float32)
+        h = (np.asarray(hand_joints) - r[:, 0]) / (r[:, 1] - r[:, 0])
+        f = np.asarray(counts, np.float32) / FULL_SCALE_COUNTS
+        g = cloud_features(cloud.points, cloud.count, lo, hi, self.rff_w, self.rff_b, cloud.capacity)
+        return np.concatenate([p, j, h, f, g]).astype(np.float32)
+
+    def new_cloud(self) -> TactileCloud:
+        c = self.config
+        return TactileCloud(c["cloud_capacity"], c["novelty_m"], c["threshold_counts"], c["bin"], c["bin_margin_m"])
+
+
+def save_artefact(path, config: dict, layers, rff_w, rff_b) -> Path:
+    """Write `student.json` and `student.npz` into the folder `path`."""
+    path = Path(path)
+    path.mkdir(parents=True, exist_ok=True)
+    arrays = {"rff_w": np.asarray(rff_w, np.float32), "rff_b": np.asarray(rff_b, np.float32)}
+    for i, (w, b) in enumerate(layers):
+        arrays[f"w{i}"], arrays[f"b{i}"] = np.asarray(w, np.float32), np.asarray(b, np.float32)
+    np.savez(path / "student.npz", **arrays)
+    (path / "student.json").write_text(json.dumps({"format": FORMAT, "layers": len(layers), **config}, indent=2))
+    return path
+
+
+REQUIRED = ("frames", "workspace_lower", "workspace_upper", "hand_ranges", "hand_target_ranges", "action_scale",
+            "cloud_capacity", "novelty_m", "threshold_counts", "bin", "bin_margin_m", "taxel_order",
+            "layers")  # fmt: skip
+
+
+def load_artefact(path) -> NumpyStudent:
+    """Read an exported student folder (or its `student.json`)."""
+    path = Path(path)
+    if path.name == "student.json":
+        path = path.parent
+    meta, weights = path / "student.json", path / "student.npz"
+    if not meta.is_file() or not weights.is_file():
+        raise ArtefactError(f"{path} is not a student artefact (needs student.json and student.npz)")
+    config = json.loads(meta.read_text())
+    if config.get("format") != FORMAT:
+        raise ArtefactError(f"{meta}: format {config.get('format')!r}, expected {FORMAT!r}")
+    missing = [k for k in REQUIRED if k not in config]
+    if missing:
+        raise ArtefactError(f"{meta}: missing {missing}")
+    with np.load(weights) as z:
+        need = ["rff_w", "rff_b"] + [f"{p}{i}" for i in range(config["layers"]) for p in "wb"]
+        absent = [k for k in need if k not in z.files]
+        if absent:
+            raise ArtefactError(f"{weights}: missing arrays {absent}")
+        layers = [(z[f"w{i}"], z[f"b{i}"]) for i in range(config["layers"])]
+        student = NumpyStudent(config, layers, z["rff_w"], z["rff_b"])
+    if len(config["taxel_order"]) != NUM_TAXELS:
+        raise ArtefactError(f"{meta}: taxel_order has {len(config['taxel_order'])} entries, expected {NUM_TAXELS}")
+    if layers[0][0].shape[0] != student.frames * student.frame_size:
+        raise ArtefactError(f"{weights}: first layer takes {layers[0][0].shape[0]} inputs, "
+                            f"config says {student.frames} x {student.frame_size}")  # fmt: skip
+    return student

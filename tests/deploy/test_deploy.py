@@ -1,0 +1,209 @@
+"""Distillation, the NumPy student and the hardware loop against the simulated robot."""
+
+import dataclasses
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from tactful_jax.agents import distill as ds
+from tactful_jax.agents import heuristic
+from tactful_jax.cli.config import load_config
+from tactful_jax.deploy import runtime as rt
+from tactful_jax.deploy import student as nps
+from tactful_jax.deploy.interfaces import ArmState, HandState, SafetyError, SensorError, TactileFrame
+from tactful_jax.deploy.sim_robot import SimRobot
+from tactful_jax.envs import BinSearchEnv
+from tactful_jax.sim import taxels as tx
+
+SMALL = ds.StudentConfig(frames=2, hidden=(32,), cloud_features=8)
+
+
+@pytest.fixture(scope="module")
+def env():
+    return BinSearchEnv(load_config("smoke", {"target": "cube"}))
+
+
+@pytest.fixture(scope="module")
+def student(env):
+    return ds.make_student(env, SMALL)
+
+
+def _constant_params(student, action):
+    """A student that always outputs `action` (zero weights, bias atanh(action))."""
+    params = ds.init_params(student, jax.random.PRNGKey(0))
+    params[-1] = {"w": jnp.zeros_like(params[-1]["w"]), "b": jnp.arctanh(jnp.asarray(action, jnp.float32))}
+    return params
+
+
+def test_numpy_student_equals_jax(env, student, tmp_path):
+    params = ds.init_params(student, jax.random.PRNGKey(1))
+    params = [{"w": p["w"] * 3.0, "b": p["b"] + 0.1} for p in params]  # outputs away from 0
+    ds.export(tmp_path, env, student, params)
+    loaded = nps.load_artefact(tmp_path)
+    x = np.random.default_rng(0).normal(size=(5, student.config.frames, student.frame_size)).astype(np.float32)
+    want = np.asarray(ds.apply(params, jnp.asarray(x.reshape(5, -1))))
+    got = np.stack([loaded.act(w) for w in x])
+    assert np.abs(want).max() > 0.1
+    np.testing.assert_allclose(got, want, atol=2e-5)
+    # Cloud features: NumPy on the valid prefix equals JAX on the masked buffer (and the empty cloud).
+    rng = np.random.default_rng(2)
+    for count in (0, 1, 37):
+        pts = np.zeros((student.capacity, 3), np.float32)
+        pts[:count] = rng.uniform(student.workspace_lower, student.workspace_upper, (count, 3))
+        mask = np.arange(student.capacity) < count
+        j = np.asarray(ds.cloud_features(student, jnp.asarray(pts), jnp.asarray(mask)))
+        n = nps.cloud_features(pts, count, student.workspace_lower, student.workspace_upper, loaded.rff_w,
+                               loaded.rff_b, student.capacity)  # fmt: skip
+        np.testing.assert_allclose(n, j, atol=1e-5)
+        assert (np.abs(n).sum() > 0) == (count > 0)
+    # The artefact says where each taxel value comes from, in the vendor's order.
+    assert len(loaded.config["taxel_order"]) == 1062 and loaded.config["taxel_order"][0].startswith("little_tip")
+
+
+def test_artefact_runs_without_jax(env, student, tmp_path):
+    ds.export(tmp_path, env, student, ds.init_params(student, jax.random.PRNGKey(0)))
+    code = f"""
+import sys
+class Block:
+    def find_spec(self, name, path=None, target=None):
+        if name.split('.')[0] in ('jax', 'jaxlib', 'mujoco', 'flax', 'brax'):
+            raise ImportError('blocked: ' + name)
+sys.meta_path.insert(0, Block())
+import numpy as np
+from tactful_jax.deploy import runtime, student
+s = student.load_artefact({str(tmp_path)!r})
+a = s.act(np.zeros((s.frames, s.frame_size), np.float32))
+assert a.shape == (12,) and not any(m.startswith('jax') for m in sys.modules)
+print('ok')
+"""
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
+def test_bad_artefacts_are_refused(env, student, tmp_path):
+    with pytest.raises(nps.ArtefactError, match="not a student artefact"):
+        nps.load_artefact(tmp_path / "nothing")
+    ds.export(tmp_path, env, student, ds.init_params(student, jax.random.PRNGKey(0)))
+    loaded = nps.load_artefact(tmp_path)
+    with pytest.raises(ValueError, match="student input must be"):
+        loaded.act(np.zeros((student.config.frames, student.frame_size + 1)))
+    meta = (tmp_path / "student.json").read_text().replace(nps.FORMAT, "other-format")
+    (tmp_path / "student.json").write_text(meta)
+    with pytest.raises(nps.ArtefactError, match="format"):
+        nps.load_artefact(tmp_path)
+
+
+def test_bin_sdf_matches_the_simulator(env):
+    b = env.config.scene.bin
+    spec = {"center_m": b.center_m, "inner_half_m": b.inner_half_m, "wall_height_m": b.wall_height_m,
+            "wall_thickness_m": b.wall_thickness_m}  # fmt: skip
+    p = np.random.default_rng(0).uniform([0.3, -0.35, -0.05], [1.1, 0.35, 0.3], (500, 3)).astype(np.float32)
+    np.testing.assert_allclose(nps.bin_sdf(spec, p), np.asarray(tx.bin_sdf(b, jnp.asarray(p))), atol=1e-6)
+
+
+@pytest.fixture(scope="module")
+def robot_and_loop(env, student, tmp_path_factory):
+    path = tmp_path_factory.mktemp("still")
+    ds.export(path, env, student, _constant_params(student, np.zeros(12)))
+    return path
+
+
+def _loop(env, path, key=0, action=None, student=None, **limits):
+    if action is not None:
+        path = ds.export(path.parent / f"const_{abs(hash(tuple(action)))}", env, student,
+                         _constant_params(student, action))  # fmt: skip
+    s = nps.load_artefact(path)
+    robot = SimRobot(env, jax.random.PRNGKey(key))
+    loop = rt.ControlLoop(s, robot.arm, robot.hand, robot.tactile, robot.kinematics,
+                          rt.SafetyLimits.from_student(s, **limits), clock=robot.clock)  # fmt: skip
+    return robot, loop, s
+
+
+def test_frames_from_the_sim_robot_equal_the_env_observation(env, student, robot_and_loop):
+    robot, loop, s = _loop(env, robot_and_loop)
+    for _ in range(3):
+        loop.tick()
+        robot.clock.sleep_until(robot.time + 0.02)
+    arm, hand = robot.arm.read(), robot.hand.read()
+    f = s.frame(arm.tcp_pos, arm.flange_quat, arm.joints, hand.joints, robot.tactile.read().counts, loop.cloud)
+    want = np.asarray(robot.state.pipeline_state.history[-1, : ds.HARDWARE_OBS])
+    np.testing.assert_allclose(f[: ds.HARDWARE_OBS], want, atol=2e-5)
+
+
+def test_loop_completes_an_episode_against_the_simulated_robot(env, robot_and_loop):
+    robot, loop, _ = _loop(env, robot_and_loop)
+    report = loop.run(max_ticks=env.config.horizon + 5, done=lambda: robot.done)
+    assert robot.done and report.stopped is None
+    assert report.ticks == env.config.horizon  # holding still: the episode times out at T
+    assert robot.metrics["timeout"] == 1.0 and len(report.step_ms) == report.ticks
+
+
+class _Frozen:
+    """A tactile array whose frames stop arriving (the stamp stays at the first one)."""
+
+    def __init__(self, inner, counts=None):
+        self.inner, self.first, self.counts = inner, None, counts
+
+    def read(self):
+        f = self.inner.read()
+        self.first = self.first if self.first is not None else f.stamp
+        return TactileFrame(f.counts if self.counts is None else self.counts, self.first)
+
+
+def test_stale_and_malformed_frames_stop_the_robot(env, robot_and_loop):
+    robot, loop, _ = _loop(env, robot_and_loop)
+    loop.tactile = _Frozen(robot.tactile)
+    with pytest.raises(SensorError, match="stale taxel frame"):
+        loop.run(max_ticks=20)
+    assert robot.stopped and loop.report.ticks == 3 and "stale" in loop.report.stopped  # 0.06 s > 0.05 s
+    for counts, message in ((np.zeros(1061), "shape"), (np.full(1062, 5000.0), "outside 0..4095"),
+                            (np.full(1062, np.nan), "outside 0..4095"), (np.full(1062, -1.0), "outside")):  # fmt: skip
+        robot, loop, _ = _loop(env, robot_and_loop)
+        loop.tactile = _Frozen(robot.tactile, counts)
+        with pytest.raises(SensorError, match=message):
+            loop.run(max_ticks=5)
+        assert robot.stopped and loop.report.ticks == 0
+    robot, loop, _ = _loop(env, robot_and_loop)
+    loop.tactile = _Frozen(robot.tactile, np.full(1062, 4000.0))
+    with pytest.raises(SafetyError, match="excessive contact force"):
+        loop.run(max_ticks=5)
+
+
+def test_commands_outside_the_safety_box_are_refused(env, student, robot_and_loop):
+    robot, loop, s = _loop(env, robot_and_loop)
+    hi = np.asarray(loop.limits.workspace_upper)
+    arm = ArmState(np.zeros(6), hi - 0.002, np.array([1.0, 0, 0, 0]), 0.0)
+    loop.check_command(arm, [0, 0, 0.001], [0, 0, 0])  # inside: fine
+    with pytest.raises(SafetyError, match="outside the workspace box"):
+        loop.check_command(arm, [0, 0, 0.005], [0, 0, 0])
+    with pytest.raises(SafetyError, match="exceeds"):
+        loop.check_command(ArmState(np.zeros(6), (hi + loop.limits.workspace_lower) / 2, arm.flange_quat, 0.0),
+                           [0.02, 0, 0], [0, 0, 0])  # fmt: skip
+    # A student that always climbs is stopped at the box's top, never past it.
+    up = np.zeros(12)
+    up[2] = 0.99
+    robot, loop, _ = _loop(env, robot_and_loop, action=up, student=student)
+    with pytest.raises(SafetyError, match="outside the workspace box"):
+        loop.run(max_ticks=200)
+    assert robot.stopped and robot.arm.read().tcp_pos[2] <= hi[2]
+    assert robot.metrics["failure_safety"] == 0.0  # the env never saw the tool leave the workspace
+    _ = HandState  # interfaces used by the loop
+
+
+def test_dagger_fits_the_teacher_and_exports(env, tmp_path):
+    hcfg = heuristic.make_heuristic(env)
+    teacher = lambda s, obs, key: heuristic.act(hcfg, s, obs)  # noqa: E731
+    cfg = dataclasses.replace(ds.DistillConfig(student=SMALL), rounds=2, envs=2, steps=10, epochs=15,
+                              batch_size=16, eval_envs=2)  # fmt: skip
+    student, params, history = ds.distill(env, teacher, heuristic.init_state(hcfg), cfg, log=lambda r: None)
+    assert [h["beta"] for h in history] == [1.0, 0.5]
+    assert history[-1]["samples"] > history[0]["samples"] > 0
+    assert history[-1]["train_loss"] < 0.5 * history[0]["loss_before"]  # it learns the teacher's actions
+    ds.export(tmp_path, env, student, params)
+    x = np.random.default_rng(0).uniform(-1, 1, (student.config.frames, student.frame_size)).astype(np.float32)
+    np.testing.assert_allclose(nps.load_artefact(tmp_path).act(x), ds.apply(params, jnp.asarray(x.reshape(-1))),
+                               atol=2e-5)  # fmt: skip
