@@ -31,6 +31,7 @@ class EpisodeResults:
     target: jax.Array
     steps: jax.Array
     points: jax.Array
+    chamfer_curve: np.ndarray | None = None  # [num_envs, T] target Chamfer per step (NaN: no points / done)
 
 
 @struct.dataclass
@@ -100,9 +101,12 @@ def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.
         return (nxt, pstate, done, nxt.metrics), record_t
 
     carry = (state, pstate, jnp.zeros(num_envs, bool), state.metrics)
-    records = []
+    records, curve = [], []
     for kk in jax.random.split(k_run, steps):
+        was_active = ~np.asarray(carry[2])
         carry, rec = one(carry, kk)
+        c = np.asarray(carry[3]["chamfer_m"], np.float64)
+        curve.append(np.where(was_active & (c >= 0), c, np.nan))
         if record:
             records.append(jax.device_get(rec))
         if bool(jnp.all(carry[2])):
@@ -116,6 +120,7 @@ def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.
         target=np.asarray(carry[0].pipeline_state.target),
         steps=np.asarray(m["steps"]),
         points=np.asarray(m["points"]),
+        chamfer_curve=np.stack(curve, axis=1) if curve else np.zeros((num_envs, 0)),
     )
     if not record:
         return results, None

@@ -182,7 +182,11 @@ def cmd_train(args) -> int:
     if writer is not None:
         writer.close()
     print(file=sys.stderr)
-    print(json.dumps({"run": str(out), "updates": int(state.update), "env_steps": float(state.env_steps)}))
+    from tactful_jax.viz import plots
+
+    curves = plots.training_curves(plots.read_jsonl(out / "metrics.jsonl"), out / "training_curves.png")
+    print(json.dumps({"run": str(out), "updates": int(state.update), "env_steps": float(state.env_steps),
+                      "curves": str(curves)}))  # fmt: skip
     return 0
 
 
@@ -252,8 +256,16 @@ def cmd_eval(args) -> int:
     rows = evaluation_table(env, results, method)
     out = Path(args.out) if args.out else None
     if out:
+        import numpy as np
+
+        from tactful_jax.viz import plots
+
         out.mkdir(parents=True, exist_ok=True)
         (out / f"eval_{method}.json").write_text(json.dumps(rows, indent=2))
+        np.save(out / f"chamfer_{method}.npy", results.chamfer_curve)
+        plots.chamfer_bands({method: results.chamfer_curve}, out / f"chamfer_{method}.png",
+                            env.config.scene.control_dt_s)  # fmt: skip
+        plots.results_table(rows, out / f"eval_{method}.png", plots.TABLE_COLUMNS)
     print(json.dumps(rows, indent=2))
     return 0
 

@@ -11,6 +11,7 @@ loop's `report` says what happened. NumPy and the standard library only.
 from __future__ import annotations
 
 import dataclasses
+import time
 from collections.abc import Callable
 
 import numpy as np
@@ -60,7 +61,7 @@ class SafetyLimits:
 class LoopReport:
     ticks: int = 0
     step_ms: list[float] = dataclasses.field(default_factory=list)
-    """Compute time per tick (read to command), ms."""
+    """Wall-clock compute time per tick (read, check, features, student, command), ms."""
     overruns: int = 0
     """Ticks whose compute overran the period."""
     new_points: int = 0
@@ -125,7 +126,7 @@ class ControlLoop:
     # ------------------------------------------------------------------ the loop
     def tick(self) -> np.ndarray:
         """One read-check-act cycle; returns the student's action [12]."""
-        now = self.clock.now()
+        now, t0 = self.clock.now(), time.perf_counter()
         arm, hand, frame = self.arm.read(), self.hand.read(), self.tactile.read()
         self.check_readings(arm, hand, frame.counts, frame.stamp, now)
         counts = np.asarray(frame.counts, np.float32)
@@ -144,7 +145,7 @@ class ControlLoop:
         self.report.clipped_hand_targets += int(np.sum(clipped != targets))
         self.arm.command_delta(translation, rotation)
         self.hand.command(clipped)
-        self.report.step_ms.append((self.clock.now() - now) * 1e3)
+        self.report.step_ms.append((time.perf_counter() - t0) * 1e3)
         return a
 
     def run(self, max_ticks: int, done: Callable[[], bool] = lambda: False) -> LoopReport:
