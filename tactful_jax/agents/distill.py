@@ -270,11 +270,10 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
     return student, params, history
 
 
-def evaluate(env, student: Student, params, teacher, teacher_state, config: DistillConfig, key, drive_teacher: bool,
-             latency: bool):  # fmt: skip
-    """Success and Chamfer of the student (or the teacher) on `eval_envs` episodes."""
-    rollout = make_rollout(env, student, teacher, config.eval_envs, latency)
-    _, _, m = run_round(rollout, params, teacher_state, 1.0 if drive_teacher else 0.0, config.steps, key)
+def evaluate(rollout, params, teacher_state, steps: int, key, drive_teacher: bool) -> dict:
+    """Success and Chamfer of the student (or the teacher) on the episodes of `rollout`
+    (`make_rollout`; one compile serves both, on the same scenes for the same key)."""
+    _, _, m = run_round(rollout, params, teacher_state, 1.0 if drive_teacher else 0.0, steps, key)
     ch = m["chamfer_m"]
     got = ch >= 0
     return {"success_rate": float(m["success"].mean()), "chamfer_m": float(ch[got].mean()) if got.any() else None,

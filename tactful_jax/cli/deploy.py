@@ -32,8 +32,8 @@ def compare(exp, student, params, teacher, tstate, dcfg, seed: int = 7) -> list[
     for randomised in (False, True):
         env = _env(exp, {"randomize_sensor": randomised})
         key = jax.random.PRNGKey(seed)
-        res = {who: ds.evaluate(env, student, params, teacher, tstate, dcfg, key, drive_teacher=who == "teacher",
-                                latency=randomised and dcfg.randomize_latency)
+        rollout = ds.make_rollout(env, student, teacher, dcfg.eval_envs, randomised and dcfg.randomize_latency)
+        res = {who: ds.evaluate(rollout, params, tstate, dcfg.steps, key, drive_teacher=who == "teacher")
                for who in ("teacher", "student")}  # fmt: skip
         t, s = res["teacher"]["success_rate"], res["student"]["success_rate"]
         for who, r in res.items():
