@@ -117,9 +117,11 @@ def make_ppo(
     obs_size: int,
     init_params: dict | None = None,
     init_normalizer_state: running_statistics.RunningStatisticsState | None = None,
+    mesh=None,
 ) -> PPO:
     """PPO for a Brax env whose obs is {"state", "privileged_state"} in the history layout.
-    `init_params` (e.g. {"actor": BC actor}) and `init_normalizer_state` (BC's) warm-start it."""
+    `init_params` (e.g. {"actor": BC actor}) and `init_normalizer_state` (BC's) warm-start it.
+    `mesh` (`agents.sharding.data_mesh()`): shard the scenes over its devices (data parallel)."""
     networks = make_policy_networks(
         config.policy, history, obs_size, env.action_size,
         env.observation_size["privileged_state"][0] - env.observation_size["state"][0],
@@ -238,4 +240,16 @@ def make_ppo(
                        state.env_steps + config.num_envs * config.unroll_length)  # fmt: skip
         return new, metrics
 
-    return PPO(config, env, networks, optimizer, jax.jit(init), jax.jit(update), policy_obs)
+    if mesh is None:
+        return PPO(config, env, networks, optimizer, jax.jit(init), jax.jit(update), policy_obs)
+    from tactful_jax.agents import sharding
+
+    sharding.check_divisible(config.num_envs, mesh)
+    abstract = jax.eval_shape(init, jax.random.PRNGKey(0))
+    state_sharding = jax.tree.map(lambda _: sharding.replicated(mesh), abstract).replace(
+        env_state=sharding.batch_shardings(abstract.env_state, config.num_envs, mesh)  # only the scenes are split
+    )
+    sharded_init = jax.jit(init, out_shardings=state_sharding)
+    sharded_update = jax.jit(update, in_shardings=(state_sharding,),
+                             out_shardings=(state_sharding, sharding.replicated(mesh)))  # fmt: skip
+    return PPO(config, env, networks, optimizer, sharded_init, sharded_update, policy_obs)

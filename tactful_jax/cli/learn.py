@@ -123,6 +123,21 @@ def _bc_init(path: str, nets):
     return {"actor": restored["params"]["actor"]}, restored["normalizer"]
 
 
+def _mesh(args):
+    """The data-parallel mesh for --devices (0: every device of every host; 1: none, plain jit)."""
+    import jax
+
+    from tactful_jax.agents import sharding
+
+    if args.distributed:
+        sharding.initialize_distributed()
+    devices = jax.devices()
+    if args.devices < 0 or args.devices > len(devices):
+        raise ValueError(f"--devices {args.devices}: this run sees {len(devices)} device(s)")
+    n = args.devices or len(devices)
+    return sharding.data_mesh(devices[:n]) if n > 1 else None
+
+
 def cmd_train(args) -> int:
     import jax
     import numpy as np
@@ -153,8 +168,9 @@ def cmd_train(args) -> int:
     env = _env(exp)
     nets = _networks(env, exp)
     init_params, init_norm = _bc_init(args.bc, nets) if args.bc else (None, None)
+    mesh = _mesh(args)
     ppo = make_ppo(env, exp.ppo, env.config.history, OBS_SIZE, init_params=init_params,
-                   init_normalizer_state=init_norm)  # fmt: skip
+                   init_normalizer_state=init_norm, mesh=mesh)  # fmt: skip
     state = ppo.init(jax.random.PRNGKey(exp.seed))
     if args.resume:
         step, state = checkpoints.restore_latest(out, state)
@@ -308,6 +324,8 @@ def add_parsers(sub, cache_arg) -> None:
     common(t)
     t.add_argument("--bc", default="", help="BC folder (…/bc) whose actor and normaliser initialise PPO")
     t.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
+    t.add_argument("--devices", type=int, default=0, help="shard the scenes over this many devices (0: all)")
+    t.add_argument("--distributed", action="store_true", help="join a multi-host run (jax.distributed.initialize)")
     t.set_defaults(fn=cmd_train)
     e = sub.add_parser("eval", help="per-object success, Chamfer mean/std, Init Δ for a run or the heuristic")
     common(e)

@@ -1,0 +1,52 @@
+"""Data-parallel PPO over virtual CPU devices gives the single-device result (same total batch)."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+SCRIPT = r"""
+import json, sys
+sys.path.insert(0, sys.argv[1])
+import jax, jax.numpy as jnp, numpy as np
+from toy_env import D, K, ToyEnv
+from tactful_jax.agents.ppo import PPOConfig, make_ppo
+from tactful_jax.agents.sharding import data_mesh
+from tactful_jax.networks import PolicyConfig
+
+cfg = PPOConfig(policy=PolicyConfig(width=16, layers=1, heads=2, head_hidden=(16,)), num_envs=8, unroll_length=4,
+                num_minibatches=2, epochs=2, total_updates=3)
+out = {"devices": len(jax.devices())}
+for n in (None, 1, len(jax.devices())):
+    ppo = make_ppo(ToyEnv(), cfg, K, D, mesh=None if n is None else data_mesh(jax.devices()[:n]))
+    state = ppo.init(jax.random.PRNGKey(0))
+    for _ in range(3):
+        state, m = ppo.update(state)
+    leaf = state.env_state.obs["state"]
+    out[str(n)] = {"params": [np.asarray(x).ravel()[:64].tolist() for x in jax.tree.leaves(state.params)],
+                   "metrics": {k: float(v) for k, v in m.items()},
+                   "obs_shards": len(leaf.sharding.device_set)}
+print(json.dumps(out))
+"""
+
+
+def test_sharded_ppo_matches_one_device():
+    env = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"),
+           "JAX_PLATFORMS": "cpu"}  # fmt: skip
+    res = subprocess.run([sys.executable, "-c", SCRIPT, str(HERE.parent / "agents")], env=env, capture_output=True,
+                         text=True, timeout=900)  # fmt: skip
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert out["devices"] == 4
+    assert out["4"]["obs_shards"] == 4 and out["1"]["obs_shards"] == 1  # the scenes really are split
+    ref = out["None"]
+    for n in ("1", "4"):
+        for a, b in zip(ref["params"], out[n]["params"], strict=True):
+            np.testing.assert_allclose(b, a, rtol=2e-4, atol=2e-5)
+        for k, v in ref["metrics"].items():
+            np.testing.assert_allclose(out[n]["metrics"][k], v, rtol=2e-3, atol=1e-5, err_msg=k)
+    assert ref["metrics"]["applied"] > 0  # the updates did change the parameters
