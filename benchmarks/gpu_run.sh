@@ -18,6 +18,8 @@ for what in "$@"; do
         timeout 150 python3 benchmarks/scene_speed.py --batch 4096 --repeats 10 --skip-control $v --out "$OUT/scene_speed.jsonl"; done ;;
     geometry) timeout 240 python3 benchmarks/geometry_speed.py --batch 4096 --points 2048 --out "$OUT/geometry_speed.jsonl" ;;
     task) timeout 330 python3 benchmarks/task_speed.py --config paper --batch 1024 4096 8192 --out "$OUT/task_speed.jsonl" ;;
+    train) timeout 420 python3 benchmarks/train_speed.py --config experiment_paper --updates 3 \
+        --out "$OUT/train_speed.jsonl" ;;
     taxel) timeout 80 python3 benchmarks/taxel_speed.py --batch 4096 --out "$OUT/taxel_speed.jsonl" ;;
   esac
 done
