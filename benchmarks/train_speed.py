@@ -49,12 +49,25 @@ def _brax_factory(nets):
     return factory
 
 
+def _shim_device_put_replicated() -> None:
+    """Brax 0.14.2's PPO trainer calls `jax.device_put_replicated`, which JAX 0.10 removed (it now
+    raises AttributeError): supply the drop-in JAX's migration guide gives (stack one copy per
+    device; the jit-based pmap takes it as its mapped input)."""
+    import jax.numpy as jnp
+
+    def device_put_replicated(x, devices):
+        return jax.tree.map(lambda a: jnp.stack([jnp.asarray(a)] * len(devices)), x)
+
+    jax.device_put_replicated = device_put_replicated
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--config", default="experiment_smoke")
     ap.add_argument("--set", default="")
     ap.add_argument("--updates", type=int, default=3, help="timed updates (after a compiling one)")
     ap.add_argument("--skip-brax", action="store_true")
+    ap.add_argument("--skip-ours", action="store_true")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     from tactful_jax.agents.experiment import ExperimentConfig
@@ -72,27 +85,29 @@ def main() -> None:
                   num_minibatches=p.num_minibatches, policy=dict(width=p.policy.width, layers=p.policy.layers),
                   perception=exp.perception, shape_completion=exp.shape_completion)  # fmt: skip
 
-    ppo = make_ppo(env, p, env.config.history, OBS_SIZE)
-    state = ppo.init(jax.random.PRNGKey(0))
-    t0 = time.perf_counter()
-    state, m = ppo.update(state)
-    jax.block_until_ready(m)
-    compile_s = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    for _ in range(args.updates):
+    if not args.skip_ours:
+        ppo = make_ppo(env, p, env.config.history, OBS_SIZE)
+        state = ppo.init(jax.random.PRNGKey(0))
+        t0 = time.perf_counter()
         state, m = ppo.update(state)
-    jax.block_until_ready(m)
-    ours = steps_per_update * args.updates / (time.perf_counter() - t0)
-    emit("train_speed", "train_env_steps_per_s", round(ours, 1), "steps/s", args.out, method="ours",
-         first_update_s=round(compile_s, 2), **fields)  # fmt: skip
-    if jax.devices()[0].platform != "cpu":
-        emit("train_speed", "gpu_memory_gb", round(peak_memory_gb() or float("nan"), 3), "GiB", args.out,
-             method="ours", **fields)  # fmt: skip
+        jax.block_until_ready(m)
+        compile_s = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        for _ in range(args.updates):
+            state, m = ppo.update(state)
+        jax.block_until_ready(m)
+        ours = steps_per_update * args.updates / (time.perf_counter() - t0)
+        emit("train_speed", "train_env_steps_per_s", round(ours, 1), "steps/s", args.out, method="ours",
+             first_update_s=round(compile_s, 2), devices=1, **fields)  # fmt: skip
+        if jax.devices()[0].platform != "cpu":
+            emit("train_speed", "gpu_memory_gb", round(peak_memory_gb() or float("nan"), 3), "GiB", args.out,
+                 method="ours", **fields)  # fmt: skip
     if args.skip_brax:
         return
 
     from brax.training.agents.ppo import train as brax_ppo
 
+    _shim_device_put_replicated()
     times = []
     # Brax: one training step collects batch_size * num_minibatches unrolls of unroll_length (one per scene).
     if p.num_envs % p.num_minibatches:
