@@ -3,13 +3,21 @@
 import json
 import math
 
+import numpy as np
 import pytest
+from PIL import Image
 
 from tactful_jax.cli.main import main
 
 SMALL = json.dumps({"demo_envs": 2, "demo_steps": 8, "eval_envs": 2, "eval_steps": 6,
                     "ppo": {"num_envs": 2, "unroll_length": 2, "num_minibatches": 1, "total_updates": 2},
                     "checkpoint_every": 1})  # fmt: skip
+
+
+def _image_size(path):
+    im = np.asarray(Image.open(path).convert("RGB"))
+    assert im.std() > 1.0, f"{path} is blank"
+    return im.shape[1], im.shape[0]
 
 
 @pytest.mark.slow
@@ -32,6 +40,7 @@ def test_demos_bc_ppo_resume_eval(tmp_path, capsys):
     lines = [json.loads(x) for x in open(f"{run}/metrics.jsonl")]
     assert [r["update"] for r in lines] == [1, 2, 3]
     assert all(math.isfinite(r["policy_loss"]) and math.isfinite(r["reward_per_step"]) for r in lines)
+    assert _image_size(f"{run}/training_curves.png")[0] > 300
     for who, method in ((run, "ours"), (f"{out}/bc", "bc"), ("heuristic", "heuristic")):
         args = ["eval", "--run", who, "--method", method, "--out", out]
         if who == "heuristic":
@@ -41,5 +50,8 @@ def test_demos_bc_ppo_resume_eval(tmp_path, capsys):
         assert rows and all(r["method"] == method and 0.0 <= r["success_rate"] <= 1.0 for r in rows)
         assert sum(r["episodes"] for r in rows) == 2
         assert all(math.isfinite(r["init_distance_m"]) for r in rows)
+        assert _image_size(f"{out}/chamfer_{method}.png")[0] > 300 and _image_size(f"{out}/eval_{method}.png")[0] > 100
+        curve = np.load(f"{out}/chamfer_{method}.npy")
+        assert curve.shape[0] == 2 and 1 <= curve.shape[1] <= 6  # [episodes, steps]
     assert main(["eval", "--run", str(tmp_path / "nothing")]) == 2
     assert "not a training or BC run" in capsys.readouterr().err
