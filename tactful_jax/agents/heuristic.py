@@ -25,6 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from tactful_jax.sim.scene import EE_OFFSET_M, FINGER_REACH_M
+
 SWEEP, EXPLORE = 0, 1
 
 
@@ -47,6 +49,13 @@ class HeuristicConfig:
     """The bin's inner walls in x, y (the raster is laid out inside them when given)."""
     wall_height_m: float = 0.15
     """Travel between distant targets happens above this height, so the hand clears the walls."""
+    tip_offset_m: float = 0.0
+    """Height of the end-effector centre above the open hand's fingertips: every height in this
+    config (sweep, probes, travel) is a fingertip height, the commanded EE height adds this.
+    `make_heuristic` sets the hand's (0.143 m): without it a sweep at 6 cm drives the fingers
+    into the floor."""
+    travel_clearance_m: float = 0.12
+    """Travel between distant targets happens this far above the walls."""
     contact_threshold: float = 0.02
     explore_steps: int = 120
     probes: int = 6
@@ -78,7 +87,8 @@ def raster(config: HeuristicConfig) -> np.ndarray:
     pts = []
     for i, y in enumerate(ys):
         xs = (lo[0], hi[0]) if i % 2 == 0 else (hi[0], lo[0])
-        pts += [(xs[0], y, config.sweep_height_m), (xs[1], y, config.sweep_height_m)]
+        z = config.sweep_height_m + config.tip_offset_m
+        pts += [(xs[0], y, z), (xs[1], y, z)]
     return np.asarray(pts, np.float32)
 
 
@@ -127,7 +137,7 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     frac = (timer % per_probe) / per_probe
     ang = 2 * jnp.pi * probe / config.probes
     heights = jnp.asarray(config.probe_heights_m)
-    high = heights[probe % 2]
+    high = heights[probe % 2] + config.tip_offset_m
     z = jnp.where(frac < 0.4, high + 0.05, high)  # come in from above, then settle
     probe_target = contact + jnp.array(
         [config.probe_radius_m * jnp.cos(ang), config.probe_radius_m * jnp.sin(ang), 0.0]
@@ -136,7 +146,8 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     target = jnp.where(phase == EXPLORE, probe_target, waypoints[waypoint % n_wp])
     # Far from the target (more than one probe ring away in x, y): travel above the walls first.
     far = jnp.linalg.norm(target[:2] - ee[:2]) > 2 * config.probe_radius_m
-    target = target.at[2].set(jnp.where(far, jnp.maximum(target[2], config.wall_height_m + 0.12), target[2]))
+    travel_z = config.wall_height_m + config.travel_clearance_m + config.tip_offset_m
+    target = target.at[2].set(jnp.where(far, jnp.maximum(target[2], travel_z), target[2]))
     step = (target - ee) / config.max_translation_m
     translate = jnp.clip(step, -1.0, 1.0)
 
@@ -174,4 +185,8 @@ def make_heuristic(env) -> HeuristicConfig:
         bin_upper_m=tuple(float(x) for x in cfg.scene.bin.upper_m[:2]),
         wall_height_m=float(cfg.scene.bin.wall_height_m),
         sweep_margin_m=0.08,
+        tip_offset_m=float(FINGER_REACH_M - EE_OFFSET_M[2]),
+        sweep_height_m=0.035,
+        probe_heights_m=(0.02, 0.05),
+        travel_clearance_m=0.05,
     )

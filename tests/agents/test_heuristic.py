@@ -2,6 +2,7 @@
 
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from tactful_jax.agents import heuristic as h
 from tactful_jax.agents.rollout import Demos
@@ -88,3 +89,21 @@ def test_demo_windows_rebuild_the_env_history():
             want = np.concatenate([hist.reshape(-1), mask, extra[idx]])
             np.testing.assert_allclose(w[idx], want, atol=0)
             idx += 1
+
+
+def test_heights_are_fingertip_heights_for_the_real_hand():
+    """make_heuristic's sweep keeps the open hand's fingertips above the floor (and below the
+    objects' tops, so they brush them) and its travel height clears the bin walls with them."""
+    from tactful_jax.cli.config import load_config
+    from tactful_jax.envs import BinSearchEnv
+    from tactful_jax.sim.scene import EE_OFFSET_M, FINGER_REACH_M
+
+    env = BinSearchEnv(load_config("smoke"))
+    cfg = h.make_heuristic(env)
+    tips_below_ee = FINGER_REACH_M - EE_OFFSET_M[2]  # straight fingers, pointing down
+    assert cfg.tip_offset_m == pytest.approx(tips_below_ee)
+    tip_z = h.raster(cfg)[:, 2] - tips_below_ee
+    assert np.all(tip_z > 0.01) and np.all(tip_z < 0.06)  # above the floor, below the 6 cm cube's top
+    travel_tip_z = cfg.wall_height_m + cfg.travel_clearance_m
+    assert travel_tip_z > env.config.scene.bin.wall_height_m
+    assert travel_tip_z + tips_below_ee < env.workspace_upper[2]  # and the EE stays in the workspace
