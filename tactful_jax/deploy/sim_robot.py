@@ -18,12 +18,10 @@ import numpy as np
 
 from tactful_jax import sim
 from tactful_jax.deploy.interfaces import ArmState, HandState, TactileFrame
-from tactful_jax.envs.bin_search import BinSearchEnv
+from tactful_jax.envs.bin_search import TAXEL_OFFSET, BinSearchEnv
 from tactful_jax.sim import hand as hand_lib
 from tactful_jax.sim import taxels as tx
 from tactful_jax.sim import ur10e
-
-_F0 = 21  # f_t inside an observation (after p 9, j 6, h 6)
 
 
 class SimRobot:
@@ -50,7 +48,7 @@ class SimRobot:
         names = list(hand_lib.HAND_JOINTS)
         qh = s.data.qpos[jnp.asarray(self.env.scene.hand_joint_qpos_adr)]
         act = qh[jnp.asarray([names.index(j) for j in hand_lib.ACTUATOR_JOINTS])]
-        counts = jnp.round(ts.history[-1, _F0 : _F0 + hand_lib.NUM_TAXELS] * tx.FULL_SCALE_COUNTS)
+        counts = jnp.round(ts.history[-1, TAXEL_OFFSET : TAXEL_OFFSET + hand_lib.NUM_TAXELS] * tx.FULL_SCALE_COUNTS)
         pos, _ = tx.taxel_frames(self.env.taxel_model, s.data)
         return dict(joints=s.arm_q, tcp=sim.ee_center(self.env.scene, s), quat=ur10e.flange_pose(s.arm_q)[1],
                     hand=act, targets=s.data.ctrl, counts=counts, taxels=pos)  # fmt: skip

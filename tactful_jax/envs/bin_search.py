@@ -58,6 +58,7 @@ from tactful_jax.sim.objects import load_object
 
 OBS_SIZES = {"p": 9, "j": 6, "h": 6, "f": hand_lib.NUM_TAXELS, "c": 1088}
 OBS_SIZE = sum(OBS_SIZES.values())  # 2171
+TAXEL_OFFSET = OBS_SIZES["p"] + OBS_SIZES["j"] + OBS_SIZES["h"]  # 21: where f_t starts in o_t
 ACTION_SIZE = 12
 Embedder = Callable[[jax.Array, jax.Array, jax.Array, jax.Array], jax.Array]
 """(points [N, 3], mask [N], workspace_lower [3], workspace_upper [3]) -> c_t [1088]."""

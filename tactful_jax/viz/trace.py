@@ -9,11 +9,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from tactful_jax import sim
-from tactful_jax.envs.bin_search import BinSearchEnv
+from tactful_jax.envs.bin_search import TAXEL_OFFSET, BinSearchEnv
 from tactful_jax.geometry.transforms import quat_rotate
 from tactful_jax.sim import taxels as tx
 
-_F0 = 21  # f_t inside an observation (after p 9, j 6, h 6)
 SERIES = ("reward", "r_contact", "r_explore", "r_recon", "chamfer_m", "points", "voxels_visited")
 
 
@@ -63,7 +62,7 @@ def collect_trace(env: BinSearchEnv, policy, policy_state, key: jax.Array, steps
         return dict(qpos=d.qpos, mocap_pos=d.mocap_pos, mocap_quat=d.mocap_quat,
                     object_pos=sim.object_positions(env.scene, ts.sim), object_quat=sim.object_quats(env.scene, ts.sim),
                     ee=sim.ee_center(env.scene, ts.sim), taxel_pos=pos,
-                    taxel_reading=ts.history[-1, _F0 : _F0 + env.taxel_model.num_taxels],
+                    taxel_reading=ts.history[-1, TAXEL_OFFSET : TAXEL_OFFSET + env.taxel_model.num_taxels],
                     points=ts.points.points, count=ts.points.count, visited=ts.voxels.visited)  # fmt: skip
 
     rows = []
