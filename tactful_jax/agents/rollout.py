@@ -73,12 +73,19 @@ class Demos:
             return Demos(z["obs"], z["extra"], z["action"], z["episode"], z["t"], int(z["history"]))
 
 
-def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.Array, record: bool = False):
-    """(EpisodeResults, Demos | None). `policy_state` is one scene's (broadcast to the batch)."""
+def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.Array, record: bool = False,
+                 mesh=None):  # fmt: skip
+    """(EpisodeResults, Demos | None). `policy_state` is one scene's (broadcast to the batch).
+    `mesh` (`agents.sharding.data_mesh()`): split the scenes over its devices."""
     k_reset, k_run = jax.random.split(key)
     reset = jax.jit(jax.vmap(env.reset))
     state = reset(jax.random.split(k_reset, num_envs))
     pstate = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_envs, *jnp.shape(x))), policy_state)
+    if mesh is not None:
+        from tactful_jax.agents import sharding
+
+        sharding.check_divisible(num_envs, mesh, "the number of scenes")
+        state, pstate = (jax.device_put(t, sharding.batch_shardings(t, num_envs, mesh)) for t in (state, pstate))
     k = env.config.history
     n_extra = env.observation_size["privileged_state"][0] - env.observation_size["state"][0]
 

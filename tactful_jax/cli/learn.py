@@ -66,8 +66,8 @@ def cmd_collect_demos(args) -> int:
     env = _env(exp)
     policy, pstate = _heuristic_policy(env)
     t0 = time.perf_counter()
-    results, demos = run_episodes(env, policy, pstate, exp.demo_envs, exp.demo_steps,
-                                  jax.random.PRNGKey(exp.seed), record=True)  # fmt: skip
+    results, demos = run_episodes(env, policy, pstate, exp.demo_envs, exp.demo_steps, jax.random.PRNGKey(exp.seed),
+                                  record=True, mesh=_mesh(args))  # fmt: skip
     demos.save(out / "demos.npz")
     summary = {"samples": int(len(demos.t)), "episodes": exp.demo_envs, "success_rate": float(results.success.mean()),
                "wall_s": round(time.perf_counter() - t0, 1)}  # fmt: skip
@@ -268,7 +268,7 @@ def cmd_eval(args) -> int:
     if args.envs < 0 or args.steps < 0:
         raise ValueError("--envs and --steps must be >= 0 (0: the config's)")
     results, _ = run_episodes(env, policy, pstate, args.envs or exp.eval_envs, args.steps or exp.eval_steps,
-                              jax.random.PRNGKey(args.seed))  # fmt: skip
+                              jax.random.PRNGKey(args.seed), mesh=_mesh(args))  # fmt: skip
     rows = evaluation_table(env, results, method)
     out = Path(args.out) if args.out else None
     if out:
@@ -311,6 +311,8 @@ def add_parsers(sub, cache_arg) -> None:
         p.add_argument("--config", default=default_config, help="experiment config in configs/ or a JSON path")
         p.add_argument("--set", default="", help='JSON overrides, e.g. \'{"ppo": {"total_updates": 5}}\'')
         p.add_argument("--out", default="runs/experiment", help="run folder")
+        p.add_argument("--devices", type=int, default=0, help="shard the scenes over this many devices (0: all)")
+        p.add_argument("--distributed", action="store_true", help="join a multi-host run (jax.distributed.initialize)")
         cache_arg(p)
 
     d = sub.add_parser("collect-demos", help="record the heuristic expert in parallel scenes (demos.npz)")
@@ -324,8 +326,6 @@ def add_parsers(sub, cache_arg) -> None:
     common(t)
     t.add_argument("--bc", default="", help="BC folder (…/bc) whose actor and normaliser initialise PPO")
     t.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
-    t.add_argument("--devices", type=int, default=0, help="shard the scenes over this many devices (0: all)")
-    t.add_argument("--distributed", action="store_true", help="join a multi-host run (jax.distributed.initialize)")
     t.set_defaults(fn=cmd_train)
     e = sub.add_parser("eval", help="per-object success, Chamfer mean/std, Init Δ for a run or the heuristic")
     common(e)

@@ -50,3 +50,33 @@ def test_sharded_ppo_matches_one_device():
         for k, v in ref["metrics"].items():
             np.testing.assert_allclose(out[n]["metrics"][k], v, rtol=2e-3, atol=1e-5, err_msg=k)
     assert ref["metrics"]["applied"] > 0  # the updates did change the parameters
+
+
+EVAL_SCRIPT = r"""
+import json
+import jax, jax.numpy as jnp, numpy as np
+from tactful_jax.agents.rollout import run_episodes
+from tactful_jax.agents.sharding import data_mesh
+from tactful_jax.cli.config import load_config
+from tactful_jax.envs import BinSearchEnv
+
+env = BinSearchEnv(load_config("smoke"))
+policy = lambda s, obs, key: (jnp.zeros(12).at[2].set(-1.0).at[6:].set(0.5), s)
+out = {}
+for name, mesh in (("one", None), ("four", data_mesh())):
+    res, demos = run_episodes(env, policy, jnp.zeros(()), 4, 4, jax.random.PRNGKey(3), record=True, mesh=mesh)
+    out[name] = {"steps": res.steps.tolist(), "init": res.init_distance_m.tolist(),
+                 "obs": float(np.abs(demos.obs).sum()), "target": res.target.tolist()}
+print(json.dumps(out))
+"""
+
+
+def test_sharded_evaluation_matches_one_device():
+    env = {**os.environ, "XLA_FLAGS": (os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"),
+           "JAX_PLATFORMS": "cpu"}  # fmt: skip
+    res = subprocess.run([sys.executable, "-c", EVAL_SCRIPT], env=env, capture_output=True, text=True, timeout=900)
+    assert res.returncode == 0, res.stderr[-3000:]
+    out = json.loads(res.stdout.strip().splitlines()[-1])
+    assert out["one"]["target"] == out["four"]["target"] and out["one"]["steps"] == out["four"]["steps"]
+    np.testing.assert_allclose(out["four"]["init"], out["one"]["init"], rtol=1e-5)
+    np.testing.assert_allclose(out["four"]["obs"], out["one"]["obs"], rtol=1e-4)
