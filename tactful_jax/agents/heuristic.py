@@ -56,6 +56,9 @@ class HeuristicConfig:
     into the floor."""
     travel_clearance_m: float = 0.12
     """Travel between distant targets happens this far above the walls."""
+    backoff_threshold: float = 1.01
+    """A taxel above this fraction of full scale means pressing too hard: retreat straight up for
+    the step (above 1: off). `make_heuristic` sets 0.3, well below the 40 N link-force limit."""
     contact_threshold: float = 0.02
     explore_steps: int = 120
     probes: int = 6
@@ -144,12 +147,19 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     )
     probe_target = probe_target.at[2].set(z)
     target = jnp.where(phase == EXPLORE, probe_target, waypoints[waypoint % n_wp])
-    # Far from the target (more than one probe ring away in x, y): travel above the walls first.
+    # Far from the target (more than one probe ring away in x, y): travel above the walls first,
+    # unless both ends are inside the bin (then the hand sweeps low between them: that is the search).
     far = jnp.linalg.norm(target[:2] - ee[:2]) > 2 * config.probe_radius_m
+    if config.bin_lower_m is not None:
+        blo, bhi = jnp.asarray(config.bin_lower_m[:2]), jnp.asarray(config.bin_upper_m[:2])
+        inside = lambda p: jnp.all((p[:2] > blo) & (p[:2] < bhi))  # noqa: E731
+        far = far & ~(inside(ee) & inside(target))
     travel_z = config.wall_height_m + config.travel_clearance_m + config.tip_offset_m
     target = target.at[2].set(jnp.where(far, jnp.maximum(target[2], travel_z), target[2]))
     step = (target - ee) / config.max_translation_m
     translate = jnp.clip(step, -1.0, 1.0)
+    pressing = jnp.max(taxels) > config.backoff_threshold
+    translate = jnp.where(pressing, jnp.array([0.0, 0.0, 1.0]), translate)
 
     # Hand: half-closed while sweeping; in a probe, close then open (full grasp at even probes,
     # partial at odd ones) with a wrist turn at odd ones.
@@ -189,4 +199,5 @@ def make_heuristic(env) -> HeuristicConfig:
         sweep_height_m=0.035,
         probe_heights_m=(0.02, 0.05),
         travel_clearance_m=0.05,
+        backoff_threshold=0.3,
     )

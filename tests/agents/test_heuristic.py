@@ -107,3 +107,20 @@ def test_heights_are_fingertip_heights_for_the_real_hand():
     travel_tip_z = cfg.wall_height_m + cfg.travel_clearance_m
     assert travel_tip_z > env.config.scene.bin.wall_height_m
     assert travel_tip_z + tips_below_ee < env.workspace_upper[2]  # and the EE stays in the workspace
+
+
+def test_sweeps_low_inside_the_bin_and_backs_off_when_pressing():
+    import dataclasses
+
+    cfg = dataclasses.replace(CFG, bin_lower_m=(0.45, -0.2), bin_upper_m=(0.95, 0.2), backoff_threshold=0.3)
+    wp = h.raster(cfg)
+    far_along_row = wp[0] + np.array([0.3, 0.0, 0.0])  # 30 cm from the waypoint, inside the bin, at sweep height
+    a, _ = h.act(cfg, h.init_state(cfg), _obs(far_along_row))
+    assert a[0] == -1.0 and abs(float(a[2])) < 1e-5  # along the row, no climb to travel height
+    outside = np.array([0.40, 0.25, wp[0, 2]])  # beside the bin: climb over the wall first
+    a, _ = h.act(cfg, h.init_state(cfg), _obs(outside))
+    assert a[2] == 1.0
+    a, _ = h.act(cfg, h.init_state(cfg), _obs(far_along_row, touch=0.5))  # pressing hard: straight up
+    np.testing.assert_allclose(np.asarray(a[:3]), [0.0, 0.0, 1.0])
+    a, _ = h.act(cfg, h.init_state(cfg), _obs(far_along_row, touch=0.1))  # a light touch: explore it
+    assert abs(float(a[0])) > 0.5  # off to its first probe, not straight up
