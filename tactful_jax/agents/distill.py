@@ -28,8 +28,9 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from tactful_jax.agents.rollout import hold_finished
 from tactful_jax.deploy import student as np_student
-from tactful_jax.envs.bin_search import OBS_SIZE, BinSearchEnv
+from tactful_jax.envs.bin_search import BinSearchEnv
 from tactful_jax.sim import hand as hand_lib
 from tactful_jax.sim import taxels as tx
 from tactful_jax.sim.scene import BinSpec
@@ -190,9 +191,7 @@ def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, la
         a_teacher, tstate = jax.vmap(teacher)(tstate, state.obs["state"], jax.random.split(key, num_envs))
         action = jnp.where(drive[:, None], a_teacher, a_student)
         nxt = jax.vmap(env.step)(state, action)
-        hold = lambda new, old: jax.tree.map(  # noqa: E731
-            lambda a, b: jnp.where(finished.reshape(-1, *([1] * (a.ndim - 1))), b, a), new, old)  # fmt: skip
-        nxt = hold(nxt, state)
+        nxt = hold_finished(finished, nxt, state)
         f = jax.vmap(lambda s: hardware_frame(student, s))(nxt)
         ring = jnp.concatenate([ring[:, 1:], f[:, None]], axis=1)
         record = {"x": x, "label": jnp.clip(a_teacher, -1.0, 1.0), "active": ~finished}
@@ -230,7 +229,6 @@ def fit(params, x: np.ndarray, y: np.ndarray, config: DistillConfig, key: jax.Ar
         updates, opt_state = opt.update(g, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, loss
 
-    losses = []
     for k in jax.random.split(key, config.epochs):
         perm = np.asarray(jax.random.permutation(k, n))
         losses = []
@@ -325,5 +323,5 @@ def export(path, env: BinSearchEnv, student: Student, params, provenance: dict |
     return np_student.save_artefact(path, config, layers, student.rff_w, student.rff_b)
 
 
-__all__ = ["OBS_SIZE", "DistillConfig", "Student", "StudentConfig", "apply", "cloud_features", "distill", "evaluate",
+__all__ = ["DistillConfig", "Student", "StudentConfig", "apply", "cloud_features", "distill", "evaluate",
            "export", "hardware_frame", "init_params", "make_student"]  # fmt: skip

@@ -73,6 +73,11 @@ class Demos:
             return Demos(z["obs"], z["extra"], z["action"], z["episode"], z["t"], int(z["history"]))
 
 
+def hold_finished(finished: jax.Array, new, old):
+    """`old` for the scenes whose episode has finished ([B] bool), `new` for the others."""
+    return jax.tree.map(lambda a, b: jnp.where(finished.reshape(-1, *([1] * (a.ndim - 1))), b, a), new, old)
+
+
 def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.Array, record: bool = False,
                  mesh=None):  # fmt: skip
     """(EpisodeResults, Demos | None). `policy_state` is one scene's (broadcast to the batch).
@@ -95,9 +100,7 @@ def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.
         action, pstate = jax.vmap(policy)(pstate, state.obs["state"], jax.random.split(key, num_envs))
         nxt = jax.vmap(env.step)(state, action)
         # A finished scene holds: keep its state and outcome.
-        hold = lambda new, old: jax.tree.map(  # noqa: E731
-            lambda a, b: jnp.where(finished.reshape(-1, *([1] * (a.ndim - 1))), b, a), new, old)  # fmt: skip
-        nxt = hold(nxt, state)
+        nxt = hold_finished(finished, nxt, state)
         done = (nxt.done > 0) | finished
         record_t = {
             "obs": state.obs["state"][:, (k - 1) * OBS_SIZE : k * OBS_SIZE],
@@ -109,14 +112,15 @@ def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.
 
     carry = (state, pstate, jnp.zeros(num_envs, bool), state.metrics)
     records, curve = [], []
+    active = np.ones(num_envs, bool)  # on the host: one transfer per step brings done and Chamfer
     for kk in jax.random.split(k_run, steps):
-        was_active = ~np.asarray(carry[2])
         carry, rec = one(carry, kk)
-        c = np.asarray(carry[3]["chamfer_m"], np.float64)
-        curve.append(np.where(was_active & (c >= 0), c, np.nan))
+        done, c = jax.device_get((carry[2], carry[3]["chamfer_m"]))
+        curve.append(np.where(active & (c >= 0), c.astype(np.float64), np.nan))
+        active = ~done
         if record:
             records.append(jax.device_get(rec))
-        if bool(jnp.all(carry[2])):
+        if not active.any():
             break
     m = carry[3]
     results = EpisodeResults(

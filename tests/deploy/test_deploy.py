@@ -14,7 +14,7 @@ from tactful_jax.agents import heuristic
 from tactful_jax.cli.config import load_config
 from tactful_jax.deploy import runtime as rt
 from tactful_jax.deploy import student as nps
-from tactful_jax.deploy.interfaces import ArmState, HandState, SafetyError, SensorError, TactileFrame
+from tactful_jax.deploy.interfaces import ArmState, SafetyError, SensorError, TactileFrame
 from tactful_jax.deploy.sim_robot import SimRobot
 from tactful_jax.envs import BinSearchEnv
 from tactful_jax.sim import taxels as tx
@@ -191,7 +191,6 @@ def test_commands_outside_the_safety_box_are_refused(env, student, robot_and_loo
         loop.run(max_ticks=200)
     assert robot.stopped and robot.arm.read().tcp_pos[2] <= hi[2]
     assert robot.metrics["failure_safety"] == 0.0  # the env never saw the tool leave the workspace
-    _ = HandState  # interfaces used by the loop
 
 
 def test_dagger_fits_the_teacher_and_exports(env, tmp_path):
