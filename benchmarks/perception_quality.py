@@ -1,12 +1,15 @@
 """Shape completion and identification quality, and completion speed (run on the GPU).
 
 Metrics (one JSON line each):
-  completion_chamfer_m, raw_chamfer_m   per object, `method` loop_<k> / eval_<k> (DDIM steps), on
-                                        fresh partial views (20-50 % coverage) never trained on;
+  completion_chamfer_m, raw_chamfer_m   per object, `method` loop_<k> / eval_<k> (teacher DDIM
+                                        steps) or distilled_<k>[_bf16] (the distilled in-loop
+                                        sampler, float32 / bfloat16 denoiser), on fresh partial
+                                        views (20-50 % coverage) never trained on;
   identification_accuracy               per object at 30 % coverage, `method` completed (symmetric
                                         ICP on the completion) or raw (one-way ICP on the partial
                                         cloud), `library` paper (3 objects) or all (8);
-  completion_ms                         completing `--batch` clouds, per sampler.
+  completion_ms                         completing `--batch` clouds, per sampler (distilled: also
+                                        at 512 points).
 
   python benchmarks/perception_quality.py --run runs/perception --batch 4096 --out results.jsonl
   python benchmarks/perception_quality.py --weights default --views 8 --batch 64       # CPU, small
@@ -35,12 +38,40 @@ from tactful_jax.perception import (  # noqa: E402
     make_object_bank,
     sample_view,
 )
-from tactful_jax.perception.pretrained import load_pretrained, load_run_or_weights  # noqa: E402
+from tactful_jax.perception.pretrained import load_run_or_weights, load_sampler, weights_path  # noqa: E402
 from tactful_jax.sim.objects import HELD_OUT_OBJECTS, OBJECT_NAMES, PAPER_OBJECTS  # noqa: E402
 
 
 def load(args):
-    return load_run_or_weights(args.run) if args.run else load_pretrained(args.weights)
+    """(config, teacher params, sampler or None): a run/weights folder or shipped weights; the
+    distilled sampler from `--sampler-run` (a perception-distill run) or the weights' sampler/."""
+    from tactful_jax import checkpoints
+    from tactful_jax.config_utils import build_config
+    from tactful_jax.perception import sampler as sm
+
+    path = args.run or str(weights_path(args.weights))
+    config, params = load_run_or_weights(path)
+    if args.sampler_run:
+        scfg = build_config(sm.SamplerConfig, checkpoints.read_config(args.sampler_run))
+        _, state = checkpoints.restore_latest(args.sampler_run, sm.init_state(scfg, params))
+        return config, params, (scfg, state.ema_params)
+    return config, params, load_sampler(path, params)
+
+
+def samplers(config, params, sampler):
+    """[(method, perception config, params, steps)]: the teacher's DDIM in-loop and evaluation
+    samplers, and the distilled sampler in float32 and bfloat16 when there is one."""
+    out = [(f"loop_{config.loop_sampler_steps}", config, params, config.loop_sampler_steps),
+           (f"eval_{config.eval_sampler_steps}", config, params, config.eval_sampler_steps)]  # fmt: skip
+    if sampler is not None:
+        from tactful_jax.perception.sampler import merge
+
+        scfg, student = sampler
+        for dtype in ("float32", "bfloat16"):
+            net = dataclasses.replace(config.network, denoiser_dtype=dtype)
+            name = f"distilled_{scfg.student_steps}" + ("_bf16" if dtype == "bfloat16" else "")
+            out.append((name, dataclasses.replace(config, network=net), merge(params, student), scfg.student_steps))
+    return out
 
 
 def identification(config, params, names, library_names, views, steps, key):
@@ -77,45 +108,53 @@ def main():
     p = argparse.ArgumentParser()
     p.add_argument("--run", default="", help="training run or exported weights (default: shipped weights)")
     p.add_argument("--weights", default="default")
+    p.add_argument("--sampler-run", default="", help="a perception-distill run (default: the weights' sampler/)")
     p.add_argument("--views", type=int, default=256, help="views per object")
     p.add_argument("--batch", type=int, default=4096, help="clouds completed at once for completion_ms")
     p.add_argument("--skip", nargs="*", default=[], choices=["quality", "identification", "speed"])
+    p.add_argument("--methods", nargs="*", default=None, help="only these samplers (e.g. distilled_1 eval_64)")
     p.add_argument("--out", default=None)
     args = p.parse_args()
-    config, params = load(args)
+    config, params, sampler = load(args)
     weights = args.run or f"pretrained:{args.weights}"
     common = {"weights": weights, "out": args.out}
-    loop, ev = config.loop_sampler_steps, config.eval_sampler_steps
+    if args.sampler_run:
+        common["sampler"] = args.sampler_run
+    todo = [s for s in samplers(config, params, sampler) if args.methods is None or s[0] in args.methods]
     key = jax.random.PRNGKey(20261214)  # never the training stream (seeded by config.seed)
     if "quality" not in args.skip:
-        for steps in (loop, ev):
+        for i, (method, cfg, prm, steps) in enumerate(todo):
             for group, names in (("paper", PAPER_OBJECTS), ("held_out", HELD_OUT_OBJECTS)):
-                res = evaluate(config, params, key, names, args.views, steps, chunk=min(256, args.views))
+                res = evaluate(cfg, prm, key, names, args.views, steps, chunk=min(256, args.views))
                 for name, r in res.items():
                     f = {"object": name, "group": group, "views": args.views, "coverage": "0.2-0.5"}
                     emit("perception_quality", "completion_chamfer_m", r["completion_chamfer_m"], "m",
-                         method=f"{'loop' if steps == loop else 'eval'}_{steps}", std=r["completion_std_m"], **f,
-                         **common)  # fmt: skip
-                    if steps == loop:
+                         method=method, std=r["completion_std_m"], **f, **common)  # fmt: skip
+                    if i == 0:
                         emit("perception_quality", "raw_chamfer_m", r["raw_chamfer_m"], "m", method="raw",
                              std=r["raw_std_m"], **f, **common)  # fmt: skip
     if "identification" not in args.skip:
-        for library, names, lib_names in (("paper", PAPER_OBJECTS, PAPER_OBJECTS), ("all", OBJECT_NAMES, OBJECT_NAMES)):
-            res = identification(config, params, names, lib_names, args.views, ev, jax.random.fold_in(key, 7))
-            for name, r in res.items():
-                for method, acc in r.items():
-                    emit("perception_quality", "identification_accuracy", acc, "fraction", object=name,
-                         method=method, library=library, coverage=0.3, views=args.views, **common)  # fmt: skip
+        for method, cfg, prm, steps in todo:
+            if method.startswith("loop_"):
+                continue
+            for library, names in (("paper", PAPER_OBJECTS), ("all", OBJECT_NAMES)):
+                res = identification(cfg, prm, names, names, args.views, steps, jax.random.fold_in(key, 7))
+                for name, r in res.items():
+                    for kind, acc in r.items():
+                        emit("perception_quality", "identification_accuracy", acc, "fraction", object=name,
+                             method=method if kind == "completed" else "raw", library=library, coverage=0.3,
+                             views=args.views, **common)  # fmt: skip
     if "speed" not in args.skip:
         bank = make_object_bank(PAPER_OBJECTS, config.views.spacing_m)
         views = jax.jit(jax.vmap(lambda k: sample_view(k, bank, config.views)))(
             jax.random.split(key, args.batch))  # fmt: skip
-        for name, steps in (("loop", loop), ("eval", ev)):
-            fn = jax.jit(lambda pts, m, s=steps: complete(config.network, params, key, pts, m,
-                                                          config.completion_points, s))  # fmt: skip
-            first, t, _ = timed(fn, views.points, views.mask, repeats=5)
-            emit("perception_speed", "completion_ms", t * 1e3, "ms", batch=args.batch, method=f"{name}_{steps}",
-                 points=config.completion_points, compile_s=round(first, 2), **common)  # fmt: skip
+        for method, cfg, prm, steps in todo:
+            sizes = sorted({cfg.completion_points, 512} if method.startswith("distilled") else {cfg.completion_points})
+            for points in sizes:
+                fn = jax.jit(lambda pts, m, c=cfg, w=prm, s=steps, n=points: complete(c.network, w, key, pts, m, n, s))
+                first, t, _ = timed(fn, views.points, views.mask, repeats=5)
+                emit("perception_speed", "completion_ms", t * 1e3, "ms", batch=args.batch, method=method,
+                     points=points, compile_s=round(first, 2), **common)  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -5,7 +5,7 @@ from __future__ import annotations
 from tactful_jax.envs import BinSearchEnv, TaskConfig
 from tactful_jax.envs.rewards import RewardWeights
 from tactful_jax.perception.hooks import env_hooks
-from tactful_jax.perception.pretrained import DEFAULT_WEIGHTS, load_pretrained, load_weights
+from tactful_jax.perception.pretrained import DEFAULT_WEIGHTS, load_sampler, load_weights, weights_path
 
 
 def make_env(
@@ -16,9 +16,11 @@ def make_env(
 ) -> BinSearchEnv:
     """The TACTFUL env with the shipped perception weights `perception` (or a weights folder at
     `perception_path`); `perception=None` keeps the fixed placeholder embedding and raw clouds
-    (then `config.shape_completion` must be False)."""
+    (then `config.shape_completion` must be False). The completer is the folder's distilled
+    sampler when it ships one, else few-step DDIM."""
     if perception is None and perception_path is None:
         return BinSearchEnv(config, reward_weights)
-    pconfig, params = load_weights(perception_path) if perception_path else load_pretrained(perception)
-    hooks = env_hooks(pconfig, params)
+    path = perception_path or weights_path(perception)
+    pconfig, params = load_weights(path)
+    hooks = env_hooks(pconfig, params, sampler=load_sampler(path, params))
     return BinSearchEnv(config, reward_weights, embedder=hooks.embedder, completer=hooks.completer)

@@ -1,4 +1,5 @@
-"""`tactful perception-train | perception-eval | perception-export`: the completion model's jobs."""
+"""`tactful perception-train | perception-eval | perception-export | perception-distill |
+perception-export-sampler`: the completion model's jobs."""
 
 from __future__ import annotations
 
@@ -22,51 +23,51 @@ def _commit() -> str:
 
 
 def cmd_train(args) -> int:
-    import jax
-
     from tactful_jax import checkpoints
-    from tactful_jax.cli.config import load_config
     from tactful_jax.perception import PerceptionConfig, init_state, make_train_step
 
     out = Path(args.out)
+    config = _resumed_config(args, out, PerceptionConfig)
+    state = init_state(config)
     if args.resume:
-        from tactful_jax.config_utils import build_config
-
-        raw = checkpoints.read_config(out)
-        extra = json.loads(args.set) if args.set else {}
-        if set(extra) - {"steps"}:
-            raise ValueError(f"--resume takes only a new 'steps' in --set (the run's config is fixed), got {extra}")
-        raw.update(extra)
-        config = build_config(PerceptionConfig, raw)
-        step, state = checkpoints.restore_latest(out, init_state(config))
+        step, state = checkpoints.restore_latest(out, state)
         print(f"resumed {out} at step {step}", file=sys.stderr)
-    else:
-        if checkpoints.latest_step(out) is not None:
-            raise ValueError(f"{out} already holds checkpoints: pass --resume to continue, or another --out")
-        overrides = json.loads(args.set) if args.set else {}
-        config = load_config(args.config, overrides, cls=PerceptionConfig)
-        state = init_state(config)
+    train = make_train_step(config)
+    step, logs = _train_loop(args, out, config, state, lambda st, n: train(st, n), {})
+    print(json.dumps({"run": str(out), "steps": step, "final_loss": logs.get("loss", float("nan"))}))
+    return 0
+
+
+def _train_loop(args, out: Path, config, state, train, provenance: dict):
+    """Run `train(state, n) -> (state, logs)` to `config.steps` in chunks of `--log-every`: a JSON
+    log line per chunk, a checkpoint every `--checkpoint-every` steps, at the end and when
+    `--max-minutes` runs out. `logs` is the loss, or an array named by `args.log_names`."""
+    import jax
+
+    from tactful_jax import checkpoints
+
     total = config.steps
     chunk = max(1, min(args.log_every, total))
-    train = make_train_step(config)
     out.mkdir(parents=True, exist_ok=True)
     log = (out / "metrics.jsonl").open("a")
     t0, start = time.perf_counter(), int(state.step)
-    step = start
-    last_ckpt = start
-    loss = float("nan")
+    step, last_ckpt, rec = start, start, {}
     made = checkpoints.read_manifest(out)
-    provenance = {"commands": [*made.get("commands", []), " ".join(sys.argv)], "commit": _commit()}
+    commands = [*made.get("commands", []), " ".join(sys.argv)]
+    provenance = {**made, **provenance, "commands": commands, "commit": _commit()}
+    names = getattr(args, "log_names", ("loss",))
     while step < total:
         n = min(chunk, total - step)
-        state, loss = train(state, n)
+        state, logs = train(state, n)
         step = int(state.step)
         rate = (step - start) / (time.perf_counter() - t0)
-        rec = {"step": step, "loss": float(loss), "steps_per_s": round(rate, 3), "device": str(jax.devices()[0])}
+        values = [float(v) for v in jax.numpy.atleast_1d(logs)]
+        rec = {"step": step, **dict(zip(names, values, strict=True)), "steps_per_s": round(rate, 3),
+               "device": str(jax.devices()[0])}  # fmt: skip
         log.write(json.dumps(rec) + "\n")
         log.flush()
         eta = (total - step) / max(rate, 1e-9)
-        print(f"\r[{step}/{total}] loss {float(loss):.4f}  {rate:.2f} it/s  eta {eta:.0f}s", end="", file=sys.stderr)
+        print(f"\r[{step}/{total}] loss {values[0]:.4f}  {rate:.2f} it/s  eta {eta:.0f}s", end="", file=sys.stderr)
         out_of_time = args.max_minutes and time.perf_counter() - t0 > 60 * args.max_minutes
         if step - last_ckpt >= args.checkpoint_every or step == total or out_of_time:
             checkpoints.save(out, step, state, config, extra=provenance)
@@ -76,7 +77,71 @@ def cmd_train(args) -> int:
                   file=sys.stderr)  # fmt: skip
             break
     print(file=sys.stderr)
-    print(json.dumps({"run": str(out), "steps": step, "final_loss": float(loss)}))
+    return step, rec
+
+
+def _resumed_config(args, out: Path, cls):
+    """The run's own config (only `steps` may change on --resume) or a fresh one from --config."""
+    from tactful_jax import checkpoints
+    from tactful_jax.cli.config import load_config
+    from tactful_jax.config_utils import build_config
+
+    extra = json.loads(args.set) if args.set else {}
+    if args.resume:
+        raw = checkpoints.read_config(out)
+        if set(extra) - {"steps"}:
+            raise ValueError(f"--resume takes only a new 'steps' in --set (the run's config is fixed), got {extra}")
+        raw.update(extra)
+        return build_config(cls, raw)
+    if checkpoints.latest_step(out) is not None:
+        raise ValueError(f"{out} already holds checkpoints: pass --resume to continue, or another --out")
+    return load_config(args.config, extra, cls=cls)
+
+
+def cmd_distill(args) -> int:
+    import jax
+
+    from tactful_jax import checkpoints
+    from tactful_jax.perception import sampler as sm
+    from tactful_jax.perception.pretrained import load_run_or_weights, weights_path
+
+    out = Path(args.out)
+    config = _resumed_config(args, out, sm.SamplerConfig)
+    teacher_path = args.run or (checkpoints.read_manifest(out).get("teacher") if args.resume else None)
+    teacher_path = str(teacher_path or weights_path(args.weights))
+    pconfig, teacher = load_run_or_weights(teacher_path)
+    state = sm.init_state(config, teacher)
+    if args.resume:
+        step, state = checkpoints.restore_latest(out, state)
+        print(f"resumed {out} at step {step} (teacher {teacher_path})", file=sys.stderr)
+    t0 = time.perf_counter()
+    # The pairs are a pure function of (teacher, config): a resumed run regenerates the same bank.
+    pairs = jax.block_until_ready(sm.teacher_pairs(pconfig, teacher, config, jax.random.PRNGKey(config.seed + 7)))
+    print(f"{config.pairs} teacher pairs ({config.teacher_steps} DDIM steps) in {time.perf_counter() - t0:.1f}s",
+          file=sys.stderr)  # fmt: skip
+    train = sm.make_train_step(pconfig, config)
+    args.log_names = ("loss", "regression", "chamfer")
+    step, rec = _train_loop(args, out, config, state, lambda st, n: train(st, teacher, pairs, n),
+                            {"teacher": teacher_path})  # fmt: skip
+    print(json.dumps({"run": str(out), "steps": step, **{k: rec.get(k) for k in args.log_names}}))
+    return 0
+
+
+def cmd_export_sampler(args) -> int:
+    from tactful_jax import checkpoints
+    from tactful_jax.perception import sampler as sm
+    from tactful_jax.perception.pretrained import SAMPLER_DIR, load_weights
+
+    run, dest = Path(args.run), Path(args.out)
+    _, teacher = load_weights(dest)  # the sampler belongs to these weights: they must be there
+    from tactful_jax.config_utils import build_config
+
+    config = build_config(sm.SamplerConfig, checkpoints.read_config(run))
+    step, state = checkpoints.restore_latest(run, sm.init_state(config, teacher))
+    made = checkpoints.read_manifest(run)
+    manifest = {"trained_by": made, "steps": int(step), "exported_by": " ".join(sys.argv), "commit": _commit()}
+    checkpoints.save(dest / SAMPLER_DIR, step, state.ema_params, config, max_to_keep=1, extra=manifest)
+    print(json.dumps({"sampler": str(dest / SAMPLER_DIR), "steps": int(step)}))
     return 0
 
 
@@ -142,3 +207,19 @@ def add_parsers(sub, cache_arg) -> None:
     x.add_argument("--run", required=True)
     x.add_argument("--out", required=True)
     x.set_defaults(fn=cmd_export)
+    d = sub.add_parser("perception-distill", help="distil the many-step DDIM into the fast in-loop sampler")
+    d.add_argument("--config", default="sampler_smoke", help="named SamplerConfig in configs/ or a JSON path")
+    d.add_argument("--set", default="", help="JSON overrides, e.g. '{\"steps\": 100}'")
+    d.add_argument("--run", default="", help="teacher: a training run or weights folder (default: shipped weights)")
+    d.add_argument("--weights", default="default", help="teacher: shipped weights when --run is not given")
+    d.add_argument("--out", default="runs/sampler", help="run folder (checkpoints, config.json, metrics.jsonl)")
+    d.add_argument("--resume", action="store_true", help="continue the run in --out (same teacher)")
+    d.add_argument("--log-every", type=int, default=50, help="steps per jitted call and log line")
+    d.add_argument("--checkpoint-every", type=int, default=500)
+    d.add_argument("--max-minutes", type=float, default=0.0, help="stop (with a checkpoint) after this long")
+    cache_arg(d)
+    d.set_defaults(fn=cmd_distill)
+    xs = sub.add_parser("perception-export-sampler", help="put a distilled sampler into a weights folder")
+    xs.add_argument("--run", required=True, help="a perception-distill run")
+    xs.add_argument("--out", required=True, help="the teacher's weights folder (the sampler goes in its sampler/)")
+    xs.set_defaults(fn=cmd_export_sampler)

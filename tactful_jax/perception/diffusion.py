@@ -45,10 +45,16 @@ def ddim_sample(
     model: CompletionModel, params, key: jax.Array, features: jax.Array, num_points: int, steps: int
 ) -> jax.Array:
     """Deterministic DDIM from pure noise: features [..., C] -> normalised cloud [..., num_points, 3]."""
+    x = jax.random.normal(key, (*features.shape[:-1], num_points, 3))
+    return ddim_from(model, params, x, features, steps)
+
+
+def ddim_from(model: CompletionModel, params, x: jax.Array, features: jax.Array, steps: int) -> jax.Array:
+    """`steps` deterministic DDIM steps on an even grid from t = 1 down to 0, starting at the noise
+    x [..., G, 3]. Differentiable in `params` (the sampler distillation trains through it)."""
     if steps < 1:
         raise ValueError(f"sampler steps must be >= 1, got {steps}")
     batch = features.shape[:-1]
-    x = jax.random.normal(key, (*batch, num_points, 3))
     grid = jnp.linspace(1.0, 0.0, steps + 1)
 
     def body(x, ts):

@@ -40,8 +40,15 @@ class NetworkConfig:
     time_features: int = 64
     scale_m: float = 0.1
     """Normalisation scale (metres per unit)."""
+    denoiser_dtype: str = "float32"
+    """Compute dtype of the denoiser's dense layers ("float32" or "bfloat16"; parameters stay
+    float32, so one set of weights serves both). The denoiser runs on every completed point at
+    every sampler step: at 4096 scenes x 1024 points it is memory-bound, and bfloat16 halves the
+    traffic. Normalised coordinates are O(1), so bfloat16's 8-bit mantissa costs ~0.4 mm."""
 
     def __post_init__(self):
+        if self.denoiser_dtype not in ("float32", "bfloat16"):
+            raise ValueError(f"denoiser_dtype must be 'float32' or 'bfloat16', got {self.denoiser_dtype!r}")
         if not self.encoder_widths or min(self.encoder_widths) < 1:
             raise ValueError(f"encoder_widths must be non-empty positive ints, got {self.encoder_widths}")
         if self.denoiser_width < 1 or self.denoiser_blocks < 1 or self.time_features < 2 or self.scale_m <= 0:
@@ -97,22 +104,27 @@ class Denoiser(nn.Module):
     width: int
     blocks: int
     time_features: int
+    dtype: str = "float32"
 
     @nn.compact
     def __call__(self, x_t: jax.Array, t: jax.Array, cond: jax.Array) -> jax.Array:
+        dt = jnp.dtype(self.dtype)
+        dense = lambda n, name, **kw: nn.Dense(n, dtype=dt, name=name, **kw)  # noqa: E731
+        norm = lambda name, **kw: nn.LayerNorm(dtype=dt, name=name, **kw)  # noqa: E731
         temb = time_embedding(t, self.time_features)
         c = nn.Dense(self.width, name="cond_in")(jnp.concatenate([cond, temb], axis=-1))
         c = nn.Dense(self.width, name="cond_hidden")(nn.gelu(c))
-        h = nn.Dense(self.width, name="points_in")(x_t)
+        h = dense(self.width, "points_in")(x_t)
         for i in range(self.blocks):
             pooled = jnp.max(h, axis=-2)
             film = nn.Dense(2 * self.width, name=f"film_{i}")(nn.gelu(jnp.concatenate([c, pooled], axis=-1)))
-            scale, shift = jnp.split(film[..., None, :], 2, axis=-1)
-            y = nn.LayerNorm(use_scale=False, use_bias=False, name=f"norm_{i}")(h) * (1 + scale) + shift
-            y = nn.Dense(self.width, name=f"mlp_{i}_a")(nn.gelu(y))
-            h = h + nn.Dense(self.width, name=f"mlp_{i}_b")(nn.gelu(y))
-        out = nn.LayerNorm(name="norm_out")(h)
-        return nn.Dense(3, kernel_init=nn.initializers.zeros, name="points_out")(nn.gelu(out))
+            scale, shift = jnp.split(film[..., None, :].astype(dt), 2, axis=-1)
+            y = norm(f"norm_{i}", use_scale=False, use_bias=False)(h) * (1 + scale) + shift
+            y = dense(self.width, f"mlp_{i}_a")(nn.gelu(y))
+            h = h + dense(self.width, f"mlp_{i}_b")(nn.gelu(y))
+        out = norm("norm_out")(h)
+        out = dense(3, "points_out", kernel_init=nn.initializers.zeros)(nn.gelu(out))
+        return out.astype(jnp.float32)
 
 
 class CompletionModel(nn.Module):
@@ -122,7 +134,8 @@ class CompletionModel(nn.Module):
 
     def setup(self):
         self.encoder = PointEncoder(self.config.encoder_widths)
-        self.denoiser = Denoiser(self.config.denoiser_width, self.config.denoiser_blocks, self.config.time_features)
+        cfg = self.config
+        self.denoiser = Denoiser(cfg.denoiser_width, cfg.denoiser_blocks, cfg.time_features, cfg.denoiser_dtype)
 
     def encode(self, x: jax.Array, mask: jax.Array) -> jax.Array:
         return self.encoder(x, mask)

@@ -3,6 +3,8 @@
 A weights folder holds `config.json` (the `PerceptionConfig` it was trained with),
 `manifest.json` (the command and commit that made it, its training steps) and `checkpoints/`
 with the EMA parameters (orbax). `tactful perception-export` writes one from a training run.
+It may also hold `sampler/`, a distilled in-loop sampler for these weights (`SamplerConfig`,
+manifest and the student denoiser's EMA parameters; `tactful perception-export-sampler`).
 """
 
 from __future__ import annotations
@@ -31,11 +33,32 @@ def load_weights(path: str | Path) -> tuple[PerceptionConfig, dict]:
     return config, params
 
 
-def load_pretrained(name: str = DEFAULT_WEIGHTS) -> tuple[PerceptionConfig, dict]:
-    """The shipped weights called `name`."""
+SAMPLER_DIR = "sampler"
+
+
+def load_sampler(path: str | Path, teacher: dict):
+    """(SamplerConfig, student params) of the distilled sampler in weights folder `path`, or None
+    when it has none. `teacher` (the folder's params) is the template of the student's tree."""
+    from tactful_jax.perception.sampler import SamplerConfig, student_subtree
+
+    folder = Path(path) / SAMPLER_DIR
+    if not (folder / "config.json").is_file():
+        return None
+    config = build_config(SamplerConfig, checkpoints.read_config(folder))
+    _, params = checkpoints.restore_latest(folder, student_subtree(teacher))
+    return config, params
+
+
+def weights_path(name: str = DEFAULT_WEIGHTS) -> Path:
+    """The folder of the shipped weights called `name`."""
     if name not in available():
         raise checkpoints.CheckpointError(f"no shipped perception weights {name!r}; available: {available()}")
-    return load_weights(PRETRAINED_DIR / name)
+    return PRETRAINED_DIR / name
+
+
+def load_pretrained(name: str = DEFAULT_WEIGHTS) -> tuple[PerceptionConfig, dict]:
+    """The shipped weights called `name`."""
+    return load_weights(weights_path(name))
 
 
 def manifest(path: str | Path) -> dict:
