@@ -42,9 +42,10 @@ def test_merge_swaps_only_the_denoiser(smoke):
     _, params = smoke
     student = jax.tree.map(lambda a: a + 1.0, sm.student_subtree(params))
     merged = sm.merge(params, student)
-    for a, b in zip(jax.tree.leaves(merged["params"]["encoder"]), jax.tree.leaves(params["params"]["encoder"])):
+    leaves = lambda tree, part: jax.tree.leaves(tree["params"][part])  # noqa: E731
+    for a, b in zip(leaves(merged, "encoder"), leaves(params, "encoder"), strict=True):
         np.testing.assert_array_equal(a, b)
-    for a, b in zip(jax.tree.leaves(merged["params"]["denoiser"]), jax.tree.leaves(params["params"]["denoiser"])):
+    for a, b in zip(leaves(merged, "denoiser"), leaves(params, "denoiser"), strict=True):
         np.testing.assert_allclose(a, b + 1.0)
     with pytest.raises(ValueError, match="denoiser"):
         sm.merge(params, params)
@@ -127,8 +128,8 @@ def test_distill_cli_resumes_exactly_and_ships_the_sampler_the_env_runs(tmp_path
 
 def test_perception_train_cli_resumes_and_refuses_to_overwrite(tmp_path):
     out = tmp_path / "run"
-    tiny = {"steps": 2, "batch_size": 2, "warmup_steps": 1, "views": {"partial_points": 32, "gt_points": 32},
-            "network": {"encoder_widths": [8], "denoiser_width": 8, "denoiser_blocks": 1, "time_features": 4}}  # fmt: skip
+    net = {"encoder_widths": [8], "denoiser_width": 8, "denoiser_blocks": 1, "time_features": 4}
+    tiny = {"steps": 2, "batch_size": 2, "warmup_steps": 1, "views": {"partial_points": 32, "gt_points": 32}, "network": net}
     base = ["perception-train", "--out", str(out), "--log-every", "1", "--cache-dir", ""]
     assert main([*base, "--set", json.dumps(tiny)]) == 0
     assert main([*base, "--set", json.dumps(tiny)]) == 2
