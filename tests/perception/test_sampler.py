@@ -129,7 +129,8 @@ def test_distill_cli_resumes_exactly_and_ships_the_sampler_the_env_runs(tmp_path
 def test_perception_train_cli_resumes_and_refuses_to_overwrite(tmp_path):
     out = tmp_path / "run"
     net = {"encoder_widths": [8], "denoiser_width": 8, "denoiser_blocks": 1, "time_features": 4}
-    tiny = {"steps": 2, "batch_size": 2, "warmup_steps": 1, "views": {"partial_points": 32, "gt_points": 32}, "network": net}
+    views = {"partial_points": 32, "gt_points": 32}
+    tiny = {"steps": 2, "batch_size": 2, "warmup_steps": 1, "views": views, "network": net}
     base = ["perception-train", "--out", str(out), "--log-every", "1", "--cache-dir", ""]
     assert main([*base, "--set", json.dumps(tiny)]) == 0
     assert main([*base, "--set", json.dumps(tiny)]) == 2
