@@ -20,6 +20,9 @@ for what in "$@"; do
     task) timeout 330 python3 benchmarks/task_speed.py --config paper --batch 1024 4096 8192 --out "$OUT/task_speed.jsonl" ;;
     train) timeout 420 python3 benchmarks/train_speed.py --config experiment_paper --updates 3 \
         --out "$OUT/train_speed.jsonl" ;;
+    heuristic) timeout 420 python3 benchmarks/task_quality.py --run heuristic --config experiment_paper --envs 768 \
+        --steps 2000 --eval-out /tmp/eval --out "$OUT/task_quality.jsonl"
+        cp /tmp/eval/eval_heuristic.json /tmp/eval/chamfer_heuristic.png "$OUT/" ;;
     taxel) timeout 80 python3 benchmarks/taxel_speed.py --batch 4096 --out "$OUT/taxel_speed.jsonl" ;;
   esac
 done

@@ -1,0 +1,56 @@
+"""Table I rows: per target object, success rate, Chamfer-L2 mean and std, Init delta, for one
+method (the heuristic, a BC folder or a PPO run), from `tactful eval`.
+
+  python benchmarks/task_quality.py --run heuristic --config experiment_paper --envs 768 --steps 2000 --out r.jsonl
+  python benchmarks/task_quality.py --run heuristic --config experiment_smoke --envs 4 --steps 20      # CPU
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import tempfile
+import time
+
+sys.path.insert(0, os.path.dirname(__file__))
+
+from _common import emit  # noqa: E402
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--run", default="heuristic", help="'heuristic', a BC folder or a training run")
+    ap.add_argument("--method", default="ours", help="label of a run (heuristic labels itself)")
+    ap.add_argument("--config", default="experiment_smoke")
+    ap.add_argument("--set", default="", help="JSON overrides of the experiment config")
+    ap.add_argument("--envs", type=int, default=0)
+    ap.add_argument("--steps", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=123)
+    ap.add_argument("--eval-out", default="", help="keep eval's tables and plots here (default: a temporary folder)")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    from tactful_jax.cli.main import main as tactful
+
+    folder = args.eval_out or tempfile.mkdtemp(prefix="eval_")
+    cmd = ["eval", "--run", args.run, "--method", args.method, "--config", args.config, "--envs", str(args.envs),
+           "--steps", str(args.steps), "--seed", str(args.seed), "--out", folder]  # fmt: skip
+    if args.set:
+        cmd += ["--set", args.set]
+    t0 = time.perf_counter()
+    if tactful(cmd) != 0:
+        raise SystemExit("eval failed")
+    minutes = round((time.perf_counter() - t0) / 60, 2)
+    (path,) = [p for p in os.listdir(folder) if p.startswith("eval_") and p.endswith(".json")]
+    for r in json.load(open(os.path.join(folder, path))):
+        fields = dict(method=r["method"], object=r["object"], batch=r["episodes"], config=args.config,
+                      steps=args.steps or None, seed=args.seed, eval_minutes=minutes, set=args.set or None)  # fmt: skip
+        emit("task_quality", "success_rate", r["success_rate"], "fraction", args.out, **fields)
+        emit("task_quality", "chamfer_m", r["chamfer_m"], "m", args.out, std=r["chamfer_std_m"], **fields)
+        emit("task_quality", "init_distance_m", r["init_distance_m"], "m", args.out, **fields)
+        emit("task_quality", "failure_rate", r["failure_rate"], "fraction", args.out, **fields)
+
+
+if __name__ == "__main__":
+    main()
