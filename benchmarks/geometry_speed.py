@@ -89,6 +89,20 @@ def main() -> None:
             emit("geometry_speed", "chamfer_ms", None, "ms", args.out, batch=b, points=n, method=method,
                  error=type(e).__name__ + ": " + str(e)[:160])  # fmt: skip
 
+    # Voxels before the point buffer: the naive insert's sequential scan is the slow one, so a
+    # time-boxed GPU slot still measures the voxels (it did not, once).
+    spec = VoxelGridSpec(lower_m=(0.45, -0.2, 0.0), upper_m=(0.95, 0.2, 0.3), resolution_m=0.01)
+    grids = jax.vmap(lambda _: make_voxel_grid(spec))(jnp.arange(b))
+    ee = jax.random.uniform(kv, (b, 3), minval=jnp.array([0.45, -0.2, 0.0]), maxval=jnp.array([0.95, 0.2, 0.3]))
+    voxel = {
+        "indexed": jax.jit(jax.vmap(lambda g, x: mark_voxels(spec, g, x[None]))),
+        "naive": jax.jit(jax.vmap(lambda g, x: naive_voxels(spec, g.visited, x))),
+    }
+    for method, fn in voxel.items():
+        _, t, _ = timed(fn, grids, ee, repeats=5)
+        emit("geometry_speed", "voxel_update_ms", round(t * 1e3, 3), "ms", args.out, batch=b,
+             voxels=spec.num_voxels, method=method)  # fmt: skip
+
     # Point buffer: capacity n, half full, K candidates per scene (a step's active taxels).
     k = args.candidates
     # (filled directly: inserting n/2 points at once would build [B, n/2, n/2] pair distances)
@@ -105,18 +119,6 @@ def main() -> None:
         _, t, _ = timed(fn, buf, cand, cmask, repeats=5)
         emit("geometry_speed", "point_insert_ms", round(t * 1e3, 3), "ms", args.out, batch=b, capacity=n,
              candidates=k, method=method)  # fmt: skip
-
-    spec = VoxelGridSpec(lower_m=(0.45, -0.2, 0.0), upper_m=(0.95, 0.2, 0.3), resolution_m=0.01)
-    grids = jax.vmap(lambda _: make_voxel_grid(spec))(jnp.arange(b))
-    ee = jax.random.uniform(kv, (b, 3), minval=jnp.array([0.45, -0.2, 0.0]), maxval=jnp.array([0.95, 0.2, 0.3]))
-    voxel = {
-        "indexed": jax.jit(jax.vmap(lambda g, x: mark_voxels(spec, g, x[None]))),
-        "naive": jax.jit(jax.vmap(lambda g, x: naive_voxels(spec, g.visited, x))),
-    }
-    for method, fn in voxel.items():
-        _, t, _ = timed(fn, grids, ee, repeats=5)
-        emit("geometry_speed", "voxel_update_ms", round(t * 1e3, 3), "ms", args.out, batch=b,
-             voxels=spec.num_voxels, method=method)  # fmt: skip
 
 
 if __name__ == "__main__":
