@@ -16,8 +16,9 @@ for what in "$@"; do
     depth) TACTFUL_OUT="$OUT/chain_depth_ops.jsonl" timeout 40 python3 benchmarks/chain_depth_ops.py 4 6 9 12 ;;
     variants) for v in "--iterations 2" "--iterations 2 --ls-iterations 4 --max-contact-points 32" "--max-geom-pairs 12"; do
         timeout 150 python3 benchmarks/scene_speed.py --batch 4096 --repeats 10 --skip-control $v --out "$OUT/scene_speed.jsonl"; done ;;
-    geometry) timeout 240 python3 benchmarks/geometry_speed.py --batch 4096 --points 2048 --out "$OUT/geometry_speed.jsonl" ;;
-    task) timeout 330 python3 benchmarks/task_speed.py --config paper --batch 1024 4096 8192 --out "$OUT/task_speed.jsonl" ;;
+    geometry) timeout ${GEOMETRY_S:-240} python3 benchmarks/geometry_speed.py --batch 4096 --points 2048 --out "$OUT/geometry_speed.jsonl" ;;
+    task) timeout ${TASK_S:-330} python3 benchmarks/task_speed.py --config paper --batch ${TASK_BATCHES:-1024 4096 8192} \
+        --out "$OUT/task_speed.jsonl" ;;
     train) timeout 420 python3 benchmarks/train_speed.py --config experiment_paper --updates 3 \
         --out "$OUT/train_speed.jsonl" ;;
     heuristic) timeout 420 python3 benchmarks/task_quality.py --run heuristic --config experiment_paper --envs 768 \

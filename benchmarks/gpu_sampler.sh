@@ -14,8 +14,8 @@ $run perception-distill --config sampler --weights default --out runs/sampler --
 cp runs/sampler/metrics.jsonl "$OUT/sampler_train_metrics.jsonl"
 rm -rf /tmp/w && cp -r tactful_jax/perception/pretrained/default /tmp/w
 $run perception-export-sampler --run runs/sampler --out /tmp/w && tar czf "$OUT/sampler.tgz" -C /tmp/w sampler
-timeout 300 python3 benchmarks/perception_quality.py --weights default --sampler-run runs/sampler --views "$VIEWS" \
-  --batch 4096 --out "$OUT/perception_quality.jsonl"
+timeout ${QUALITY_S:-300} python3 benchmarks/perception_quality.py --weights default --sampler-run runs/sampler \
+  --views "$VIEWS" --batch 4096 --skip ${QUALITY_SKIP:-} --out "$OUT/perception_quality.jsonl"
 shift 2 2>/dev/null || shift $#
 [ $# -gt 0 ] && bash benchmarks/gpu_run.sh "$@"
 exit 0
