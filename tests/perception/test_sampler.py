@@ -138,3 +138,13 @@ def test_perception_train_cli_resumes_and_refuses_to_overwrite(tmp_path):
     assert main([*base, "--resume", "--set", '{"batch_size": 3}']) == 2
     logs = [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in logs] == [1, 2, 3] and all(np.isfinite(r["loss"]) for r in logs)
+
+
+def test_the_default_weights_ship_a_distilled_sampler_with_its_provenance():
+    config, params = load_pretrained("default")
+    scfg, student = load_sampler(weights_path("default"), params)
+    assert scfg.student_steps == 1
+    made = json.loads((weights_path("default") / "sampler" / "manifest.json").read_text())
+    assert "perception-distill" in " ".join(made["trained_by"]["commands"]) and made["steps"] > 0
+    shapes = jax.tree.map(jnp.shape, sm.student_subtree(params))
+    assert jax.tree.map(jnp.shape, student) == shapes
