@@ -21,7 +21,9 @@ for what in "$@"; do
         --out "$OUT/task_speed.jsonl" ;;
     train) timeout 420 python3 benchmarks/train_speed.py --config experiment_paper --updates 3 \
         --out "$OUT/train_speed.jsonl" ;;
-    heuristic) timeout 420 python3 benchmarks/task_quality.py --run heuristic --config experiment_paper --envs 768 \
+    pspeed) timeout ${PSPEED_S:-150} python3 benchmarks/perception_quality.py --weights default --skip quality identification \
+        --batch 4096 --out "$OUT/perception_quality.jsonl" ;;
+    heuristic) timeout ${HEURISTIC_S:-420} python3 benchmarks/task_quality.py --run heuristic --config experiment_paper --envs 768 \
         --steps 2000 --eval-out /tmp/eval --out "$OUT/task_quality.jsonl"
         cp /tmp/eval/eval_heuristic.json /tmp/eval/chamfer_heuristic.png "$OUT/" ;;
     taxel) timeout 80 python3 benchmarks/taxel_speed.py --batch 4096 --out "$OUT/taxel_speed.jsonl" ;;
