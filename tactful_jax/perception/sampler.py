@@ -30,6 +30,7 @@ import optax
 from flax import struct
 
 from tactful_jax.geometry import chamfer_distance
+from tactful_jax.perception import train
 from tactful_jax.perception.data import ObjectBank, make_object_bank, sample_views
 from tactful_jax.perception.diffusion import ddim_from
 from tactful_jax.perception.networks import CompletionModel, normalise
@@ -143,11 +144,9 @@ def distill_loss(perception: PerceptionConfig, config: SamplerConfig, teacher: d
 
 
 def make_optimizer(config: SamplerConfig) -> optax.GradientTransformation:
-    schedule = optax.warmup_cosine_decay_schedule(
-        0.0, config.learning_rate, max(config.warmup_steps, 1), max(config.steps, config.warmup_steps + 1)
-    )
-    adamw = optax.adamw(schedule, weight_decay=config.weight_decay)
-    return optax.chain(optax.clip_by_global_norm(config.grad_clip), adamw)
+    """The completion model's optimiser (warm-up, cosine decay, clipped AdamW) with this config's
+    learning rate, schedule, decay and clipping."""
+    return train.make_optimizer(config)
 
 
 def init_state(config: SamplerConfig, teacher: dict) -> SamplerState:
