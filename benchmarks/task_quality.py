@@ -49,7 +49,9 @@ def main() -> None:
         emit("task_quality", "success_rate", r["success_rate"], "fraction", args.out, **fields)
         emit("task_quality", "chamfer_m", r["chamfer_m"], "m", args.out, std=r["chamfer_std_m"], **fields)
         emit("task_quality", "init_distance_m", r["init_distance_m"], "m", args.out, **fields)
-        emit("task_quality", "failure_rate", r["failure_rate"], "fraction", args.out, **fields)
+        emit("task_quality", "failure_rate", r["failure_rate"], "fraction", args.out,
+             misidentified_rate=r["misidentified_rate"], safety_rate=r["safety_rate"], **fields)  # fmt: skip
+        emit("task_quality", "episode_steps", r["steps_mean"], "steps", args.out, **fields)
 
 
 if __name__ == "__main__":

@@ -32,6 +32,8 @@ class EpisodeResults:
     steps: jax.Array
     points: jax.Array
     chamfer_curve: np.ndarray | None = None  # [num_envs, T] target Chamfer per step (NaN: no points / done)
+    misidentified: jax.Array | None = None  # a distractor identified with confidence (part of failure)
+    safety: jax.Array | None = None  # a safety violation ended it (part of failure)
 
 
 @struct.dataclass
@@ -132,6 +134,8 @@ def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.
         steps=np.asarray(m["steps"]),
         points=np.asarray(m["points"]),
         chamfer_curve=np.stack(curve, axis=1) if curve else np.zeros((num_envs, 0)),
+        misidentified=np.asarray(m["failure_misidentified"]),
+        safety=np.asarray(m["failure_safety"]),
     )
     if not record:
         return results, None

@@ -302,6 +302,9 @@ def evaluation_table(env, results, method: str) -> list[dict]:
             "chamfer_m": float(ch.mean()) if len(ch) else None, "chamfer_std_m": float(ch.std()) if len(ch) else None,
             "init_distance_m": float(results.init_distance_m[sel].mean()),
             "failure_rate": float(results.failure[sel].mean()),
+            "misidentified_rate": float(results.misidentified[sel].mean()),
+            "safety_rate": float(results.safety[sel].mean()),
+            "steps_mean": float(results.steps[sel].mean()),
         })  # fmt: skip
     return rows
 
