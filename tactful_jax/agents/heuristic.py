@@ -59,6 +59,12 @@ class HeuristicConfig:
     backoff_threshold: float = 1.01
     """A taxel above this fraction of full scale means pressing too hard: retreat straight up for
     the step (above 1: off). `make_heuristic` sets 0.3, well below the 40 N link-force limit."""
+    low_speed: float = 1.0
+    """Fraction of the largest step used below the walls' top (inside the bin): an arm driven at
+    full speed into an object sees a one-step force spike well past the safety limit before any
+    taxel reading can trigger the retreat. `make_heuristic` sets 0.4."""
+    touch_speed: float = 1.0
+    """Fraction of the largest step while a taxel reads contact. `make_heuristic` sets 0.25."""
     contact_threshold: float = 0.02
     explore_steps: int = 120
     probes: int = 6
@@ -157,7 +163,9 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     travel_z = config.wall_height_m + config.travel_clearance_m + config.tip_offset_m
     target = target.at[2].set(jnp.where(far, jnp.maximum(target[2], travel_z), target[2]))
     step = (target - ee) / config.max_translation_m
-    translate = jnp.clip(step, -1.0, 1.0)
+    low = ee[2] < config.wall_height_m + config.tip_offset_m
+    speed = jnp.where(touching, config.touch_speed, jnp.where(low, config.low_speed, 1.0))
+    translate = jnp.clip(step, -speed, speed)
     pressing = jnp.max(taxels) > config.backoff_threshold
     translate = jnp.where(pressing, jnp.array([0.0, 0.0, 1.0]), translate)
 
@@ -200,4 +208,6 @@ def make_heuristic(env) -> HeuristicConfig:
         probe_heights_m=(0.02, 0.05),
         travel_clearance_m=0.05,
         backoff_threshold=0.3,
+        low_speed=0.4,
+        touch_speed=0.25,
     )

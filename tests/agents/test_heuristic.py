@@ -124,3 +124,23 @@ def test_sweeps_low_inside_the_bin_and_backs_off_when_pressing():
     np.testing.assert_allclose(np.asarray(a[:3]), [0.0, 0.0, 1.0])
     a, _ = h.act(cfg, h.init_state(cfg), _obs(far_along_row, touch=0.1))  # a light touch: explore it
     assert abs(float(a[0])) > 0.5  # off to its first probe, not straight up
+
+
+def test_moves_slowly_inside_the_bin_and_slower_while_touching():
+    """A full-speed step into an object gave one-step link-force spikes of 43-125 N (limit 40 N)
+    before any taxel could trigger the retreat: below the walls' top the step is capped at
+    `low_speed`, and at `touch_speed` while a taxel reads contact; above the walls it is full."""
+    import dataclasses
+
+    cfg = dataclasses.replace(CFG, bin_lower_m=(0.45, -0.2), bin_upper_m=(0.95, 0.2), low_speed=0.4,
+                              touch_speed=0.25, backoff_threshold=0.3)  # fmt: skip
+    wp = h.raster(cfg)
+    low = wp[0] + np.array([0.3, 0.0, 0.0])  # inside the bin, at sweep height, far from the waypoint
+    a, _ = h.act(cfg, h.init_state(cfg), _obs(low))
+    np.testing.assert_allclose(float(a[0]), -0.4, atol=1e-6)
+    s = h.init_state(cfg)
+    a, s = h.act(cfg, s, _obs(low, touch=0.1))  # contact: explore, at touch speed
+    assert int(s.phase) == h.EXPLORE and 0.2 < float(jnp.max(jnp.abs(a[:3]))) <= 0.25 + 1e-6
+    high = np.array([0.40, 0.25, cfg.wall_height_m + cfg.tip_offset_m + 0.05])  # above the walls
+    a, _ = h.act(cfg, h.init_state(cfg), _obs(high))
+    assert float(jnp.max(jnp.abs(a[:3]))) == 1.0
