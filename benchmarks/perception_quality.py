@@ -45,15 +45,12 @@ from tactful_jax.sim.objects import HELD_OUT_OBJECTS, OBJECT_NAMES, PAPER_OBJECT
 def load(args):
     """(config, teacher params, sampler or None): a run/weights folder or shipped weights; the
     distilled sampler from `--sampler-run` (a perception-distill run) or the weights' sampler/."""
-    from tactful_jax import checkpoints
-    from tactful_jax.config_utils import build_config
     from tactful_jax.perception import sampler as sm
 
     path = args.run or str(weights_path(args.weights))
     config, params = load_run_or_weights(path)
     if args.sampler_run:
-        scfg = build_config(sm.SamplerConfig, checkpoints.read_config(args.sampler_run))
-        _, state = checkpoints.restore_latest(args.sampler_run, sm.init_state(scfg, params))
+        scfg, _, state = sm.load_run(args.sampler_run, params)
         return config, params, (scfg, state.ema_params)
     return config, params, load_sampler(path, params)
 

@@ -38,10 +38,10 @@ def cmd_train(args) -> int:
     return 0
 
 
-def _train_loop(args, out: Path, config, state, train, provenance: dict):
+def _train_loop(args, out: Path, config, state, train, provenance: dict, names: tuple[str, ...] = ("loss",)):
     """Run `train(state, n) -> (state, logs)` to `config.steps` in chunks of `--log-every`: a JSON
     log line per chunk, a checkpoint every `--checkpoint-every` steps, at the end and when
-    `--max-minutes` runs out. `logs` is the loss, or an array named by `args.log_names`."""
+    `--max-minutes` runs out. `logs` holds one value per name in `names`."""
     import jax
 
     from tactful_jax import checkpoints
@@ -55,7 +55,6 @@ def _train_loop(args, out: Path, config, state, train, provenance: dict):
     made = checkpoints.read_manifest(out)
     commands = [*made.get("commands", []), " ".join(sys.argv)]
     provenance = {**made, **provenance, "commands": commands, "commit": _commit()}
-    names = getattr(args, "log_names", ("loss",))
     while step < total:
         n = min(chunk, total - step)
         state, logs = train(state, n)
@@ -120,10 +119,10 @@ def cmd_distill(args) -> int:
     print(f"{config.pairs} teacher pairs ({config.teacher_steps} DDIM steps) in {time.perf_counter() - t0:.1f}s",
           file=sys.stderr)  # fmt: skip
     train = sm.make_train_step(pconfig, config)
-    args.log_names = ("loss", "regression", "chamfer")
+    names = ("loss", "regression", "chamfer")
     step, rec = _train_loop(args, out, config, state, lambda st, n: train(st, teacher, pairs, n),
-                            {"teacher": teacher_path})  # fmt: skip
-    print(json.dumps({"run": str(out), "steps": step, **{k: rec.get(k) for k in args.log_names}}))
+                            {"teacher": teacher_path}, names)  # fmt: skip
+    print(json.dumps({"run": str(out), "steps": step, **{k: rec.get(k) for k in names}}))
     return 0
 
 
@@ -134,10 +133,7 @@ def cmd_export_sampler(args) -> int:
 
     run, dest = Path(args.run), Path(args.out)
     _, teacher = load_weights(dest)  # the sampler belongs to these weights: they must be there
-    from tactful_jax.config_utils import build_config
-
-    config = build_config(sm.SamplerConfig, checkpoints.read_config(run))
-    step, state = checkpoints.restore_latest(run, sm.init_state(config, teacher))
+    config, step, state = sm.load_run(run, teacher)
     made = checkpoints.read_manifest(run)
     manifest = {"trained_by": made, "steps": int(step), "exported_by": " ".join(sys.argv), "commit": _commit()}
     checkpoints.save(dest / SAMPLER_DIR, step, state.ema_params, config, max_to_keep=1, extra=manifest)

@@ -29,6 +29,14 @@ GLOBAL_SIZE = 1024
 LOCAL_SIZE = 60
 
 
+DENOISER_DTYPES = ("float32", "bfloat16")
+
+
+def check_denoiser_dtype(dtype: str) -> None:
+    if dtype not in DENOISER_DTYPES:
+        raise ValueError(f"denoiser_dtype must be one of {DENOISER_DTYPES}, got {dtype!r}")
+
+
 @dataclasses.dataclass(frozen=True)
 class NetworkConfig:
     """Sizes of the perception networks (tiny for CPU tests, larger for the GPU)."""
@@ -47,8 +55,7 @@ class NetworkConfig:
     traffic. Normalised coordinates are O(1), so bfloat16's 8-bit mantissa costs ~0.4 mm."""
 
     def __post_init__(self):
-        if self.denoiser_dtype not in ("float32", "bfloat16"):
-            raise ValueError(f"denoiser_dtype must be 'float32' or 'bfloat16', got {self.denoiser_dtype!r}")
+        check_denoiser_dtype(self.denoiser_dtype)
         if not self.encoder_widths or min(self.encoder_widths) < 1:
             raise ValueError(f"encoder_widths must be non-empty positive ints, got {self.encoder_widths}")
         if self.denoiser_width < 1 or self.denoiser_blocks < 1 or self.time_features < 2 or self.scale_m <= 0:

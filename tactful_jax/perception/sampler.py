@@ -5,8 +5,9 @@ Chamfer), and the many-step sampler is far too slow for the RL loop. Knowledge d
 (Luhman & Luhman 2021) closes the gap: deterministic DDIM is a function noise -> cloud, so a
 student can regress it. Here:
 
-- A fixed bank of teacher pairs is drawn once: a partial view (normalised, masked), its truth,
-  the noise z [G, 3] and the teacher's `teacher_steps` DDIM sample x0(z) from that noise.
+- A fixed bank of teacher pairs is drawn once: a partial view's encoder features (the encoder is
+  frozen, so they are computed once, not at every training step), its normalised truth, the
+  noise z [G, 3] and the teacher's `teacher_steps` DDIM sample x0(z) from that noise.
 - The student is the completion model's own denoiser, initialised from the teacher, run for
   `student_steps` DDIM steps from the same z (the whole chain is differentiated). Its loss is the
   mean squared error to x0(z) (point i of the student's cloud to point i of the teacher's) plus
@@ -33,7 +34,7 @@ from tactful_jax.geometry import chamfer_distance
 from tactful_jax.perception import train
 from tactful_jax.perception.data import ObjectBank, make_object_bank, sample_views
 from tactful_jax.perception.diffusion import ddim_from
-from tactful_jax.perception.networks import CompletionModel, normalise
+from tactful_jax.perception.networks import CompletionModel, check_denoiser_dtype, normalise
 from tactful_jax.perception.train import PerceptionConfig
 
 
@@ -63,8 +64,7 @@ class SamplerConfig:
     """Compute dtype of the student when it runs in the env (see `NetworkConfig.denoiser_dtype`)."""
 
     def __post_init__(self):
-        if self.denoiser_dtype not in ("float32", "bfloat16"):
-            raise ValueError(f"denoiser_dtype must be 'float32' or 'bfloat16', got {self.denoiser_dtype!r}")
+        check_denoiser_dtype(self.denoiser_dtype)
         if self.student_steps < 1 or self.teacher_steps < 1:
             raise ValueError("student_steps and teacher_steps must be >= 1")
         if self.pairs < 1 or self.pair_chunk < 1 or self.batch_size < 1 or self.steps < 1:
@@ -81,8 +81,7 @@ class SamplerConfig:
 
 @struct.dataclass
 class TeacherPairs:
-    partial: jax.Array  # [P, N, 3] normalised partial views
-    mask: jax.Array  # [P, N]
+    features: jax.Array  # [P, C] the frozen encoder's features of the normalised partial views
     truth: jax.Array  # [P, G, 3] normalised dense truth
     noise: jax.Array  # [P, G, 3]
     sample: jax.Array  # [P, G, 3] the teacher's DDIM sample from `noise`
@@ -125,7 +124,7 @@ def teacher_pairs(
         features = model.apply(teacher, x, views.mask, method=CompletionModel.encode)
         z = jax.random.normal(k_noise, (config.pair_chunk, g, 3))
         sample = ddim_from(model, teacher, z, features, config.teacher_steps)
-        return TeacherPairs(x, views.mask, truth, z, sample)
+        return TeacherPairs(features, truth, z, sample)
 
     keys = jax.random.split(key, config.pairs // config.pair_chunk)
     out = jax.jit(lambda t, ks: jax.lax.map(lambda k: chunk(t, k), ks))(teacher, keys)
@@ -136,8 +135,7 @@ def distill_loss(perception: PerceptionConfig, config: SamplerConfig, teacher: d
     """(total, (regression, chamfer)) of the student's `student_steps` chain on a batch of pairs."""
     model = CompletionModel(perception.network)
     params = merge(jax.lax.stop_gradient(teacher), student)
-    features = model.apply(params, batch.partial, batch.mask, method=CompletionModel.encode)
-    out = ddim_from(model, params, batch.noise, features, config.student_steps)
+    out = ddim_from(model, params, batch.noise, batch.features, config.student_steps)
     regression = jnp.mean((out - batch.sample) ** 2)
     chamfer = jnp.mean(jax.vmap(lambda a, b: chamfer_distance(a, b).total)(out, batch.truth))
     return regression + config.chamfer_weight * chamfer, (regression, chamfer)
@@ -156,6 +154,16 @@ def init_state(config: SamplerConfig, teacher: dict) -> SamplerState:
     return SamplerState(params, params, opt_state, jnp.zeros((), jnp.int32), jax.random.PRNGKey(config.seed))
 
 
+def load_run(run, teacher: dict) -> tuple[SamplerConfig, int, SamplerState]:
+    """(config, step, state) of the newest checkpoint of a `perception-distill` run folder."""
+    from tactful_jax import checkpoints
+    from tactful_jax.config_utils import build_config
+
+    config = build_config(SamplerConfig, checkpoints.read_config(run))
+    step, state = checkpoints.restore_latest(run, init_state(config, teacher))
+    return config, step, state
+
+
 def make_train_step(perception: PerceptionConfig, config: SamplerConfig):
     """A jitted `(state, teacher, pairs, num_steps) -> (state, [loss, regression, chamfer] means)`;
     each step's minibatch is drawn from `pairs` without replacement. Teacher and pairs are
@@ -164,7 +172,7 @@ def make_train_step(perception: PerceptionConfig, config: SamplerConfig):
 
     def one(teacher, pairs, state: SamplerState):
         k_batch, k_next = jax.random.split(state.key)
-        idx = jax.random.choice(k_batch, pairs.partial.shape[0], (config.batch_size,), replace=False)
+        idx = jax.random.choice(k_batch, pairs.features.shape[0], (config.batch_size,), replace=False)
         batch = jax.tree.map(lambda a: a[idx], pairs)
         (loss, parts), grads = jax.value_and_grad(
             lambda p: distill_loss(perception, config, teacher, p, batch), has_aux=True

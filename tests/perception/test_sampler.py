@@ -14,6 +14,7 @@ from tactful_jax import perception as pc
 from tactful_jax.cli.main import main
 from tactful_jax.perception import sampler as sm
 from tactful_jax.perception.hooks import env_hooks
+from tactful_jax.perception.networks import GLOBAL_SIZE, LOCAL_SIZE
 from tactful_jax.perception.pretrained import load_pretrained, load_sampler, weights_path
 
 TINY_RUN = {"steps": 4, "pairs": 16, "pair_chunk": 8, "batch_size": 4, "teacher_steps": 2, "warmup_steps": 1}
@@ -59,12 +60,15 @@ def test_distillation_moves_the_one_step_sampler_onto_the_teachers_samples(smoke
     cfg = sm.SamplerConfig(teacher_steps=8, pairs=32, pair_chunk=16, batch_size=8, steps=120, learning_rate=1e-3,
                            warmup_steps=5, chamfer_weight=0.0, ema_decay=0.0)  # fmt: skip
     pairs = sm.teacher_pairs(pconfig, teacher, cfg, jax.random.PRNGKey(3))
-    assert pairs.sample.shape == (32, pconfig.completion_points, 3) and pairs.mask.dtype == bool
+    assert pairs.sample.shape == (32, pconfig.completion_points, 3) and pairs.features.shape == (
+        32,
+        GLOBAL_SIZE + LOCAL_SIZE,
+    )
     model = pc.CompletionModel(pconfig.network)
 
     def error(params):
-        feats = model.apply(params, pairs.partial, pairs.mask, method=pc.CompletionModel.encode)
-        return float(jnp.mean((pc.diffusion.ddim_from(model, params, pairs.noise, feats, 1) - pairs.sample) ** 2))
+        out = pc.diffusion.ddim_from(model, params, pairs.noise, pairs.features, 1)
+        return float(jnp.mean((out - pairs.sample) ** 2))
 
     state = sm.init_state(cfg, teacher)
     before = error(sm.merge(teacher, state.params))
