@@ -4,13 +4,17 @@ It sees what the learned policy sees (`obs["state"]`: the newest observation's e
 and taxel readings) plus its own memory, never object poses or the privileged observation:
 
 1. **Sweep**: a lawn-mower raster over the bin at a low height (rows `row_spacing_m` apart), hand
-   half-closed so that the fingers brush whatever stands in the bin.
+   open so that the fingers brush whatever stands in the bin.
 2. On contact (any taxel above `contact_threshold` of full scale) away from objects already
    explored, remember where, and **explore** it: visit `probes` poses on a ring around the contact
    at two heights, descending onto each, with a full grasp (close, open) at even probes and a
    partial grasp plus a wrist turn at odd ones.
+   The ring is centred on the object's x, y as estimated from where the hand touches it (the
+   running mean of the end-effector's while a taxel reads contact), and cycled.
 3. After `explore_steps`, mark the place explored and resume the sweep where it left off; when the
-   raster ends it starts again.
+   raster ends it starts again. With `max_objects` the sweep stops once that many objects were
+   found and the last is refined until the episode ends (the env scores the whole tactile cloud
+   as one reconstruction, so a second object's points spoil the first's).
 
 Everything is fixed-shape (`lax` selects on a typed `HeuristicState`), so a batch of scenes runs
 as one `vmap`.
@@ -72,6 +76,18 @@ class HeuristicConfig:
     probe_heights_m: tuple[float, float] = (0.03, 0.07)
     explored_radius_m: float = 0.08
     max_explored: int = 4
+    max_objects: int = 0
+    """Objects explored before the sweep stops: the last one is then refined (its probe ring
+    cycled) until the episode ends. 0: no limit. The env scores the whole cloud as one
+    reconstruction, so touching a second object spoils the first's; `make_heuristic` sets 1."""
+    wall_clearance_m: float = 0.0
+    """Below the walls' top, every target keeps the end-effector centre this far inside the bin's
+    inner walls in x and y, so that the fingers (which reach past the palm when curled) never
+    close on a wall: a grasp there gave 36-110 N on a finger link where no taxel reads (CPU
+    diagnosis of 6 episodes, 3 safety stops). `make_heuristic` sets 0.09."""
+    open_wall_clearance_m: float = 0.05
+    """A probe whose grasp pose `wall_clearance_m` would pull off its ring (an object by a wall)
+    goes in with the hand open, as close as this to the walls (the open hand's half width)."""
 
 
 @struct.dataclass
@@ -80,6 +96,9 @@ class HeuristicState:
     waypoint: jax.Array  # [] int32 next raster waypoint
     timer: jax.Array  # [] int32 steps into the exploration
     contact: jax.Array  # [3] where the explored contact was (m)
+    centre: jax.Array  # [2] running mean of the end-effector x, y while touching it (m)
+    touches: jax.Array  # [] int32 steps touching during this exploration
+    objects: jax.Array  # [] int32 explorations started
     explored: jax.Array  # [max_explored, 3]
     explored_mask: jax.Array  # [max_explored] bool
 
@@ -107,6 +126,9 @@ def init_state(config: HeuristicConfig) -> HeuristicState:
         waypoint=jnp.int32(0),
         timer=jnp.int32(0),
         contact=jnp.zeros(3),
+        centre=jnp.zeros(2),
+        touches=jnp.int32(0),
+        objects=jnp.int32(0),
         explored=jnp.zeros((config.max_explored, 3)),
         explored_mask=jnp.zeros(config.max_explored, bool),
     )
@@ -130,28 +152,36 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
         state.explored_mask
         & (jnp.linalg.norm(state.explored[:, :2] - ee[None, :2], axis=-1) < config.explored_radius_m)
     )
-    start = (state.phase == SWEEP) & touching & ~near_explored
+    # With max_objects set, the exploration that reaches it is the last: it never ends.
+    last = (config.max_objects > 0) & (state.objects >= config.max_objects)
+    start = (state.phase == SWEEP) & touching & ~near_explored & ~last
     phase = jnp.where(start, EXPLORE, state.phase)
     contact = jnp.where(start, ee, state.contact)
     timer = jnp.where(start, 0, state.timer)
+    objects = state.objects + start.astype(jnp.int32)
+    # The object's x, y: the running mean of the end-effector's while touching it.
+    learn = (phase == EXPLORE) & touching & ~start
+    touches = jnp.where(start, 1, state.touches + learn.astype(jnp.int32))
+    centre = jnp.where(start, ee[:2], jnp.where(learn, state.centre + (ee[:2] - state.centre) / touches, state.centre))
 
     # Sweep target: the current waypoint; advance when reached.
     wp = waypoints[state.waypoint % n_wp]
     reached = jnp.linalg.norm(ee - wp) < 0.015
     waypoint = jnp.where((phase == SWEEP) & reached, (state.waypoint + 1) % n_wp, state.waypoint)
 
-    # Explore target: probe i on a ring around the contact, descending within each probe.
+    # Explore target: probe i on a ring around the object, descending within each probe; the ring
+    # is cycled (each cycle turned by half a probe and alternately at 0.6 of the radius).
     per_probe = max(config.explore_steps // config.probes, 1)
-    probe = jnp.minimum(timer // per_probe, config.probes - 1)
+    probe = (timer // per_probe) % config.probes
+    cycle = timer // (per_probe * config.probes)
     frac = (timer % per_probe) / per_probe
-    ang = 2 * jnp.pi * probe / config.probes
+    ang = 2 * jnp.pi * (probe + 0.5 * (cycle % 2)) / config.probes
+    radius = config.probe_radius_m * jnp.where((cycle // 2) % 2 == 1, 0.6, 1.0)
     heights = jnp.asarray(config.probe_heights_m)
     high = heights[probe % 2] + config.tip_offset_m
     z = jnp.where(frac < 0.4, high + 0.05, high)  # come in from above, then settle
-    probe_target = contact + jnp.array(
-        [config.probe_radius_m * jnp.cos(ang), config.probe_radius_m * jnp.sin(ang), 0.0]
-    )
-    probe_target = probe_target.at[2].set(z)
+    ring = centre + radius * jnp.stack([jnp.cos(ang), jnp.sin(ang)])
+    probe_target = jnp.concatenate([ring, z[None]])
     target = jnp.where(phase == EXPLORE, probe_target, waypoints[waypoint % n_wp])
     # Far from the target (more than one probe ring away in x, y): travel above the walls first,
     # unless both ends are inside the bin (then the hand sweeps low between them: that is the search).
@@ -162,6 +192,16 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
         far = far & ~(inside(ee) & inside(target))
     travel_z = config.wall_height_m + config.travel_clearance_m + config.tip_offset_m
     target = target.at[2].set(jnp.where(far, jnp.maximum(target[2], travel_z), target[2]))
+    near_wall = jnp.zeros((), bool)
+    if config.bin_lower_m is not None and config.wall_clearance_m > 0:
+        # A grasp keeps wall_clearance_m; a probe whose grasp pose would be pulled off the ring by
+        # that goes in open-handed instead, as close as open_wall_clearance_m.
+        below_top = target[2] < config.wall_height_m + config.tip_offset_m
+        grasp_xy = jnp.clip(target[:2], blo + config.wall_clearance_m, bhi - config.wall_clearance_m)
+        open_xy = jnp.clip(target[:2], blo + config.open_wall_clearance_m, bhi - config.open_wall_clearance_m)
+        near_wall = below_top & (phase == EXPLORE) & jnp.any(jnp.abs(grasp_xy - target[:2]) > 1e-3)
+        kept = jnp.where(near_wall, open_xy, grasp_xy)
+        target = target.at[:2].set(jnp.where(below_top, kept, target[:2]))
     step = (target - ee) / config.max_translation_m
     low = ee[2] < config.wall_height_m + config.tip_offset_m
     speed = jnp.where(touching, config.touch_speed, jnp.where(low, config.low_speed, 1.0))
@@ -169,25 +209,29 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     pressing = jnp.max(taxels) > config.backoff_threshold
     translate = jnp.where(pressing, jnp.array([0.0, 0.0, 1.0]), translate)
 
-    # Hand: half-closed while sweeping; in a probe, close then open (full grasp at even probes,
+    # Hand: opening while sweeping; in a probe, close then open (full grasp at even probes,
     # partial at odd ones) with a wrist turn at odd ones.
-    grasp = jnp.where(frac < 0.7, 1.0, -1.0)
+    # The hand action is a change of the finger targets: open on the way in, close once settled,
+    # open again before the next probe (closing on the way in poked objects with curled fingers).
+    grasp = jnp.where((frac >= 0.45) & (frac < 0.8), 1.0, -1.0)
     hand_sweep = jnp.full(6, -0.2)
     hand_explore = jnp.where(probe % 2 == 0, grasp, 0.5 * grasp) * jnp.ones(6)
-    hand = jnp.where(phase == EXPLORE, hand_explore, hand_sweep)
+    hand = jnp.where(phase == EXPLORE, jnp.where(near_wall, -1.0, hand_explore), hand_sweep)
     wrist = jnp.where((phase == EXPLORE) & (probe % 2 == 1), jnp.sin(2 * jnp.pi * frac), 0.0)
     rotate = jnp.array([0.0, 0.0, 1.0]) * wrist
     action = jnp.concatenate([translate, rotate, hand])
 
     timer = jnp.where(phase == EXPLORE, timer + 1, 0)
     finished = (phase == EXPLORE) & (timer >= config.explore_steps)
+    if config.max_objects > 0:
+        finished = finished & (objects < config.max_objects)
     slot = jnp.argmin(state.explored_mask)  # first free slot (or 0 when full: overwrite oldest)
     slot = jnp.where(jnp.all(state.explored_mask), jnp.int32(0), slot)
     explored = jnp.where(finished, state.explored.at[slot].set(contact), state.explored)
     explored_mask = jnp.where(finished, state.explored_mask.at[slot].set(True), state.explored_mask)
     phase = jnp.where(finished, SWEEP, phase)
     new = HeuristicState(phase.astype(jnp.int32), waypoint.astype(jnp.int32), timer.astype(jnp.int32), contact,
-                         explored, explored_mask)  # fmt: skip
+                         centre, touches, objects, explored, explored_mask)  # fmt: skip
     return jnp.clip(action, -1.0, 1.0), new
 
 
@@ -210,4 +254,7 @@ def make_heuristic(env) -> HeuristicConfig:
         backoff_threshold=0.3,
         low_speed=0.4,
         touch_speed=0.25,
+        max_objects=1,
+        wall_clearance_m=0.09,
+        explore_steps=240,
     )

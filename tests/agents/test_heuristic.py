@@ -144,3 +144,103 @@ def test_moves_slowly_inside_the_bin_and_slower_while_touching():
     high = np.array([0.40, 0.25, cfg.wall_height_m + cfg.tip_offset_m + 0.05])  # above the walls
     a, _ = h.act(cfg, h.init_state(cfg), _obs(high))
     assert float(jnp.max(jnp.abs(a[:3]))) == 1.0
+
+
+def _follow(cfg, s, ee, steps, touch=0.0):
+    """Closed loop on a kinematic hand: the end effector moves exactly as commanded."""
+    ee = np.asarray(ee, np.float64)
+    path, actions = [], []
+    for _ in range(steps):
+        a, s = h.act(cfg, s, _obs(ee, touch=touch))
+        a = np.asarray(a)
+        ee = ee + a[:3] * cfg.max_translation_m
+        path.append(ee.copy())
+        actions.append(a)
+    return s, np.stack(path), np.stack(actions)
+
+
+def test_probes_keep_the_hand_off_the_walls():
+    """A contact near a corner: below the walls' top every probe stays `open_wall_clearance_m`
+    inside them and the hand closes only `wall_clearance_m` inside (curled fingers closing on a
+    wall spiked link forces to 36-110 N)."""
+    import dataclasses
+
+    cfg = dataclasses.replace(CFG, bin_lower_m=(0.45, -0.2), bin_upper_m=(0.95, 0.2), wall_clearance_m=0.09,
+                              open_wall_clearance_m=0.05, wall_height_m=0.15, explore_steps=120)  # fmt: skip
+    contact = np.array([0.86, 0.12, 0.05])
+    s = h.init_state(cfg)
+    _, s = h.act(cfg, s, _obs(contact, touch=0.5))
+    assert int(s.phase) == h.EXPLORE
+    s, path, actions = _follow(cfg, s, contact, 2 * cfg.explore_steps)
+    settled = path[cfg.explore_steps :]  # after the walk in from the contact
+    assert settled[:, 0].max() <= 0.95 - 0.05 + 1e-3 and settled[:, 1].max() <= 0.2 - 0.05 + 1e-3
+    where = np.concatenate([contact[None], path[:-1]])  # the EE when each action was chosen
+    closing = np.any(actions[:, 6:] > 0, axis=1)
+    assert closing.any()
+    assert where[closing, 0].max() <= 0.95 - 0.09 + 0.01 and where[closing, 1].max() <= 0.2 - 0.09 + 0.01
+    unclamped = dataclasses.replace(cfg, wall_clearance_m=0.0)
+    s0 = h.init_state(unclamped)
+    _, s0 = h.act(unclamped, s0, _obs(contact, touch=0.5))
+    _, path0, _ = _follow(unclamped, s0, contact, 2 * cfg.explore_steps)
+    assert path0[:, 0].max() > 0.95 - 0.05 + 0.005  # the ring alone would go there
+
+
+def test_exploration_centres_on_where_the_hand_touches():
+    s = h.init_state(CFG)
+    first, then = np.array([0.60, 0.0, 0.05]), np.array([0.64, 0.02, 0.05])
+    _, s = h.act(CFG, s, _obs(first, touch=0.5))
+    for _ in range(3):
+        _, s = h.act(CFG, s, _obs(then, touch=0.5))
+    np.testing.assert_allclose(s.centre, (first[:2] + 3 * then[:2]) / 4, atol=1e-5)
+    _, s2 = h.act(CFG, s, _obs(np.array([0.7, 0.1, 0.05])))  # not touching: no update
+    np.testing.assert_allclose(s2.centre, s.centre, atol=0)
+
+
+def test_grasps_open_on_the_way_in_and_close_once_settled():
+    s = h.init_state(CFG)
+    contact = np.array([0.6, 0.0, 0.05])
+    _, s = h.act(CFG, s, _obs(contact, touch=0.5))
+    per_probe = CFG.explore_steps // CFG.probes
+    _, _, actions = _follow(CFG, s, contact, per_probe - 1)  # the rest of the first (full-grasp) probe
+    hand = actions[:, 6:]
+    frac = (np.arange(per_probe - 1) + 1.0) / per_probe  # the contact step was the probe's step 0
+    np.testing.assert_array_equal(hand[frac < 0.45], -1.0)
+    np.testing.assert_array_equal(hand[(frac >= 0.45) & (frac < 0.8)], 1.0)
+    np.testing.assert_array_equal(hand[frac >= 0.8], -1.0)
+
+
+def test_max_objects_refines_the_last_object_and_stops_sweeping():
+    import dataclasses
+
+    cfg = dataclasses.replace(CFG, max_objects=1)
+    contact = np.array([0.6, 0.0, 0.05])
+    s = h.init_state(cfg)
+    _, s = h.act(cfg, s, _obs(contact, touch=0.5))
+    s, path, _ = _follow(cfg, s, contact, 3 * cfg.explore_steps)
+    assert int(s.phase) == h.EXPLORE and int(s.objects) == 1 and not bool(s.explored_mask[0])
+    assert np.abs(path[:, :2] - contact[:2]).max() < 2 * cfg.probe_radius_m  # still circling it
+    far = contact + np.array([0.3, 0.0, 0.0])  # another object: ignored
+    _, s2 = h.act(cfg, s.replace(phase=jnp.int32(h.SWEEP)), _obs(far, touch=0.5))
+    assert int(s2.phase) == h.SWEEP
+    # Without the limit the same exploration ends and the sweep resumes.
+    s = h.init_state(CFG)
+    _, s = h.act(CFG, s, _obs(contact, touch=0.5))
+    s, _, _ = _follow(CFG, s, contact, CFG.explore_steps)
+    assert int(s.phase) == h.SWEEP and int(s.objects) == 1
+
+
+def test_probes_by_a_wall_go_in_open_handed_closer_to_it():
+    import dataclasses
+
+    cfg = dataclasses.replace(CFG, bin_lower_m=(0.45, -0.2), bin_upper_m=(0.95, 0.2), wall_clearance_m=0.09,
+                              open_wall_clearance_m=0.05, wall_height_m=0.15, explore_steps=120)  # fmt: skip
+    contact = np.array([0.88, 0.0, 0.05])  # by the +x wall, mid-y
+    s = h.init_state(cfg)
+    _, s = h.act(cfg, s, _obs(contact, touch=0.5))
+    s, path, actions = _follow(cfg, s, contact, 2 * cfg.explore_steps)
+    settled = path[cfg.explore_steps :]  # after the walk in from the contact
+    assert settled[:, 0].max() > 0.95 - 0.09 + 0.02  # closer to the wall than a grasp may go ...
+    assert settled[:, 0].max() <= 0.95 - 0.05 + 1e-3  # ... but not closer than the open hand's half width
+    by_wall = path[:-1, 0] > 0.95 - 0.09 + 0.005
+    assert by_wall.any() and np.all(actions[1:][by_wall, 6:] <= 0.0)  # never closing there
+    assert np.any(actions[:, 6:] == 1.0)  # away from the wall it still grasps
