@@ -122,6 +122,7 @@ def make_ppo(
     """PPO for a Brax env whose obs is {"state", "privileged_state"} in the history layout.
     `init_params` (e.g. {"actor": BC actor}) and `init_normalizer_state` (BC's) warm-start it.
     `mesh` (`agents.sharding.data_mesh()`): shard the scenes over its devices (data parallel)."""
+    target_names = tuple(getattr(env, "target_names", ()))
     networks = make_policy_networks(
         config.policy, history, obs_size, env.action_size,
         env.observation_size["privileged_state"][0] - env.observation_size["state"][0],
@@ -236,6 +237,12 @@ def make_ppo(
         for name in ("success", "chamfer_m"):
             if name in tr.metrics:  # at episode ends only
                 metrics[f"episode_{name}"] = jnp.sum(tr.metrics[name] * done) / jnp.maximum(jnp.sum(done), 1)
+                # Per target object (envs that name their targets), over the episodes that ended with
+                # a reconstruction (Chamfer >= 0); NaN when there were none.
+                for i, obj in enumerate(target_names if "target" in tr.metrics else ()):
+                    ended = done * (tr.metrics["target"] == i) * ((tr.metrics[name] >= 0) | (name != "chamfer_m"))
+                    n = jnp.sum(ended)
+                    metrics[f"episode_{name}/{obj}"] = jnp.where(n > 0, jnp.sum(tr.metrics[name] * ended) / n, jnp.nan)
         new = PPOState(params, opt_state, normalizer, env_state, k_next, state.update + 1,
                        state.env_steps + config.num_envs * config.unroll_length)  # fmt: skip
         return new, metrics

@@ -8,6 +8,8 @@ tactful perception-train | perception-eval | perception-export
 tactful distill | export-student | run
                         a hardware student by DAgger, its NumPy artefact, the 50 Hz loop against
                         the simulated robot
+tactful ablate          the paper's Tables I-III (methods, reward pairs, completion): every variant
+                        trained and evaluated, Markdown + CSV tables and plots
 tactful view | plot-results
                         an episode as a Rerun recording, MP4 and plot; figures from eval outputs
 tactful build-assets    regenerate mjcf/ (objects, hand, taxel layout, arm, bin) from the builders
@@ -194,12 +196,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--out", default="", help="folder for the resolved config and the summary")
     r.add_argument("--cache-dir", default=str(Path.home() / ".cache" / "tactful_jax" / "jax"))
     r.set_defaults(fn=cmd_rollout)
-    from tactful_jax.cli import deploy, learn, perception, view
+    from tactful_jax.cli import ablate, deploy, learn, perception, view
 
     perception.add_parsers(sub, _cache_arg)
     learn.add_parsers(sub, _cache_arg)
     deploy.add_parsers(sub, _cache_arg)
     view.add_parsers(sub, _cache_arg)
+    ablate.add_parsers(sub, _cache_arg)
     b = sub.add_parser("build-assets", help="regenerate mjcf/ from the Python builders")
     b.add_argument("--out", default="mjcf", help="output folder (default: ./mjcf)")
     b.set_defaults(fn=cmd_build_assets)

@@ -242,6 +242,11 @@ class BinSearchEnv(Env):
         return {"state": (k * OBS_SIZE + k,), "privileged_state": (k * OBS_SIZE + k + PRIVILEGED_SIZE,)}
 
     @property
+    def target_names(self) -> tuple[str, ...]:
+        """Object names by target index (the `target` metric): trainers break metrics down by them."""
+        return tuple(self.config.scene.objects)
+
+    @property
     def action_size(self) -> int:
         return ACTION_SIZE
 
@@ -469,6 +474,7 @@ class BinSearchEnv(Env):
             "unstable": f32(unstable),
             "chamfer_m": f32(jnp.where(jnp.isfinite(ts.chamfer_m), ts.chamfer_m, -1.0)),
             "init_distance_m": f32(ts.stats.init_distance_m),
+            "target": f32(ts.target),
             "steps": f32(ts.step),
             "new_points": f32(ts.stats.new_points),
             "points": f32(ts.points.count),

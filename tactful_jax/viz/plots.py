@@ -92,6 +92,30 @@ def results_table(rows: list[dict], path, columns: tuple[str, ...], title: str =
     return _save(fig, path)
 
 
+def training_chamfer(runs: dict[str, list[dict]], path) -> Path:
+    """The paper's Fig. 5(a): episode-end Chamfer over training, one panel per target object, a
+    line per run (metrics.jsonl rows with `episode_chamfer_m/<object>`), against the episodes
+    completed so far."""
+    prefix = "episode_chamfer_m/"
+    objects = sorted({k[len(prefix) :] for rows in runs.values() for r in rows for k in r if k.startswith(prefix)})
+    if not objects:
+        raise ValueError("no per-object episode Chamfer in these runs' metrics (episode_chamfer_m/<object>)")
+    fig, axes = plt.subplots(1, len(objects), figsize=(3.4 * len(objects), 3.0), squeeze=False, sharey=True)
+    for ax, obj in zip(axes[0], objects, strict=True):
+        for name, rows in runs.items():
+            episodes = np.cumsum([r.get("episodes_done", 0.0) for r in rows])
+            v = np.asarray([r.get(prefix + obj, np.nan) for r in rows], float)
+            ok = np.isfinite(v)
+            ax.plot(episodes[ok], v[ok], marker=".", label=name, color=METHOD_COLOURS.get(name))
+        ax.set_title(obj, fontsize=9)
+        ax.set_xlabel("training episodes")
+        ax.grid(alpha=0.3)
+    axes[0, 0].set_ylabel("episode Chamfer-L2 (m)")
+    axes[0, -1].legend(fontsize=7)
+    fig.tight_layout()
+    return _save(fig, path)
+
+
 def episode_series(series: dict[str, np.ndarray], path, dt_s: float) -> Path:
     """Rewards, Chamfer and counts of one episode (the view command)."""
     keys = [k for k in series if len(series[k])]

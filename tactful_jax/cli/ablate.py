@@ -1,0 +1,239 @@
+"""`tactful ablate`: the paper's Tables I-III from one command.
+
+One experiment config (`--config`, `--set`) gives every variant; each differs from it only in what
+its table varies:
+
+- **main** (Table I): `heuristic`, `bc` (the BC actor alone), `rl_no_bc` (PPO from scratch),
+  `ours` (PPO from the BC actor).
+- **rewards** (Table II): PPO from the BC actor with each pair of the three rewards; the row with
+  all three is `ours`.
+- **completion** (Table III): PPO from the BC actor scored (reward, success) on the raw cloud; the
+  row with completion is `ours`.
+
+Stages go into `--out`: `demos/` (the heuristic's demonstrations), `bc/`, one run folder per
+trained variant, `evals/<variant>.json` and `evals/chamfer_<variant>.npy`; and the tables
+`table_<name>.md` / `.csv` with `chamfer_<name>.png` (Chamfer over the episode, mean +- std per
+variant) and, for trained variants, `training_chamfer.png` (episode Chamfer per target object
+over training). A stage already done is kept and reused: a stopped ablation continues where it
+stopped (a partly trained variant resumes from its newest checkpoint); pass `--fresh-eval` to
+evaluate again with other `--envs` / `--steps`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+TABLES = ("main", "rewards", "completion")
+PAIRS = (("recon", "contact"), ("recon", "explore"), ("contact", "explore"))
+
+
+@dataclasses.dataclass(frozen=True)
+class Variant:
+    name: str
+    """Row label and folder name."""
+    kind: str
+    """'heuristic', 'bc' or 'ppo'."""
+    from_bc: bool = False
+    overrides: dict = dataclasses.field(default_factory=dict)
+    """Experiment config overrides on top of the ablation's."""
+    label: str = ""
+    """What the row shows in its table (the varied setting)."""
+
+
+def variants(table: str) -> list[Variant]:
+    ours = Variant("ours", "ppo", from_bc=True, label="Ours")
+    if table == "main":
+        return [Variant("heuristic", "heuristic", label="Heuristic"), Variant("bc", "bc", label="BC only"),
+                Variant("rl_no_bc", "ppo", label="RL w/o BC"), ours]  # fmt: skip
+    if table == "rewards":
+        pairs = [Variant("rewards_" + "_".join(p), "ppo", True, {"reward_pair": list(p)},
+                         " + ".join(f"r_{t}" for t in p)) for p in PAIRS]  # fmt: skip
+        return pairs + [dataclasses.replace(ours, label="r_recon + r_contact + r_explore")]
+    if table == "completion":
+        return [Variant("no_completion", "ppo", True, {"shape_completion": False}, "without completion"),
+                dataclasses.replace(ours, label="with completion")]  # fmt: skip
+    raise ValueError(f"unknown table {table!r}: known {list(TABLES)}")
+
+
+def _namespace(args, **kw) -> argparse.Namespace:
+    base = {"config": args.config, "set": "", "devices": args.devices, "distributed": False, "cache_dir": None}
+    return argparse.Namespace(**{**base, **kw})
+
+
+def _set(args, extra: dict) -> str:
+    from tactful_jax.cli.config import _deep_merge
+
+    return json.dumps(_deep_merge(json.loads(args.set) if args.set else {}, extra))
+
+
+def _trained(run: Path, total_updates: int) -> bool | None:
+    """True when the run has its last checkpoint, False when it has some, None when none."""
+    from tactful_jax import checkpoints
+
+    step = checkpoints.latest_step(run)
+    return None if step is None else step >= total_updates
+
+
+def _prepare(args, out: Path, needed: list[Variant]) -> dict[str, str]:
+    """Demos, BC and the trainings the variants need; returns variant name -> what `eval` loads."""
+    from tactful_jax.cli import learn
+
+    exp = learn._experiment(args)
+    where = {}
+    if any(v.kind == "bc" or v.from_bc for v in needed):
+        demos = out / "demos" / "demos.npz"
+        if not demos.is_file():
+            _stage("collect-demos", out / "demos")
+            learn.cmd_collect_demos(_namespace(args, set=args.set, out=str(out / "demos")))
+        bc = out / "bc"
+        if _trained(bc / "bc", 0) is None:
+            _stage("pretrain-bc", bc)
+            learn.cmd_pretrain_bc(_namespace(args, set=args.set, out=str(bc), demos=str(demos)))
+    for v in needed:
+        if v.kind == "heuristic":
+            where[v.name] = learn.HEURISTIC
+        elif v.kind == "bc":
+            where[v.name] = str(out / "bc" / "bc")
+        else:
+            run = out / v.name
+            done = _trained(run, exp.ppo.total_updates)
+            if done is not True:
+                _stage("train" + (" (resumed)" if done is False else ""), run)
+                resume = done is False
+                learn.cmd_train(_namespace(args, set="" if resume else _set(args, v.overrides), out=str(run),
+                                           bc=str(out / "bc" / "bc") if v.from_bc else "", resume=resume))  # fmt: skip
+            where[v.name] = str(run)
+    return where
+
+
+def _stage(what: str, where: Path) -> None:
+    print(f"[ablate] {what} -> {where}", file=sys.stderr, flush=True)
+
+
+def _evaluate(args, out: Path, v: Variant, run: str) -> list[dict]:
+    import jax
+    import numpy as np
+
+    from tactful_jax.agents.rollout import run_episodes
+    from tactful_jax.cli import learn
+
+    path, curve_path = out / "evals" / f"{v.name}.json", out / "evals" / f"chamfer_{v.name}.npy"
+    if path.is_file() and curve_path.is_file() and not args.fresh_eval:
+        return json.loads(path.read_text())
+    _stage("eval", path)
+    ns = _namespace(args, set=_set(args, v.overrides))
+    exp, env, policy, pstate, _ = learn.load_policy(run, ns)
+    results, _ = run_episodes(env, policy, pstate, args.envs or exp.eval_envs, args.steps or exp.eval_steps,
+                              jax.random.PRNGKey(args.seed), mesh=learn._mesh(ns))  # fmt: skip
+    rows = learn.evaluation_table(env, results, v.name)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(rows, indent=2))
+    np.save(curve_path, results.chamfer_curve)
+    return rows
+
+
+TABLE_FIELDS = ("variant", "setting", "object", "episodes", "success_rate", "chamfer_m", "chamfer_std_m",
+                "init_distance_m", "failure_rate", "misidentified_rate", "safety_rate")  # fmt: skip
+
+
+def table_rows(rows_by_variant: dict[str, list[dict]], labels: dict[str, str]) -> list[dict]:
+    """One row per (variant, target object) plus an `all` row per variant (episode-weighted)."""
+    out = []
+    for name, rows in rows_by_variant.items():
+        for r in rows:
+            out.append({"variant": name, "setting": labels[name], **{k: r.get(k) for k in TABLE_FIELDS[2:]}})
+        n = sum(r["episodes"] for r in rows)
+        if n and len(rows) > 1:
+
+            def mean(key, rs=rows, n=n):
+                vals = [(r[key], r["episodes"]) for r in rs if r.get(key) is not None]
+                w = sum(e for _, e in vals)
+                return sum(x * e for x, e in vals) / w if w else None
+
+            summary = {k: mean(k) for k in TABLE_FIELDS[4:] if k != "chamfer_std_m"}
+            out.append({"variant": name, "setting": labels[name], "object": "all", "episodes": n, **summary,
+                        "chamfer_std_m": None})  # fmt: skip
+    return out
+
+
+def write_table(rows: list[dict], path_md: Path, title: str) -> tuple[Path, Path]:
+    """Markdown (success, Chamfer mean +- std, Init Δ, failures) and CSV of the same rows."""
+
+    def f(v, d=3):
+        return "-" if v is None else f"{v:.{d}f}"
+
+    lines = [f"### {title}", "", "| Variant | Object | Episodes | Success | Chamfer-L2 (m) | Init Δ (m) | Failure "
+             "(misid. / safety) |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+    for r in rows:
+        ch = f(r["chamfer_m"]) + ("" if r["chamfer_std_m"] is None else f" ± {f(r['chamfer_std_m'])}")
+        fail = f"{f(r['failure_rate'], 2)} ({f(r['misidentified_rate'], 2)} / {f(r['safety_rate'], 2)})"
+        lines.append(f"| {r['setting']} | {r['object']} | {r['episodes']} | {f(r['success_rate'], 2)} | {ch} "
+                     f"| {f(r['init_distance_m'])} | {fail} |")  # fmt: skip
+    path_md.write_text("\n".join(lines) + "\n")
+    path_csv = path_md.with_suffix(".csv")
+    with path_csv.open("w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=TABLE_FIELDS)
+        w.writeheader()
+        w.writerows(rows)
+    return path_md, path_csv
+
+
+TITLES = {"main": "Table I: methods", "rewards": "Table II: reward terms",
+          "completion": "Table III: shape completion"}  # fmt: skip
+
+
+def run_ablation(args) -> dict:
+    import numpy as np
+
+    from tactful_jax.viz import plots
+
+    tables = [t.strip() for t in args.tables.split(",") if t.strip()]
+    unknown = sorted(set(tables) - set(TABLES))
+    if unknown or not tables:
+        raise ValueError(f"--tables: unknown {unknown or tables}; known {list(TABLES)}")
+    if args.envs < 0 or args.steps < 0:
+        raise ValueError("--envs and --steps must be >= 0 (0: the config's)")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    per_table = {t: variants(t) for t in tables}
+    needed = list({v.name: v for vs in per_table.values() for v in vs}.values())
+    where = _prepare(args, out, needed)
+    evals = {v.name: _evaluate(args, out, v, where[v.name]) for v in needed}
+    written = {}
+    for t, vs in per_table.items():
+        rows = table_rows({v.name: evals[v.name] for v in vs}, {v.name: v.label for v in vs})
+        md, csv_path = write_table(rows, out / f"table_{t}.md", TITLES[t])
+        curves = {v.name: np.load(out / "evals" / f"chamfer_{v.name}.npy") for v in vs}
+        written[t] = {"markdown": str(md), "csv": str(csv_path),
+                      "chamfer": str(plots.chamfer_bands(curves, out / f"chamfer_{t}.png"))}  # fmt: skip
+    trained = {v.name: out / v.name / "metrics.jsonl" for v in needed if v.kind == "ppo"}
+    if trained:
+        series = {n: plots.read_jsonl(p) for n, p in trained.items() if p.is_file()}
+        written["training_chamfer"] = str(plots.training_chamfer(series, out / "training_chamfer.png"))
+    (out / "ablation.json").write_text(json.dumps(written, indent=2))
+    return written
+
+
+def cmd_ablate(args) -> int:
+    print(json.dumps(run_ablation(args), indent=2))
+    return 0
+
+
+def add_parsers(sub, cache_arg) -> None:
+    a = sub.add_parser("ablate", help="Tables I-III: each method / reward pair / completion variant trained, evaluated")
+    a.add_argument("--config", default="experiment_smoke", help="experiment config in configs/ or a JSON path")
+    a.add_argument("--set", default="", help="JSON overrides of the experiment config, for every variant")
+    a.add_argument("--tables", default=",".join(TABLES), help=f"comma-separated subset of {','.join(TABLES)}")
+    a.add_argument("--out", default="runs/ablate", help="ablation folder (stages already in it are reused)")
+    a.add_argument("--envs", type=int, default=0, help="evaluation episodes per variant (default: eval_envs)")
+    a.add_argument("--steps", type=int, default=0, help="steps per evaluation episode (default: eval_steps)")
+    a.add_argument("--seed", type=int, default=123, help="evaluation seed (the same scenes for every variant)")
+    a.add_argument("--fresh-eval", action="store_true", help="evaluate again even where evals/ has a result")
+    a.add_argument("--devices", type=int, default=0, help="shard the scenes over this many devices (0: all)")
+    cache_arg(a)
+    a.set_defaults(fn=cmd_ablate)
