@@ -8,7 +8,7 @@ def test_help_lists_the_commands(capsys):
         main(["--help"])
     assert e.value.code == 0
     out = capsys.readouterr().out
-    for cmd in ("demo", "rollout", "build-assets"):
+    for cmd in ("demo", "rollout", "build-assets", "ablate", "collect-demos", "train", "eval"):
         assert cmd in out
 
 
