@@ -85,6 +85,10 @@ class HeuristicConfig:
     inner walls in x and y, so that the fingers (which reach past the palm when curled) never
     close on a wall: a grasp there gave 36-110 N on a finger link where no taxel reads (CPU
     diagnosis of 6 episodes, 3 safety stops). `make_heuristic` sets 0.09."""
+    max_rotation_rad: float = 0.05
+    """The env's largest rotation per step (action 1)."""
+    aim_palm: bool = False
+    """While exploring, turn the wrist so that the palm faces the object. `make_heuristic` sets it."""
     open_wall_clearance_m: float = 0.05
     """A probe whose grasp pose `wall_clearance_m` would pull off its ring (an object by a wall)
     goes in with the hand open, as close as this to the walls (the open hand's half width)."""
@@ -139,14 +143,22 @@ def _newest(config: HeuristicConfig, policy_obs: jax.Array):
     lo, hi = jnp.asarray(config.workspace_lower), jnp.asarray(config.workspace_upper)
     ee = lo + (o[:3] + 1.0) * 0.5 * (hi - lo)
     taxels = o[config.taxel_offset : config.taxel_offset + config.num_taxels]
-    return ee, taxels
+    return ee, taxels, palm_direction(o[3:9])
+
+
+def palm_direction(sin_cos: jax.Array) -> jax.Array:
+    """The palm normal (hand +y, the side the fingers close towards) in world x, y, from p_t's
+    sin and cos of the flange's roll, pitch, yaw (R = Rz(yaw) Ry(pitch) Rx(roll))."""
+    (sr, sp, sy), (cr, cp, cy) = sin_cos[:3], sin_cos[3:6]
+    # Second column of Rz Ry Rx, its x and y rows.
+    return jnp.stack([cy * sp * sr - sy * cr, sy * sp * sr + cy * cr])
 
 
 def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     """One step: (memory, obs["state"] [k*D + k]) -> (action [12] in [-1, 1], memory)."""
     waypoints = jnp.asarray(raster(config))
     n_wp = waypoints.shape[0]
-    ee, taxels = _newest(config, policy_obs)
+    ee, taxels, palm = _newest(config, policy_obs)
     touching = jnp.max(taxels) > config.contact_threshold
     near_explored = jnp.any(
         state.explored_mask
@@ -218,7 +230,13 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     hand_explore = jnp.where(probe % 2 == 0, grasp, 0.5 * grasp) * jnp.ones(6)
     hand = jnp.where(phase == EXPLORE, jnp.where(near_wall, -1.0, hand_explore), hand_sweep)
     wrist = jnp.where((phase == EXPLORE) & (probe % 2 == 1), jnp.sin(2 * jnp.pi * frac), 0.0)
-    rotate = jnp.array([0.0, 0.0, 1.0]) * wrist
+    # Aim: turn about world z so that the palm faces the object (a grasp from the ring then closes
+    # the fingers onto it, not onto air), with the wrist motion of odd probes on top once aimed.
+    to_obj = centre - ee[:2]
+    err = jnp.arctan2(palm[0] * to_obj[1] - palm[1] * to_obj[0], palm @ to_obj)
+    aim = jnp.clip(err / config.max_rotation_rad, -1.0, 1.0) if config.aim_palm else 0.0
+    aiming = (phase == EXPLORE) & (jnp.linalg.norm(to_obj) > 0.01) & config.aim_palm
+    rotate = jnp.array([0.0, 0.0, 1.0]) * jnp.where(aiming, jnp.clip(aim + 0.3 * wrist, -1.0, 1.0), wrist)
     action = jnp.concatenate([translate, rotate, hand])
 
     timer = jnp.where(phase == EXPLORE, timer + 1, 0)
@@ -256,5 +274,7 @@ def make_heuristic(env) -> HeuristicConfig:
         touch_speed=0.25,
         max_objects=1,
         wall_clearance_m=0.09,
+        aim_palm=True,
+        max_rotation_rad=float(cfg.scene.max_rotation_rad),
         explore_steps=240,
     )

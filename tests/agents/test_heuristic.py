@@ -244,3 +244,46 @@ def test_probes_by_a_wall_go_in_open_handed_closer_to_it():
     by_wall = path[:-1, 0] > 0.95 - 0.09 + 0.005
     assert by_wall.any() and np.all(actions[1:][by_wall, 6:] <= 0.0)  # never closing there
     assert np.any(actions[:, 6:] == 1.0)  # away from the wall it still grasps
+
+
+def _orientation_obs(ee, quat, touch=0.0):
+    """An observation whose p_t carries the flange orientation as the env writes it."""
+    from tactful_jax.envs.bin_search import _euler_xyz
+
+    flat = np.asarray(_obs(ee, touch)).copy()
+    e = np.asarray(_euler_xyz(jnp.asarray(quat, jnp.float32)))
+    flat[OBS_SIZE + 3 : OBS_SIZE + 9] = np.concatenate([np.sin(e), np.cos(e)])
+    return jnp.asarray(flat)
+
+
+def test_palm_direction_matches_the_rotated_hand_axis():
+    from tactful_jax.envs.bin_search import _euler_xyz
+    from tactful_jax.geometry.transforms import quat_rotate
+
+    rng = np.random.default_rng(3)
+    for q in rng.normal(size=(20, 4)):
+        q = jnp.asarray(q / np.linalg.norm(q), jnp.float32)
+        e = _euler_xyz(q)
+        got = h.palm_direction(jnp.concatenate([jnp.sin(e), jnp.cos(e)]))
+        np.testing.assert_allclose(got, quat_rotate(q, jnp.array([0.0, 1.0, 0.0]))[:2], atol=1e-5)
+
+
+def test_exploring_turns_the_palm_to_face_the_object():
+    """Closed loop on a kinematic wrist: the hand yaws as commanded until its palm faces the object."""
+    import dataclasses
+
+    from tactful_jax.geometry.transforms import axis_angle_to_quat, quat_mul, quat_rotate
+    from tactful_jax.sim.scene import TOOL_DOWN_QUAT
+
+    cfg = dataclasses.replace(CFG, aim_palm=True, max_rotation_rad=0.05)
+    contact = np.array([0.6, 0.0, 0.05])
+    s = h.init_state(cfg)
+    _, s = h.act(cfg, s, _obs(contact, touch=0.5))  # the object is at the contact
+    yaw, ee = 2.5, contact + np.array([0.0, -0.05, 0.0])  # 5 cm to the -y side of it, palm facing away
+    for _ in range(80):
+        q = quat_mul(axis_angle_to_quat(jnp.array([0.0, 0.0, yaw])), jnp.asarray(TOOL_DOWN_QUAT, jnp.float32))
+        a, s = h.act(cfg, s, _orientation_obs(ee, q))
+        yaw += float(a[5]) * cfg.max_rotation_rad
+        s = s.replace(timer=jnp.int32(1))  # stay in the first (even, no wrist motion) probe
+    palm = np.asarray(quat_rotate(q, jnp.array([0.0, 1.0, 0.0]))[:2])
+    np.testing.assert_allclose(palm / np.linalg.norm(palm), [0.0, 1.0], atol=0.05)  # facing +y: the object
