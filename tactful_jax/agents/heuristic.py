@@ -88,7 +88,11 @@ class HeuristicConfig:
     max_rotation_rad: float = 0.05
     """The env's largest rotation per step (action 1)."""
     aim_palm: bool = False
-    """While exploring, turn the wrist so that the palm faces the object. `make_heuristic` sets it."""
+    """While exploring, turn the wrist so that the palm faces the object (and, with
+    `one_way_rows`, while sweeping, the rows' direction). `make_heuristic` sets it."""
+    one_way_rows: bool = False
+    """Sweep every row towards +x, returning above the walls' top, so that the palm can face the
+    way the hand moves (a lawn-mower would turn it 180 degrees each row). `make_heuristic` sets it."""
     open_wall_clearance_m: float = 0.05
     """A probe whose grasp pose `wall_clearance_m` would pull off its ring (an object by a wall)
     goes in with the hand open, as close as this to the walls (the open hand's half width)."""
@@ -116,11 +120,16 @@ def raster(config: HeuristicConfig) -> np.ndarray:
         lo = np.asarray(config.workspace_lower[:2]) + config.sweep_margin_m
         hi = np.asarray(config.workspace_upper[:2]) - config.sweep_margin_m
     ys = np.arange(lo[1], hi[1] + 1e-9, config.row_spacing_m)
+    z = config.sweep_height_m + config.tip_offset_m
     pts = []
     for i, y in enumerate(ys):
-        xs = (lo[0], hi[0]) if i % 2 == 0 else (hi[0], lo[0])
-        z = config.sweep_height_m + config.tip_offset_m
-        pts += [(xs[0], y, z), (xs[1], y, z)]
+        if config.one_way_rows:  # every row towards +x, back above the walls' top
+            up = config.wall_height_m + 0.02 + config.tip_offset_m
+            y_next = ys[(i + 1) % len(ys)]
+            pts += [(lo[0], y, z), (hi[0], y, z), (hi[0], y, up), (lo[0], y_next, up)]
+        else:
+            xs = (lo[0], hi[0]) if i % 2 == 0 else (hi[0], lo[0])
+            pts += [(xs[0], y, z), (xs[1], y, z)]
     return np.asarray(pts, np.float32)
 
 
@@ -149,7 +158,7 @@ def _newest(config: HeuristicConfig, policy_obs: jax.Array):
 def palm_direction(sin_cos: jax.Array) -> jax.Array:
     """The palm normal (hand +y, the side the fingers close towards) in world x, y, from p_t's
     sin and cos of the flange's roll, pitch, yaw (R = Rz(yaw) Ry(pitch) Rx(roll))."""
-    (sr, sp, sy), (cr, cp, cy) = sin_cos[:3], sin_cos[3:6]
+    (sr, sp, sy), (cr, _, cy) = sin_cos[:3], sin_cos[3:6]
     # Second column of Rz Ry Rx, its x and y rows.
     return jnp.stack([cy * sp * sr - sy * cr, sy * sp * sr + cy * cr])
 
@@ -232,10 +241,14 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     wrist = jnp.where((phase == EXPLORE) & (probe % 2 == 1), jnp.sin(2 * jnp.pi * frac), 0.0)
     # Aim: turn about world z so that the palm faces the object (a grasp from the ring then closes
     # the fingers onto it, not onto air), with the wrist motion of odd probes on top once aimed.
+    # Sweeping one way, the palm faces +x, where the rows go: the taxel pads meet what is in the
+    # way (the backs and sides of the fingers have none, and pushed objects unnoticed).
     to_obj = centre - ee[:2]
-    err = jnp.arctan2(palm[0] * to_obj[1] - palm[1] * to_obj[0], palm @ to_obj)
+    sweep_aim = config.one_way_rows & (phase == SWEEP)
+    want = jnp.where(sweep_aim, jnp.array([1.0, 0.0]), to_obj)
+    err = jnp.arctan2(palm[0] * want[1] - palm[1] * want[0], palm @ want)
     aim = jnp.clip(err / config.max_rotation_rad, -1.0, 1.0) if config.aim_palm else 0.0
-    aiming = (phase == EXPLORE) & (jnp.linalg.norm(to_obj) > 0.01) & config.aim_palm
+    aiming = (((phase == EXPLORE) & (jnp.linalg.norm(to_obj) > 0.01)) | sweep_aim) & config.aim_palm
     rotate = jnp.array([0.0, 0.0, 1.0]) * jnp.where(aiming, jnp.clip(aim + 0.3 * wrist, -1.0, 1.0), wrist)
     action = jnp.concatenate([translate, rotate, hand])
 
@@ -270,11 +283,12 @@ def make_heuristic(env) -> HeuristicConfig:
         probe_heights_m=(0.02, 0.05),
         travel_clearance_m=0.05,
         backoff_threshold=0.3,
-        low_speed=0.4,
-        touch_speed=0.25,
         max_objects=1,
         wall_clearance_m=0.09,
         aim_palm=True,
+        one_way_rows=True,
+        low_speed=0.25,
+        touch_speed=0.2,
         max_rotation_rad=float(cfg.scene.max_rotation_rad),
         explore_steps=240,
     )

@@ -103,7 +103,10 @@ def test_heights_are_fingertip_heights_for_the_real_hand():
     tips_below_ee = FINGER_REACH_M - EE_OFFSET_M[2]  # straight fingers, pointing down
     assert cfg.tip_offset_m == pytest.approx(tips_below_ee)
     tip_z = h.raster(cfg)[:, 2] - tips_below_ee
-    assert np.all(tip_z > 0.01) and np.all(tip_z < 0.06)  # above the floor, below the 6 cm cube's top
+    sweep = tip_z < env.config.scene.bin.wall_height_m
+    assert sweep.sum() >= 4 and np.all(tip_z[sweep] > 0.01) and np.all(tip_z[sweep] < 0.06)  # above the floor,
+    # below the 6 cm cube's top; the one-way rows' returns clear the walls
+    assert np.all(tip_z[~sweep] > env.config.scene.bin.wall_height_m)
     travel_tip_z = cfg.wall_height_m + cfg.travel_clearance_m
     assert travel_tip_z > env.config.scene.bin.wall_height_m
     assert travel_tip_z + tips_below_ee < env.workspace_upper[2]  # and the EE stays in the workspace
@@ -287,3 +290,37 @@ def test_exploring_turns_the_palm_to_face_the_object():
         s = s.replace(timer=jnp.int32(1))  # stay in the first (even, no wrist motion) probe
     palm = np.asarray(quat_rotate(q, jnp.array([0.0, 1.0, 0.0]))[:2])
     np.testing.assert_allclose(palm / np.linalg.norm(palm), [0.0, 1.0], atol=0.05)  # facing +y: the object
+
+
+def test_one_way_rows_sweep_towards_plus_x_and_return_above_the_walls():
+    import dataclasses
+
+    cfg = dataclasses.replace(CFG, bin_lower_m=(0.45, -0.2), bin_upper_m=(0.95, 0.2), one_way_rows=True)
+    wp = h.raster(cfg)
+    legs = np.diff(np.concatenate([wp, wp[:1]]), axis=0)  # closing the loop back to the first row
+    low = wp[:, 2] < cfg.wall_height_m
+    for i, d in enumerate(legs):
+        both_low = low[i] and low[(i + 1) % len(wp)]
+        if both_low:
+            assert d[0] > 0.1 and abs(d[1]) < 1e-6  # a sweep leg: along +x only
+        elif abs(d[0]) > 1e-6:
+            assert d[0] < 0 and not low[i] and not low[(i + 1) % len(wp)]  # back to the row start, high
+    assert np.sum(low) == 2 * len(np.unique(np.round(wp[:, 1], 6)))
+
+
+def test_sweeping_one_way_turns_the_palm_to_plus_x():
+    import dataclasses
+
+    from tactful_jax.geometry.transforms import axis_angle_to_quat, quat_mul, quat_rotate
+    from tactful_jax.sim.scene import TOOL_DOWN_QUAT
+
+    cfg = dataclasses.replace(CFG, bin_lower_m=(0.45, -0.2), bin_upper_m=(0.95, 0.2), one_way_rows=True,
+                              aim_palm=True, max_rotation_rad=0.05)  # fmt: skip
+    s, yaw, ee = h.init_state(cfg), -2.0, np.array([0.6, 0.0, 0.2])
+    for _ in range(90):
+        q = quat_mul(axis_angle_to_quat(jnp.array([0.0, 0.0, yaw])), jnp.asarray(TOOL_DOWN_QUAT, jnp.float32))
+        a, s = h.act(cfg, s, _orientation_obs(ee, q))
+        assert int(s.phase) == h.SWEEP
+        yaw += float(a[5]) * cfg.max_rotation_rad
+    palm = np.asarray(quat_rotate(q, jnp.array([0.0, 1.0, 0.0]))[:2])
+    np.testing.assert_allclose(palm / np.linalg.norm(palm), [1.0, 0.0], atol=0.05)
