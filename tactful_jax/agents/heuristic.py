@@ -3,8 +3,9 @@
 It sees what the learned policy sees (`obs["state"]`: the newest observation's end-effector pose
 and taxel readings) plus its own memory, never object poses or the privileged observation:
 
-1. **Sweep**: a lawn-mower raster over the bin at a low height (rows `row_spacing_m` apart), hand
-   open so that the fingers brush whatever stands in the bin.
+1. **Sweep**: a raster over the bin at a low height (rows `row_spacing_m` apart; lawn-mower, or
+   with `one_way_rows` every row towards +x with the palm facing it), hand open so that the
+   fingers brush whatever stands in the bin.
 2. On contact (any taxel above `contact_threshold` of full scale) away from objects already
    explored, remember where, and **explore** it: visit `probes` poses on a ring around the contact
    at two heights, descending onto each, with a full grasp (close, open) at even probes and a
@@ -66,9 +67,9 @@ class HeuristicConfig:
     low_speed: float = 1.0
     """Fraction of the largest step used below the walls' top (inside the bin): an arm driven at
     full speed into an object sees a one-step force spike well past the safety limit before any
-    taxel reading can trigger the retreat. `make_heuristic` sets 0.4."""
+    taxel reading can trigger the retreat. `make_heuristic` sets 0.25."""
     touch_speed: float = 1.0
-    """Fraction of the largest step while a taxel reads contact. `make_heuristic` sets 0.25."""
+    """Fraction of the largest step while a taxel reads contact. `make_heuristic` sets 0.2."""
     contact_threshold: float = 0.02
     explore_steps: int = 120
     probes: int = 6
@@ -230,10 +231,9 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     pressing = jnp.max(taxels) > config.backoff_threshold
     translate = jnp.where(pressing, jnp.array([0.0, 0.0, 1.0]), translate)
 
-    # Hand: opening while sweeping; in a probe, close then open (full grasp at even probes,
-    # partial at odd ones) with a wrist turn at odd ones.
-    # The hand action is a change of the finger targets: open on the way in, close once settled,
-    # open again before the next probe (closing on the way in poked objects with curled fingers).
+    # Hand: opening while sweeping; in a probe a full grasp at even probes, a partial one (with a
+    # wrist turn) at odd ones. The hand action is a change of the finger targets: open on the way
+    # in, close once settled, open again (closing on the way in poked objects with curled fingers).
     grasp = jnp.where((frac >= 0.45) & (frac < 0.8), 1.0, -1.0)
     hand_sweep = jnp.full(6, -0.2)
     hand_explore = jnp.where(probe % 2 == 0, grasp, 0.5 * grasp) * jnp.ones(6)
@@ -247,9 +247,9 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     sweep_aim = config.one_way_rows & (phase == SWEEP)
     want = jnp.where(sweep_aim, jnp.array([1.0, 0.0]), to_obj)
     err = jnp.arctan2(palm[0] * want[1] - palm[1] * want[0], palm @ want)
-    aim = jnp.clip(err / config.max_rotation_rad, -1.0, 1.0) if config.aim_palm else 0.0
-    aiming = (((phase == EXPLORE) & (jnp.linalg.norm(to_obj) > 0.01)) | sweep_aim) & config.aim_palm
-    rotate = jnp.array([0.0, 0.0, 1.0]) * jnp.where(aiming, jnp.clip(aim + 0.3 * wrist, -1.0, 1.0), wrist)
+    aim = jnp.clip(jnp.clip(err / config.max_rotation_rad, -1.0, 1.0) + 0.3 * wrist, -1.0, 1.0)
+    aiming = config.aim_palm & (((phase == EXPLORE) & (jnp.linalg.norm(to_obj) > 0.01)) | sweep_aim)
+    rotate = jnp.array([0.0, 0.0, 1.0]) * jnp.where(aiming, aim, wrist)
     action = jnp.concatenate([translate, rotate, hand])
 
     timer = jnp.where(phase == EXPLORE, timer + 1, 0)

@@ -110,6 +110,12 @@ def init_normalizer(size: int) -> running_statistics.RunningStatisticsState:
     return running_statistics.init_state(specs.Array((size,), jnp.dtype("float32")))
 
 
+def _masked_mean(values: jax.Array, weight: jax.Array) -> jax.Array:
+    """Mean of `values` where `weight` is 1; NaN where it is nowhere."""
+    n = jnp.sum(weight)
+    return jnp.where(n > 0, jnp.sum(values * weight) / jnp.maximum(n, 1), jnp.nan)
+
+
 def make_ppo(
     env,
     config: PPOConfig,
@@ -234,15 +240,15 @@ def make_ppo(
         metrics["early_stopped"] = stopped.astype(jnp.float32)
         metrics["reward_per_step"] = jnp.mean(tr.reward)
         metrics["episodes_done"] = jnp.sum(done)
+        # At episode ends only; Chamfer over the episodes that ended with a reconstruction (the env
+        # writes -1 without one); per target object too (envs that name their targets).
         for name in ("success", "chamfer_m"):
-            if name in tr.metrics:  # at episode ends only
-                metrics[f"episode_{name}"] = jnp.sum(tr.metrics[name] * done) / jnp.maximum(jnp.sum(done), 1)
-                # Per target object (envs that name their targets), over the episodes that ended with
-                # a reconstruction (Chamfer >= 0); NaN when there were none.
+            if name in tr.metrics:
+                v = tr.metrics[name]
+                ended = done * (v >= 0) if name == "chamfer_m" else done
+                metrics[f"episode_{name}"] = _masked_mean(v, ended)
                 for i, obj in enumerate(target_names if "target" in tr.metrics else ()):
-                    ended = done * (tr.metrics["target"] == i) * ((tr.metrics[name] >= 0) | (name != "chamfer_m"))
-                    n = jnp.sum(ended)
-                    metrics[f"episode_{name}/{obj}"] = jnp.where(n > 0, jnp.sum(tr.metrics[name] * ended) / n, jnp.nan)
+                    metrics[f"episode_{name}/{obj}"] = _masked_mean(v, ended * (tr.metrics["target"] == i))
         new = PPOState(params, opt_state, normalizer, env_state, k_next, state.update + 1,
                        state.env_steps + config.num_envs * config.unroll_length)  # fmt: skip
         return new, metrics

@@ -79,6 +79,12 @@ def _trained(run: Path, total_updates: int) -> bool | None:
     return None if step is None else step >= total_updates
 
 
+def _has_checkpoint(run: Path) -> bool:
+    from tactful_jax import checkpoints
+
+    return checkpoints.latest_step(run) is not None
+
+
 def _prepare(args, out: Path, needed: list[Variant]) -> dict[str, str]:
     """Demos, BC and the trainings the variants need; returns variant name -> what `eval` loads."""
     from tactful_jax.cli import learn
@@ -91,7 +97,7 @@ def _prepare(args, out: Path, needed: list[Variant]) -> dict[str, str]:
             _stage("collect-demos", out / "demos")
             learn.cmd_collect_demos(_namespace(args, set=args.set, out=str(out / "demos")))
         bc = out / "bc"
-        if _trained(bc / "bc", 0) is None:
+        if not _has_checkpoint(bc / "bc"):
             _stage("pretrain-bc", bc)
             learn.cmd_pretrain_bc(_namespace(args, set=args.set, out=str(bc), demos=str(demos)))
     for v in needed:
@@ -116,20 +122,16 @@ def _stage(what: str, where: Path) -> None:
 
 
 def _evaluate(args, out: Path, v: Variant, run: str) -> list[dict]:
-    import jax
     import numpy as np
 
-    from tactful_jax.agents.rollout import run_episodes
     from tactful_jax.cli import learn
 
     path, curve_path = out / "evals" / f"{v.name}.json", out / "evals" / f"chamfer_{v.name}.npy"
     if path.is_file() and curve_path.is_file() and not args.fresh_eval:
         return json.loads(path.read_text())
     _stage("eval", path)
-    ns = _namespace(args, set=_set(args, v.overrides))
-    exp, env, policy, pstate, _ = learn.load_policy(run, ns)
-    results, _ = run_episodes(env, policy, pstate, args.envs or exp.eval_envs, args.steps or exp.eval_steps,
-                              jax.random.PRNGKey(args.seed), mesh=learn._mesh(ns))  # fmt: skip
+    env, results, _ = learn.evaluate(run, _namespace(args, set=_set(args, v.overrides)), args.envs, args.steps,
+                                     args.seed)  # fmt: skip
     rows = learn.evaluation_table(env, results, v.name)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(rows, indent=2))
@@ -149,16 +151,17 @@ def table_rows(rows_by_variant: dict[str, list[dict]], labels: dict[str, str]) -
             out.append({"variant": name, "setting": labels[name], **{k: r.get(k) for k in TABLE_FIELDS[2:]}})
         n = sum(r["episodes"] for r in rows)
         if n and len(rows) > 1:
-
-            def mean(key, rs=rows, n=n):
-                vals = [(r[key], r["episodes"]) for r in rs if r.get(key) is not None]
-                w = sum(e for _, e in vals)
-                return sum(x * e for x, e in vals) / w if w else None
-
-            summary = {k: mean(k) for k in TABLE_FIELDS[4:] if k != "chamfer_std_m"}
+            summary = {k: _weighted_mean(rows, k) for k in TABLE_FIELDS[4:] if k != "chamfer_std_m"}
             out.append({"variant": name, "setting": labels[name], "object": "all", "episodes": n, **summary,
                         "chamfer_std_m": None})  # fmt: skip
     return out
+
+
+def _weighted_mean(rows: list[dict], key: str) -> float | None:
+    """Episode-weighted mean of `key` over the rows that have it (None where none has)."""
+    vals = [(r[key], r["episodes"]) for r in rows if r.get(key) is not None]
+    w = sum(e for _, e in vals)
+    return sum(x * e for x, e in vals) / w if w else None
 
 
 def write_table(rows: list[dict], path_md: Path, title: str) -> tuple[Path, Path]:

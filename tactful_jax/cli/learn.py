@@ -258,17 +258,24 @@ def load_policy(run_arg: str, args):
     return exp, env, policy, jax.numpy.zeros(()), "bc" if is_bc else "ppo"
 
 
-def cmd_eval(args) -> int:
+def evaluate(run: str, args, envs: int, steps: int, seed: int):
+    """(env, episode results, policy kind) of `envs` episodes of at most `steps` steps (0: the
+    config's eval sizes) of a run, a BC folder or the heuristic (configured by args.config/set)."""
     import jax
 
     from tactful_jax.agents.rollout import run_episodes
 
-    exp, env, policy, pstate, kind = load_policy(args.run, args)
-    method = HEURISTIC if kind == HEURISTIC else args.method
-    if args.envs < 0 or args.steps < 0:
+    if envs < 0 or steps < 0:
         raise ValueError("--envs and --steps must be >= 0 (0: the config's)")
-    results, _ = run_episodes(env, policy, pstate, args.envs or exp.eval_envs, args.steps or exp.eval_steps,
-                              jax.random.PRNGKey(args.seed), mesh=_mesh(args))  # fmt: skip
+    exp, env, policy, pstate, kind = load_policy(run, args)
+    results, _ = run_episodes(env, policy, pstate, envs or exp.eval_envs, steps or exp.eval_steps,
+                              jax.random.PRNGKey(seed), mesh=_mesh(args))  # fmt: skip
+    return env, results, kind
+
+
+def cmd_eval(args) -> int:
+    env, results, kind = evaluate(args.run, args, args.envs, args.steps, args.seed)
+    method = HEURISTIC if kind == HEURISTIC else args.method
     rows = evaluation_table(env, results, method)
     out = Path(args.out) if args.out else None
     if out:

@@ -145,3 +145,16 @@ def test_warm_start_from_bc_keeps_the_actor_and_normaliser():
     for x, y in zip(jax.tree.leaves(state.params["actor"]), jax.tree.leaves(bc.params["actor"]), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     np.testing.assert_array_equal(np.asarray(state.normalizer.mean), np.asarray(bc.normalizer.mean))
+
+
+def test_episode_means_skip_the_no_reconstruction_sentinel():
+    """Episode Chamfer averages only episodes that ended with a reconstruction (the env writes -1
+    without one), and is NaN where no such episode ended."""
+    import jax.numpy as jnp
+
+    from tactful_jax.agents.ppo import _masked_mean
+
+    chamfer = jnp.array([0.02, -1.0, 0.04, 0.5])
+    done = jnp.array([1.0, 1.0, 1.0, 0.0])
+    np.testing.assert_allclose(_masked_mean(chamfer, done * (chamfer >= 0)), 0.03, rtol=1e-6)
+    assert np.isnan(_masked_mean(chamfer, jnp.zeros(4)))
