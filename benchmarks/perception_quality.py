@@ -110,6 +110,9 @@ def main():
     p.add_argument("--batch", type=int, default=4096, help="clouds completed at once for completion_ms")
     p.add_argument("--skip", nargs="*", default=[], choices=["quality", "identification", "speed"])
     p.add_argument("--methods", nargs="*", default=None, help="only these samplers (e.g. distilled_1 eval_64)")
+    p.add_argument("--coverage", nargs=2, type=float, default=None, metavar=("LOW", "HIGH"),
+                   help="quality views' surface coverage (default the config's, 0.2-0.5)")
+    p.add_argument("--groups", nargs="*", default=["paper", "held_out"], choices=["paper", "held_out"])
     p.add_argument("--out", default=None)
     args = p.parse_args()
     config, params, sampler = load(args)
@@ -120,11 +123,15 @@ def main():
     todo = [s for s in samplers(config, params, sampler) if args.methods is None or s[0] in args.methods]
     key = jax.random.PRNGKey(20261214)  # never the training stream (seeded by config.seed)
     if "quality" not in args.skip:
+        groups = {"paper": PAPER_OBJECTS, "held_out": HELD_OUT_OBJECTS}
         for i, (method, cfg, prm, steps) in enumerate(todo):
-            for group, names in (("paper", PAPER_OBJECTS), ("held_out", HELD_OUT_OBJECTS)):
-                res = evaluate(cfg, prm, key, names, args.views, steps, chunk=min(256, args.views))
+            cov = tuple(args.coverage) if args.coverage else cfg.views.coverage
+            coverage = "-".join(f"{c:g}" for c in cov)
+            for group in args.groups:
+                res = evaluate(cfg, prm, key, groups[group], args.views, steps, chunk=min(256, args.views),
+                               coverage=cov)
                 for name, r in res.items():
-                    f = {"object": name, "group": group, "views": args.views, "coverage": "0.2-0.5"}
+                    f = {"object": name, "group": group, "views": args.views, "coverage": coverage}
                     emit("perception_quality", "completion_chamfer_m", r["completion_chamfer_m"], "m",
                          method=method, std=r["completion_std_m"], **f, **common)  # fmt: skip
                     if i == 0:

@@ -30,6 +30,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from tactful_jax.geometry.transforms import mat_to_quat
+from tactful_jax.sim import hand as hand_lib
+from tactful_jax.sim.kinematics import HandKinematics, make_hand_kinematics, palm_from_ee, taxel_positions
 from tactful_jax.sim.scene import EE_OFFSET_M, FINGER_REACH_M
 
 SWEEP, EXPLORE = 0, 1
@@ -97,6 +100,12 @@ class HeuristicConfig:
     open_wall_clearance_m: float = 0.05
     """A probe whose grasp pose `wall_clearance_m` would pull off its ring (an object by a wall)
     goes in with the hand open, as close as this to the walls (the open hand's half width)."""
+    kinematics: HandKinematics | None = None
+    """The hand's kinematics: with it, a contact is located where the active taxels are (forward
+    kinematics from p_t and h_t, as the robot would), not at the end-effector centre, which is a
+    hand's length from the fingertips. `make_heuristic` sets the scene's."""
+    hand_ranges: tuple[tuple[float, float], ...] = hand_lib.ACTUATOR_RANGES
+    """Range of each actuated hand angle (h_t is normalised to it)."""
 
 
 @struct.dataclass
@@ -105,7 +114,7 @@ class HeuristicState:
     waypoint: jax.Array  # [] int32 next raster waypoint
     timer: jax.Array  # [] int32 steps into the exploration
     contact: jax.Array  # [3] where the explored contact was (m)
-    centre: jax.Array  # [2] running mean of the end-effector x, y while touching it (m)
+    centre: jax.Array  # [2] running mean of the contact's x, y while touching the object (m)
     touches: jax.Array  # [] int32 steps touching during this exploration
     objects: jax.Array  # [] int32 explorations started
     explored: jax.Array  # [max_explored, 3]
@@ -153,7 +162,32 @@ def _newest(config: HeuristicConfig, policy_obs: jax.Array):
     lo, hi = jnp.asarray(config.workspace_lower), jnp.asarray(config.workspace_upper)
     ee = lo + (o[:3] + 1.0) * 0.5 * (hi - lo)
     taxels = o[config.taxel_offset : config.taxel_offset + config.num_taxels]
-    return ee, taxels, palm_direction(o[3:9])
+    return ee, taxels, palm_direction(o[3:9]), _contact_point(config, o, ee, taxels)
+
+
+def _contact_point(config: HeuristicConfig, o: jax.Array, ee: jax.Array, taxels: jax.Array) -> jax.Array:
+    """Where the hand touches: the reading-weighted mean of the active taxels' positions (forward
+    kinematics of the observed hand pose and angles), or the end-effector centre without
+    kinematics or contact."""
+    if config.kinematics is None:
+        return ee
+    r = jnp.asarray(config.hand_ranges)
+    actuated = r[:, 0] + o[15:21] * (r[:, 1] - r[:, 0])
+    rot = euler_matrix(o[3:9])
+    pos, _ = taxel_positions(config.kinematics, palm_from_ee(config.kinematics, ee, rot), mat_to_quat(rot), actuated)
+    w = jnp.where(taxels > config.contact_threshold, taxels, 0.0)
+    total = jnp.sum(w)
+    return jnp.where(total > 0, w @ pos / jnp.where(total > 0, total, 1.0), ee)
+
+
+def euler_matrix(sin_cos: jax.Array) -> jax.Array:
+    """R = Rz(yaw) Ry(pitch) Rx(roll) [3, 3] from p_t's sin and cos of roll, pitch, yaw."""
+    (sr, sp, sy), (cr, cp, cy) = sin_cos[:3], sin_cos[3:6]
+    return jnp.array([
+        [cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+        [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+        [-sp, cp * sr, cp * cr],
+    ])  # fmt: skip
 
 
 def palm_direction(sin_cos: jax.Array) -> jax.Array:
@@ -168,23 +202,24 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     """One step: (memory, obs["state"] [k*D + k]) -> (action [12] in [-1, 1], memory)."""
     waypoints = jnp.asarray(raster(config))
     n_wp = waypoints.shape[0]
-    ee, taxels, palm = _newest(config, policy_obs)
+    ee, taxels, palm, touch = _newest(config, policy_obs)
     touching = jnp.max(taxels) > config.contact_threshold
     near_explored = jnp.any(
         state.explored_mask
-        & (jnp.linalg.norm(state.explored[:, :2] - ee[None, :2], axis=-1) < config.explored_radius_m)
+        & (jnp.linalg.norm(state.explored[:, :2] - touch[None, :2], axis=-1) < config.explored_radius_m)
     )
     # With max_objects set, the exploration that reaches it is the last: it never ends.
     last = (config.max_objects > 0) & (state.objects >= config.max_objects)
     start = (state.phase == SWEEP) & touching & ~near_explored & ~last
     phase = jnp.where(start, EXPLORE, state.phase)
-    contact = jnp.where(start, ee, state.contact)
+    contact = jnp.where(start, touch, state.contact)
     timer = jnp.where(start, 0, state.timer)
     objects = state.objects + start.astype(jnp.int32)
-    # The object's x, y: the running mean of the end-effector's while touching it.
+    # The object's x, y: the running mean of the contact's while touching it.
     learn = (phase == EXPLORE) & touching & ~start
     touches = jnp.where(start, 1, state.touches + learn.astype(jnp.int32))
-    centre = jnp.where(start, ee[:2], jnp.where(learn, state.centre + (ee[:2] - state.centre) / touches, state.centre))
+    centre = jnp.where(start, touch[:2],
+                       jnp.where(learn, state.centre + (touch[:2] - state.centre) / touches, state.centre))  # fmt: skip
 
     # Sweep target: the current waypoint; advance when reached.
     wp = waypoints[state.waypoint % n_wp]
@@ -291,4 +326,5 @@ def make_heuristic(env) -> HeuristicConfig:
         touch_speed=0.2,
         max_rotation_rad=float(cfg.scene.max_rotation_rad),
         explore_steps=240,
+        kinematics=make_hand_kinematics(env.scene.mj_model),
     )
