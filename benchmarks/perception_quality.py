@@ -110,8 +110,14 @@ def main():
     p.add_argument("--batch", type=int, default=4096, help="clouds completed at once for completion_ms")
     p.add_argument("--skip", nargs="*", default=[], choices=["quality", "identification", "speed"])
     p.add_argument("--methods", nargs="*", default=None, help="only these samplers (e.g. distilled_1 eval_64)")
-    p.add_argument("--coverage", nargs=2, type=float, default=None, metavar=("LOW", "HIGH"),
-                   help="quality views' surface coverage (default the config's, 0.2-0.5)")
+    p.add_argument(
+        "--coverage",
+        nargs=2,
+        type=float,
+        default=None,
+        metavar=("LOW", "HIGH"),
+        help="quality views' surface coverage (default the config's, 0.2-0.5)",
+    )
     p.add_argument("--groups", nargs="*", default=["paper", "held_out"], choices=["paper", "held_out"])
     p.add_argument("--out", default=None)
     args = p.parse_args()
@@ -128,8 +134,9 @@ def main():
             cov = tuple(args.coverage) if args.coverage else cfg.views.coverage
             coverage = "-".join(f"{c:g}" for c in cov)
             for group in args.groups:
-                res = evaluate(cfg, prm, key, groups[group], args.views, steps, chunk=min(256, args.views),
-                               coverage=cov)
+                res = evaluate(
+                    cfg, prm, key, groups[group], args.views, steps, chunk=min(256, args.views), coverage=cov
+                )
                 for name, r in res.items():
                     f = {"object": name, "group": group, "views": args.views, "coverage": coverage}
                     emit("perception_quality", "completion_chamfer_m", r["completion_chamfer_m"], "m",

@@ -11,11 +11,13 @@ and taxel readings) plus its own memory, never object poses or the privileged ob
    at two heights, descending onto each, with a full grasp (close, open) at even probes and a
    partial grasp plus a wrist turn at odd ones.
    The ring is centred on the object's x, y as estimated from where the hand touches it (the
-   running mean of the end-effector's while a taxel reads contact), and cycled.
+   running mean of the contact point: the active taxels' mean position by forward kinematics of
+   the observed hand pose and angles), and cycled.
 3. After `explore_steps`, mark the place explored and resume the sweep where it left off; when the
-   raster ends it starts again. With `max_objects` the sweep stops once that many objects were
-   found and the last is refined until the episode ends (the env scores the whole tactile cloud
-   as one reconstruction, so a second object's points spoil the first's).
+   raster ends it starts again (with `revisit`, exploring every object again). With
+   `max_objects` the sweep stops once that many objects were found and the last is refined until
+   the episode ends (for an env that scores the whole tactile cloud as one reconstruction, where
+   a second object's points spoil the first's).
 
 Everything is fixed-shape (`lax` selects on a typed `HeuristicState`), so a batch of scenes runs
 as one `vmap`.
@@ -82,8 +84,12 @@ class HeuristicConfig:
     max_explored: int = 4
     max_objects: int = 0
     """Objects explored before the sweep stops: the last one is then refined (its probe ring
-    cycled) until the episode ends. 0: no limit. The env scores the whole cloud as one
-    reconstruction, so touching a second object spoils the first's; `make_heuristic` sets 1."""
+    cycled) until the episode ends. 0: no limit. An env that scores the whole cloud as one
+    reconstruction (`per_object=False`) has a second object's points spoil the first's:
+    `make_heuristic` sets 1 there."""
+    revisit: bool = False
+    """When the raster ends, forget the explored places, so that the next pass explores every
+    object again (refining each reconstruction). `make_heuristic` sets it for a per-object env."""
     wall_clearance_m: float = 0.0
     """Below the walls' top, every target keeps the end-effector centre this far inside the bin's
     inner walls in x and y, so that the fingers (which reach past the palm when curled) never
@@ -225,6 +231,7 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     wp = waypoints[state.waypoint % n_wp]
     reached = jnp.linalg.norm(ee - wp) < 0.015
     waypoint = jnp.where((phase == SWEEP) & reached, (state.waypoint + 1) % n_wp, state.waypoint)
+    forget = config.revisit & (phase == SWEEP) & reached & (state.waypoint + 1 >= n_wp)
 
     # Explore target: probe i on a ring around the object, descending within each probe; the ring
     # is cycled (each cycle turned by half a probe and alternately at 0.6 of the radius).
@@ -295,6 +302,7 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     slot = jnp.where(jnp.all(state.explored_mask), jnp.int32(0), slot)
     explored = jnp.where(finished, state.explored.at[slot].set(contact), state.explored)
     explored_mask = jnp.where(finished, state.explored_mask.at[slot].set(True), state.explored_mask)
+    explored_mask = explored_mask & ~forget
     phase = jnp.where(finished, SWEEP, phase)
     new = HeuristicState(phase.astype(jnp.int32), waypoint.astype(jnp.int32), timer.astype(jnp.int32), contact,
                          centre, touches, objects, explored, explored_mask)  # fmt: skip
@@ -302,8 +310,13 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
 
 
 def make_heuristic(env) -> HeuristicConfig:
-    """The heuristic's static config for a `BinSearchEnv` (workspace box, history, step size)."""
+    """The heuristic's static config for a `BinSearchEnv` (workspace box, history, step size).
+
+    Scored per object, it explores every object it finds (`explore_steps` each) and revisits
+    them on the next pass of the raster; scored as a whole cloud, it refines the first object it
+    finds until the episode ends."""
     cfg = env.config
+    per_object = bool(getattr(cfg, "per_object", False))
     return HeuristicConfig(
         workspace_lower=tuple(float(x) for x in env.workspace_lower),
         workspace_upper=tuple(float(x) for x in env.workspace_upper),
@@ -318,13 +331,14 @@ def make_heuristic(env) -> HeuristicConfig:
         probe_heights_m=(0.02, 0.05),
         travel_clearance_m=0.05,
         backoff_threshold=0.3,
-        max_objects=1,
+        max_objects=0 if per_object else 1,
+        revisit=per_object,
         wall_clearance_m=0.09,
         aim_palm=True,
         one_way_rows=True,
         low_speed=0.25,
         touch_speed=0.2,
         max_rotation_rad=float(cfg.scene.max_rotation_rad),
-        explore_steps=240,
+        explore_steps=480 if per_object else 240,
         kinematics=make_hand_kinematics(env.scene.mj_model),
     )

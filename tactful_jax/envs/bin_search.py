@@ -18,11 +18,23 @@ Per-step observation o_t (2171, in this order, normalised):
 
 Reconstruction: the accumulated cloud, or with `shape_completion` its completion by the
 `completer` (once the cloud has `completion_min_points`), compared every `recon_every` steps
-with the target's ground-truth surface at its true pose. The whole cloud is completed as one, as
-in the paper's loop; per-object clusters are for identification (`tactful_jax.perception`).
-Identification (privileged, for the failure rule): the object whose ground truth at its true pose
-is nearest the cloud in Chamfer, with confidence margin `identify_margin_m` over the next; every
-object is scored at the coarser `identify_gt_points`, the target's reward at `gt_points`.
+with the target's ground-truth surface at its true pose. Two ways to score it:
+
+- whole cloud (`per_object=False`): the cloud is completed as one and is the agent's
+  reconstruction of the target. Identification (the failure rule): the object whose ground truth
+  at its true pose is nearest the cloud in Chamfer, with confidence margin `identify_margin_m`
+  over the next. Touching any distractor puts its points into the target's reconstruction.
+- per object (`per_object=True`): as on the robot, where the cloud is split into one cluster
+  per touched object (objects in the bin stand apart; `tactful_jax.perception.cluster`), each
+  object is reconstructed from its own points. The env assigns every stored point to the object
+  whose surface is nearest (privileged, the scoring's stand-in for the robot's clustering). The
+  target's reconstruction gives the reward and success; a distractor is *mistaken for the
+  target* when its reconstruction is nearer the target's shape stood in its place (best of four
+  yaws) than its own shape at its true pose, by `identify_margin_m`, while below
+  `success_chamfer_m`; `success_steps` such steps in a row are the failure. So exploring a
+  distractor is a detour, not a loss, unless its reconstruction is ambiguous.
+
+Every object is scored at the coarser `identify_gt_points`, the target's reward at `gt_points`.
 """
 
 from __future__ import annotations
@@ -99,6 +111,9 @@ class TaskConfig:
     """Score the reconstruction on the completed cloud (needs a `completer`), else on the raw one."""
     completion_min_points: int = 16
     """Below this many points the raw cloud is scored even with shape completion."""
+    per_object: bool = False
+    """Reconstruct and identify each touched object from its own points (see the module
+    docstring); False scores the whole cloud as the target's reconstruction."""
     success_chamfer_m: float = 0.02
     success_steps: int = 10
     identify_margin_m: float = 0.005
@@ -157,7 +172,10 @@ class TaskState:
     target_pose_noisy: jax.Array  # [7] what the critic sees
     step: jax.Array  # [] int32
     chamfer_m: jax.Array  # [] reconstruction Chamfer to the target (gt_points)
-    identify_chamfer_m: jax.Array  # [n_obj] reconstruction Chamfer to each object (identify_gt_points)
+    identify_chamfer_m: jax.Array
+    """[n_obj] identification Chamfers (identify_gt_points): whole cloud, the reconstruction to
+    each object; per object, each object's reconstruction to the target's shape in its place."""
+    own_chamfer_m: jax.Array  # [n_obj] per object: each object's reconstruction to itself (else inf)
     success_count: jax.Array  # [] consecutive steps with target Chamfer < threshold
     wrong_count: jax.Array  # [] consecutive steps with a distractor confidently identified
     sensor_params: tx.SensorParams
@@ -279,6 +297,7 @@ class BinSearchEnv(Env):
             step=jnp.zeros((), jnp.int32),
             chamfer_m=jnp.full((), jnp.inf, jnp.float32),
             identify_chamfer_m=jnp.full((n_obj,), jnp.inf, jnp.float32),
+            own_chamfer_m=jnp.full((n_obj,), jnp.inf, jnp.float32),
             success_count=jnp.zeros((), jnp.int32),
             wrong_count=jnp.zeros((), jnp.int32),
             sensor_params=sensor_params,
@@ -313,17 +332,13 @@ class BinSearchEnv(Env):
             due = (ts.step % cfg.recon_every) == 0
             k_recon, k_next = jax.random.split(ts.rng)
             ts = ts.replace(rng=k_next)
-            target_chamfer, chamfer = jax.lax.cond(
-                due, lambda: self._chamfers(ts, k_recon), lambda: (ts.chamfer_m, ts.identify_chamfer_m)
+            target_chamfer, chamfer, own = jax.lax.cond(
+                due,
+                lambda: self._chamfers(ts, k_recon),
+                lambda: (ts.chamfer_m, ts.identify_chamfer_m, ts.own_chamfer_m),
             )
-        ts = ts.replace(chamfer_m=target_chamfer, identify_chamfer_m=chamfer)
-        best = jnp.argmin(chamfer)
-        second = jnp.sort(chamfer)[1] if chamfer.shape[0] > 1 else jnp.inf
-        confident_wrong = (
-            (best != ts.target)
-            & (chamfer[best] < cfg.success_chamfer_m)
-            & (second - chamfer[best] > cfg.identify_margin_m)
-        )
+        ts = ts.replace(chamfer_m=target_chamfer, identify_chamfer_m=chamfer, own_chamfer_m=own)
+        confident_wrong = self._confidently_wrong(ts.target, chamfer, own)
         success_count = jnp.where(target_chamfer < cfg.success_chamfer_m, ts.success_count + 1, 0)
         wrong_count = jnp.where(confident_wrong, ts.wrong_count + 1, 0)
         reward_terms = tactile_reward(self.weights, ts.step, cfg.horizon, new_points, new_voxels, target_chamfer)
@@ -377,33 +392,81 @@ class BinSearchEnv(Env):
         ts = ts.replace(points=points, voxels=voxels, sensor_state=sensor_state, rng=k_next)
         return ts, new_points, new_voxels, counts, reading.link_force_n
 
-    def reconstruction(self, points: PointBuffer, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """The cloud the reconstruction is scored on: (points [M, 3], mask [M]). With shape
-        completion, the completed cloud once there are enough points (else the raw cloud, padded)."""
+    def reconstruction(self, points: PointBuffer, key: jax.Array, mask: jax.Array | None = None):
+        """The cloud the reconstruction is scored on: (points [M, 3], mask [M]), from the buffer's
+        points (or those of them in `mask`, e.g. one object's). With shape completion, the
+        completed cloud once there are enough points (else the raw cloud, padded)."""
+        raw_mask = points.mask if mask is None else points.mask & mask
         if not self.config.shape_completion:
-            return points.points, points.mask
-        dense = self.completer(key, points.points, points.mask)
-        raw_pts, raw_mask = points.points, points.mask
+            return points.points, raw_mask
+        dense = self.completer(key, points.points, raw_mask)
+        raw_pts = points.points
         m = max(dense.shape[0], raw_pts.shape[0])
         pad = lambda x, v: jnp.concatenate([x, jnp.full((m - x.shape[0], *x.shape[1:]), v, x.dtype)])  # noqa: E731
-        enough = points.count >= self.config.completion_min_points
+        enough = jnp.sum(raw_mask) >= self.config.completion_min_points
         pts = jnp.where(enough, pad(dense, 0.0), pad(raw_pts, 0.0))
         mask = jnp.where(enough, pad(jnp.ones(dense.shape[0], bool), False), pad(raw_mask, False))
         return pts, mask
 
-    def _chamfers(self, ts: TaskState, key: jax.Array) -> tuple[jax.Array, jax.Array]:
-        """(Chamfer to the target at `gt_points` [], Chamfer to every object at `identify_gt_points`
-        [n_obj]), both against the objects' true current poses."""
+    def point_objects(self, ts: TaskState) -> jax.Array:
+        """[C] object index of each stored point: the object whose surface is nearest it
+        (privileged: the scoring's stand-in for the robot's clustering)."""
         obj_pos = sim.object_positions(self.scene, ts.sim)
         obj_quat = sim.object_quats(self.scene, ts.sim)
-        pts, mask = self.reconstruction(ts.points, key)
-        target_gt = quat_rotate(obj_quat[ts.target][None], jnp.asarray(self.gt_points)[ts.target]) + obj_pos[ts.target]
-        ident_gt = jax.vmap(lambda p, q, g: quat_rotate(q[None], g) + p)(
-            obj_pos, obj_quat, jnp.asarray(self.identify_points)
+        d = tx.object_sdf(self.taxel_model, obj_pos, obj_quat, ts.points.points)  # [n_obj, C]
+        return jnp.argmin(jnp.abs(d), axis=0).astype(jnp.int32)
+
+    def _chamfers(self, ts: TaskState, key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """(Chamfer of the target's reconstruction at `gt_points` [], identification Chamfers
+        [n_obj], own-shape Chamfers [n_obj]) against the objects' true current poses (see
+        `TaskState.identify_chamfer_m`)."""
+        obj_pos = sim.object_positions(self.scene, ts.sim)
+        obj_quat = sim.object_quats(self.scene, ts.sim)
+        place = lambda g, p, q: quat_rotate(q[None], g) + p  # noqa: E731
+        target_gt = place(jnp.asarray(self.gt_points)[ts.target], obj_pos[ts.target], obj_quat[ts.target])
+        ident = jnp.asarray(self.identify_points)
+        if not self.config.per_object:
+            pts, mask = self.reconstruction(ts.points, key)
+            target = chamfer_distance(pts, target_gt, mask).total
+            every = jax.vmap(lambda g, p, q: chamfer_distance(pts, place(g, p, q), mask).total)(
+                ident, obj_pos, obj_quat
+            )
+            return target, every, jnp.full_like(every, jnp.inf)
+        n_obj = obj_pos.shape[0]
+        labels = self.point_objects(ts)
+        keys = jax.random.split(key, n_obj)
+        recon = jax.vmap(lambda o, k: self.reconstruction(ts.points, k, labels == o))(jnp.arange(n_obj), keys)
+        pts, mask = recon  # [n_obj, M, 3], [n_obj, M]
+        target = chamfer_distance(pts[ts.target], target_gt, mask[ts.target]).total
+        own = jax.vmap(lambda c, m, g, p, q: chamfer_distance(c, place(g, p, q), m).total)(
+            pts, mask, ident, obj_pos, obj_quat
         )
-        target = chamfer_distance(pts, target_gt, mask).total
-        every = jax.vmap(lambda g: chamfer_distance(pts, g, mask).total)(ident_gt)
-        return target, every
+        yaws = jnp.arange(4) * (jnp.pi / 2)
+        turn = jnp.stack([jnp.cos(yaws / 2), 0 * yaws, 0 * yaws, jnp.sin(yaws / 2)], -1)  # about the object's z
+
+        def like_target(c, m, p, q):
+            return jnp.min(
+                jax.vmap(lambda t: chamfer_distance(c, place(ident[ts.target], p, quat_mul(q, t)), m).total)(turn)
+            )
+
+        like = jax.vmap(like_target)(pts, mask, obj_pos, obj_quat)
+        some = jnp.sum(mask, axis=1) > 0
+        return target, jnp.where(some, like, jnp.inf), jnp.where(some, own, jnp.inf)
+
+    def _confidently_wrong(self, target: jax.Array, chamfer: jax.Array, own: jax.Array) -> jax.Array:
+        """[] bool: this step a distractor is confidently taken for the target."""
+        cfg = self.config
+        if not cfg.per_object:
+            best = jnp.argmin(chamfer)
+            second = jnp.sort(chamfer)[1] if chamfer.shape[0] > 1 else jnp.inf
+            return (
+                (best != target)
+                & (chamfer[best] < cfg.success_chamfer_m)
+                & (second - chamfer[best] > cfg.identify_margin_m)
+            )
+        distractor = jnp.arange(chamfer.shape[0]) != target
+        mistaken = (chamfer < cfg.success_chamfer_m) & (own - chamfer > cfg.identify_margin_m)
+        return jnp.any(distractor & mistaken)
 
     def _safety_violation(self, ts: TaskState, link_force_n: jax.Array) -> jax.Array:
         ee = sim.ee_center(self.scene, ts.sim)

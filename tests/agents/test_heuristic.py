@@ -385,3 +385,34 @@ def test_a_contact_is_located_at_the_active_taxels():
     np.testing.assert_allclose(s.contact, want, atol=2e-4)
     np.testing.assert_allclose(s.centre, want[:2], atol=2e-4)
     assert np.linalg.norm(want - d.site_xpos[scene.ee_site_id]) > 0.03  # the EE centre would be far off
+
+
+def test_revisit_forgets_explored_places_when_the_raster_ends():
+    import dataclasses
+
+    for revisit in (False, True):
+        cfg = dataclasses.replace(CFG, revisit=revisit)
+        n = len(h.raster(cfg))
+        s = h.init_state(cfg).replace(explored_mask=jnp.array([True, False, False, False]))
+        s = s.replace(waypoint=jnp.int32(n - 2))
+        _, s = h.act(cfg, s, _obs(h.raster(cfg)[n - 2]))  # reach the second-to-last: no wrap yet
+        assert int(s.waypoint) == n - 1 and bool(s.explored_mask[0])
+        _, s = h.act(cfg, s, _obs(h.raster(cfg)[n - 1]))  # the last: the raster starts again
+        assert int(s.waypoint) == 0 and bool(s.explored_mask[0]) == (not revisit)
+
+
+def test_make_heuristic_explores_every_object_when_scored_per_object():
+    import dataclasses
+    from types import SimpleNamespace
+
+    from tactful_jax import sim
+    from tactful_jax.cli.config import load_config
+
+    cfg = load_config("smoke")
+    scene = SimpleNamespace(mj_model=sim.make_scene(cfg.scene).mj_model)
+    lo, hi = np.zeros(3), np.ones(3)
+    whole = h.make_heuristic(SimpleNamespace(config=cfg, scene=scene, workspace_lower=lo, workspace_upper=hi))
+    per = h.make_heuristic(SimpleNamespace(config=dataclasses.replace(cfg, per_object=True), scene=scene,
+                                           workspace_lower=lo, workspace_upper=hi))  # fmt: skip
+    assert (whole.max_objects, whole.revisit) == (1, False)
+    assert (per.max_objects, per.revisit) == (0, True) and per.explore_steps > whole.explore_steps

@@ -223,3 +223,66 @@ def test_bad_configs_raise_clear_errors():
         load_config("no_such_config")
     paper = load_config("paper")
     assert paper.history == 10 and paper.horizon == 2000 and dataclasses.is_dataclass(paper.scene)
+
+
+def test_per_object_scoring_reconstructs_each_object_from_its_own_points(env, fns):
+    """per_object: points are assigned to the nearest object's surface; the target is scored on its
+    own points only (a distractor's points no longer spoil it), each object against itself and
+    against the target's shape stood in its place (best of four yaws), all equal to a NumPy brute
+    force; and the failure rule fires only for a distractor taken for the target."""
+    from scipy.spatial.transform import Rotation
+
+    from tactful_jax.geometry import insert_points, make_point_buffer
+
+    reset, _, _ = fns
+    whole = env
+    per = BinSearchEnv(dataclasses.replace(env.config, per_object=True))
+    ts = jax.tree.map(lambda x: x[0], reset(jax.random.split(jax.random.PRNGKey(8), B)).pipeline_state)
+    pos = np.asarray(sim.object_positions(env.scene, ts.sim))
+    quat = np.asarray(sim.object_quats(env.scene, ts.sim))
+    rot = lambda o: Rotation.from_quat(quat[o][[1, 2, 3, 0]])  # noqa: E731
+    t = int(ts.target)
+    d = (t + 1) % len(pos)
+    rng = np.random.default_rng(0)
+    # 40 surface points of the target, 25 of one distractor (world frame, at their true poses).
+    from tactful_jax.sim.objects import load_object
+
+    names = env.config.scene.objects
+    pick = lambda o, n: rot(o).apply(load_object(names[o]).surface_points[rng.choice(  # noqa: E731
+        len(load_object(names[o]).surface_points), n, replace=False)]) + pos[o]  # fmt: skip
+    cloud = np.concatenate([pick(t, 40), pick(d, 25)]).astype(np.float32)
+    buf, _ = insert_points(make_point_buffer(env.config.point_capacity), jnp.asarray(cloud),
+                           jnp.ones(len(cloud), bool), 1e-4)  # fmt: skip
+    ts = ts.replace(points=buf)
+    n = int(buf.count)
+    stored = np.asarray(buf.points)[:n]
+    labels = np.asarray(per.point_objects(ts))[:n]
+    np.testing.assert_array_equal(labels, np.r_[np.full(40, t), np.full(25, d)])
+
+    def chamfer(p, q):
+        dist = np.linalg.norm(p[:, None] - q[None], axis=-1)
+        return dist.min(1).mean() + dist.min(0).mean()
+
+    world = lambda g, o, r=None: (r or rot(o)).apply(g) + pos[o]  # noqa: E731
+    target, like, own = per._chamfers(ts, jax.random.PRNGKey(0))
+    mine = stored[labels == t]
+    np.testing.assert_allclose(target, chamfer(mine, world(env.gt_points[t], t)), rtol=1e-4)
+    whole_target, _, _ = whole._chamfers(ts, jax.random.PRNGKey(0))
+    assert whole_target > target + 0.01  # the distractor's points spoil the whole cloud's score
+    for o in range(len(pos)):
+        part = stored[labels == o]
+        if not len(part):
+            assert np.isinf(like[o]) and np.isinf(own[o])
+            continue
+        np.testing.assert_allclose(own[o], chamfer(part, world(env.identify_points[o], o)), rtol=1e-4)
+        turned = [rot(o) * Rotation.from_euler("z", k * np.pi / 2) for k in range(4)]
+        ref = min(chamfer(part, world(env.identify_points[t], o, r)) for r in turned)
+        np.testing.assert_allclose(like[o], ref, rtol=1e-4)
+    # The failure rule: only a distractor nearer the target's shape than its own, below threshold.
+    thr, margin = per.config.success_chamfer_m, per.config.identify_margin_m
+    inf = np.inf
+    chamfer_of = lambda **kw: jnp.asarray([kw.get(f"o{i}", inf) for i in range(len(pos))], jnp.float32)  # noqa: E731
+    assert bool(per._confidently_wrong(t, chamfer_of(**{f"o{d}": thr / 2}), chamfer_of(**{f"o{d}": thr})))
+    assert not bool(per._confidently_wrong(t, chamfer_of(**{f"o{d}": thr / 2}),
+                                            chamfer_of(**{f"o{d}": thr / 2 + margin / 2})))  # fmt: skip
+    assert not bool(per._confidently_wrong(t, chamfer_of(**{f"o{t}": thr / 2}), chamfer_of(**{f"o{t}": thr})))
