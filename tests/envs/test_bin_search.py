@@ -264,7 +264,7 @@ def test_per_object_scoring_reconstructs_each_object_from_its_own_points(env, fn
         return dist.min(1).mean() + dist.min(0).mean()
 
     world = lambda g, o, r=None: (r or rot(o)).apply(g) + pos[o]  # noqa: E731
-    target, like, own = per._chamfers(ts, jax.random.PRNGKey(0))
+    target, like, own = jax.jit(per._chamfers)(ts, jax.random.PRNGKey(0))  # as inside the jitted step
     mine = stored[labels == t]
     np.testing.assert_allclose(target, chamfer(mine, world(env.gt_points[t], t)), rtol=1e-4)
     whole_target, _, _ = whole._chamfers(ts, jax.random.PRNGKey(0))
