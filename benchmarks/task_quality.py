@@ -13,10 +13,27 @@ import os
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 sys.path.insert(0, os.path.dirname(__file__))
 
 from _common import emit  # noqa: E402
+
+
+def _task(args):
+    """The evaluated task's config: the run's experiment (a training run or its bc/ folder), or
+    --config/--set for the heuristic."""
+    from tactful_jax.agents.experiment import ExperimentConfig
+    from tactful_jax.cli.config import load_config
+
+    run = Path(args.run)
+    for folder in (run, run.parent):
+        if args.run != "heuristic" and (folder / "experiment.json").is_file():
+            exp = load_config(str(folder / "experiment.json"), cls=ExperimentConfig)
+            break
+    else:
+        exp = load_config(args.config, json.loads(args.set) if args.set else {}, cls=ExperimentConfig)
+    return load_config(exp.task)
 
 
 def main() -> None:
@@ -43,9 +60,11 @@ def main() -> None:
         raise SystemExit("eval failed")
     minutes = round((time.perf_counter() - t0) / 60, 2)
     (path,) = [p for p in os.listdir(folder) if p.startswith("eval_") and p.endswith(".json")]
+    scoring = "per_object" if _task(args).per_object else "whole_cloud"
     for r in json.load(open(os.path.join(folder, path))):
         fields = dict(method=r["method"], object=r["object"], batch=r["episodes"], config=args.config,
-                      steps=args.steps or None, seed=args.seed, eval_minutes=minutes, set=args.set or None)  # fmt: skip
+                      steps=args.steps or None, seed=args.seed, eval_minutes=minutes, set=args.set or None,
+                      scoring=scoring)  # fmt: skip
         emit("task_quality", "success_rate", r["success_rate"], "fraction", args.out, **fields)
         emit("task_quality", "chamfer_m", r["chamfer_m"], "m", args.out, std=r["chamfer_std_m"], **fields)
         emit("task_quality", "init_distance_m", r["init_distance_m"], "m", args.out, **fields)
