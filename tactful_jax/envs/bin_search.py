@@ -174,8 +174,9 @@ class TaskState:
     chamfer_m: jax.Array  # [] reconstruction Chamfer to the target (gt_points)
     identify_chamfer_m: jax.Array
     """[n_obj] identification Chamfers (identify_gt_points): whole cloud, the reconstruction to
-    each object; per object, each object's reconstruction to the target's shape in its place."""
-    own_chamfer_m: jax.Array  # [n_obj] per object: each object's reconstruction to itself (else inf)
+    each object; per object, each distractor's reconstruction to the target's shape in its place
+    (inf for the target and for untouched objects)."""
+    own_chamfer_m: jax.Array  # [n_obj] per object: each distractor's reconstruction to itself (else inf)
     success_count: jax.Array  # [] consecutive steps with target Chamfer < threshold
     wrong_count: jax.Array  # [] consecutive steps with a distractor confidently identified
     sensor_params: tx.SensorParams
@@ -438,20 +439,22 @@ class BinSearchEnv(Env):
         recon = jax.vmap(lambda o, k: self.reconstruction(ts.points, k, labels == o))(jnp.arange(n_obj), keys)
         pts, mask = recon  # [n_obj, M, 3], [n_obj, M]
         target = chamfer_distance(pts[ts.target], target_gt, mask[ts.target]).total
-        own = jax.vmap(lambda c, m, g, p, q: chamfer_distance(c, place(g, p, q), m).total)(
-            pts, mask, ident, obj_pos, obj_quat
-        )
+        # Identification only for the distractors (the target's own score is `target`).
+        others = (ts.target + 1 + jnp.arange(n_obj - 1)) % n_obj
+        c, m, p, q = pts[others], mask[others], obj_pos[others], obj_quat[others]
+        own = jax.vmap(lambda c, m, g, p, q: chamfer_distance(c, place(g, p, q), m).total)(c, m, ident[others], p, q)
         yaws = jnp.arange(4) * (jnp.pi / 2)
         turn = jnp.stack([jnp.cos(yaws / 2), 0 * yaws, 0 * yaws, jnp.sin(yaws / 2)], -1)  # about the object's z
 
         def like_target(c, m, p, q):
-            return jnp.min(
-                jax.vmap(lambda t: chamfer_distance(c, place(ident[ts.target], p, quat_mul(q, t)), m).total)(turn)
-            )
+            turned = lambda t: chamfer_distance(c, place(ident[ts.target], p, quat_mul(q, t)), m).total  # noqa: E731
+            return jnp.min(jax.vmap(turned)(turn))
 
-        like = jax.vmap(like_target)(pts, mask, obj_pos, obj_quat)
-        some = jnp.sum(mask, axis=1) > 0
-        return target, jnp.where(some, like, jnp.inf), jnp.where(some, own, jnp.inf)
+        like = jax.vmap(like_target)(c, m, p, q)
+        some = jnp.sum(m, axis=1) > 0
+        none = jnp.full(n_obj, jnp.inf, jnp.float32)
+        like = none.at[others].set(jnp.where(some, like, jnp.inf))
+        return target, like, none.at[others].set(jnp.where(some, own, jnp.inf))
 
     def _confidently_wrong(self, target: jax.Array, chamfer: jax.Array, own: jax.Array) -> jax.Array:
         """[] bool: this step a distractor is confidently taken for the target."""

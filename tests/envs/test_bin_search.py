@@ -271,7 +271,7 @@ def test_per_object_scoring_reconstructs_each_object_from_its_own_points(env, fn
     assert whole_target > target + 0.01  # the distractor's points spoil the whole cloud's score
     for o in range(len(pos)):
         part = stored[labels == o]
-        if not len(part):
+        if o == t or not len(part):  # the target's own score is `target`; untouched objects: none
             assert np.isinf(like[o]) and np.isinf(own[o])
             continue
         np.testing.assert_allclose(own[o], chamfer(part, world(env.identify_points[o], o)), rtol=1e-4)
