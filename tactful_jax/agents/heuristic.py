@@ -178,7 +178,8 @@ def _contact_point(config: HeuristicConfig, o: jax.Array, ee: jax.Array, taxels:
     if config.kinematics is None:
         return ee
     r = jnp.asarray(config.hand_ranges)
-    actuated = r[:, 0] + o[15:21] * (r[:, 1] - r[:, 0])
+    h = o[config.taxel_offset - len(config.hand_ranges) : config.taxel_offset]  # h_t, just before f_t
+    actuated = r[:, 0] + h * (r[:, 1] - r[:, 0])
     rot = euler_matrix(o[3:9])
     pos, _ = taxel_positions(config.kinematics, palm_from_ee(config.kinematics, ee, rot), mat_to_quat(rot), actuated)
     w = jnp.where(taxels > config.contact_threshold, taxels, 0.0)
@@ -199,9 +200,7 @@ def euler_matrix(sin_cos: jax.Array) -> jax.Array:
 def palm_direction(sin_cos: jax.Array) -> jax.Array:
     """The palm normal (hand +y, the side the fingers close towards) in world x, y, from p_t's
     sin and cos of the flange's roll, pitch, yaw (R = Rz(yaw) Ry(pitch) Rx(roll))."""
-    (sr, sp, sy), (cr, _, cy) = sin_cos[:3], sin_cos[3:6]
-    # Second column of Rz Ry Rx, its x and y rows.
-    return jnp.stack([cy * sp * sr - sy * cr, sy * sp * sr + cy * cr])
+    return euler_matrix(sin_cos)[:2, 1]  # the second column's x and y rows
 
 
 def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
