@@ -3,7 +3,8 @@
 A real robot knows where its taxels are from its own joint readings and kinematic model, not from a
 simulator. `taxel_positions` is that computation in JAX: the hand's tree (palm, 5 fingers; the
 distal joints follow their actuated joint through the hand's couplings) walked from the palm's
-pose, with the body offsets and joint axes read once from the compiled scene. It is what the
+pose, with the body offsets, joint axes and couplings (the model's joint equalities) read once
+from the compiled scene. It is what the
 heuristic uses to locate a contact (the policy observation has the end-effector pose and the six
 actuated hand angles), and it matches MuJoCo's own kinematics of the scene (tested).
 """
@@ -20,16 +21,6 @@ import numpy as np
 from tactful_jax.assets import mjcf_path
 from tactful_jax.geometry.transforms import axis_angle_to_quat, quat_mul, quat_to_mat
 from tactful_jax.sim import hand as hand_lib
-
-# Each hand joint's angle as coef * actuated angle (hand.ACTUATOR_JOINTS order).
-_JOINT_SOURCE = {
-    "thumb_rot": (0, 1.0),
-    "thumb_j1": (1, 1.0),
-    "thumb_j2": (1, hand_lib.THUMB_COUPLING[0]),
-    "thumb_j3": (1, hand_lib.THUMB_COUPLING[1]),
-    **{f"{f}_j1": (2 + i, 1.0) for i, f in enumerate(hand_lib.FINGERS)},
-    **{f"{f}_j2": (2 + i, hand_lib.FINGER_COUPLING) for i, f in enumerate(hand_lib.FINGERS)},
-}
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -52,13 +43,32 @@ class HandKinematics:
     taxel_normal_local: np.ndarray  # [T, 3]
 
 
+def _joint_sources(m: mujoco.MjModel) -> dict[int, tuple[int, float]]:
+    """Joint id -> (actuated angle index, coef): the actuated joints themselves (coef 1) and the
+    joints the model's linear joint equalities couple to them (the hand's distal joints)."""
+    actuated = {m.joint(j).id: i for i, j in enumerate(hand_lib.ACTUATOR_JOINTS)}
+    sources = {j: (i, 1.0) for j, i in actuated.items()}
+    for e in range(m.neq):
+        if m.eq_type[e] != mujoco.mjtEq.mjEQ_JOINT or m.eq_obj2id[e] not in actuated:
+            continue
+        poly = m.eq_data[e][:5]
+        if poly[0] != 0 or np.any(poly[2:] != 0):
+            raise ValueError(f"joint equality {e} is not a linear coupling through zero: {poly}")
+        sources[int(m.eq_obj1id[e])] = (actuated[int(m.eq_obj2id[e])], float(poly[1]))
+    return sources
+
+
 def make_hand_kinematics(mj_model: mujoco.MjModel) -> HandKinematics:
-    """Read the hand's tree from a compiled scene (or hand) model."""
+    """Read the hand's tree (offsets, hinge axes, couplings) from a compiled scene (or hand) model."""
     m = mj_model
     ids = [m.body(b).id for b in hand_lib.HAND_BODIES]
     index = {b: i for i, b in enumerate(ids)}
     if m.jnt_bodyid[m.joint("hand_free").id] != ids[0]:
         raise ValueError("the hand's free joint is not on its palm: the tree's root is not the palm")
+    ee_site = m.site("ee_center").id
+    if m.site_bodyid[ee_site] != ids[0]:
+        raise ValueError("the end-effector site is not on the palm")
+    joint_source = _joint_sources(m)
     parent, joints, axis, pos, source, coef = [], [], [], [], [], []
     for i, b in enumerate(ids):
         parent.append(-1 if i == 0 else index[int(m.body_parentid[b])])
@@ -66,9 +76,9 @@ def make_hand_kinematics(mj_model: mujoco.MjModel) -> HandKinematics:
         for j in range(m.body_jntadr[b], m.body_jntadr[b] + m.body_jntnum[b]):
             if m.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE:
                 continue
-            if m.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE:
-                raise ValueError(f"hand joint {m.joint(j).name} is not a hinge")
-            src, c = _JOINT_SOURCE[m.joint(j).name]
+            if m.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE or j not in joint_source:
+                raise ValueError(f"hand joint {m.joint(j).name} is not a hinge driven by an actuated joint")
+            src, c = joint_source[j]
             mine.append(len(axis))
             axis.append(m.jnt_axis[j])
             pos.append(m.jnt_pos[j])
@@ -77,9 +87,6 @@ def make_hand_kinematics(mj_model: mujoco.MjModel) -> HandKinematics:
         joints.append(tuple(mine))
     layout = hand_lib.load_taxel_layout(mjcf_path("rh56_taxels.csv"))
     body_of = {name: i for i, name in enumerate(hand_lib.HAND_BODIES)}
-    ee = m.site_pos[m.site("ee_center").id] if m.site_bodyid[m.site("ee_center").id] == ids[0] else None
-    if ee is None:
-        raise ValueError("the end-effector site is not on the palm")
     return HandKinematics(
         parent=tuple(parent),
         body_pos=np.array([m.body_pos[b] for b in ids], np.float32),
@@ -89,7 +96,7 @@ def make_hand_kinematics(mj_model: mujoco.MjModel) -> HandKinematics:
         jnt_pos=np.array(pos, np.float32),
         jnt_source=np.array(source, np.int32),
         jnt_coef=np.array(coef, np.float32),
-        ee_offset_m=np.array(ee, np.float32),
+        ee_offset_m=np.array(m.site_pos[ee_site], np.float32),
         taxel_link=np.array([body_of[link] for link in layout.link], np.int32),
         taxel_pos_local_m=layout.pos_m.astype(np.float32),
         taxel_normal_local=layout.normal.astype(np.float32),

@@ -338,7 +338,8 @@ def test_euler_matrix_is_the_flange_rotation():
 
 def test_a_contact_is_located_at_the_active_taxels():
     """With the hand's kinematics, the explored contact is the reading-weighted mean of the active
-    taxels' positions as MuJoCo C places them (from p_t and h_t only), not the end-effector centre."""
+    taxels' positions (forward kinematics at the true palm pose, which tests/sim checks against
+    MuJoCo C), recovered from p_t and h_t only, not the end-effector centre."""
     import dataclasses
 
     import mujoco
@@ -346,29 +347,24 @@ def test_a_contact_is_located_at_the_active_taxels():
     from tactful_jax import sim
     from tactful_jax.envs.bin_search import _euler_xyz
     from tactful_jax.sim import hand as hand_lib
-    from tactful_jax.sim.kinematics import make_hand_kinematics
-    from tactful_jax.sim.taxels import make_taxel_model
+    from tactful_jax.sim.kinematics import make_hand_kinematics, taxel_positions
 
     scene = sim.make_scene(sim.SceneConfig())
     m = scene.mj_model
     cfg = dataclasses.replace(CFG, kinematics=make_hand_kinematics(m))
     rng = np.random.default_rng(5)
-    d = mujoco.MjData(m)
     q = rng.normal(size=4)
     q /= np.linalg.norm(q)
-    a = scene.hand_qpos_adr
-    d.qpos[a : a + 3], d.qpos[a + 3 : a + 7] = [0.7, 0.0, 0.3], q
+    palm = np.array([0.7, 0.0, 0.3])
     act = np.array([rng.uniform(*r) for r in hand_lib.ACTUATOR_RANGES])
-    for i, jn in enumerate(hand_lib.ACTUATOR_JOINTS):
-        d.qpos[m.jnt_qposadr[m.joint(jn).id]] = act[i]
-    for f in hand_lib.FINGERS:
-        d.qpos[m.jnt_qposadr[m.joint(f"{f}_j2").id]] = hand_lib.FINGER_COUPLING * act[2 + hand_lib.FINGERS.index(f)]
-    for k, c in zip((2, 3), hand_lib.THUMB_COUPLING, strict=True):
-        d.qpos[m.jnt_qposadr[m.joint(f"thumb_j{k}").id]] = c * act[1]
+    world, _ = taxel_positions(cfg.kinematics, jnp.asarray(palm, jnp.float32), jnp.asarray(q, jnp.float32),
+                               jnp.asarray(act, jnp.float32))  # fmt: skip
+    d = mujoco.MjData(m)  # the end-effector site where MuJoCo puts it for that palm pose
+    a = scene.hand_qpos_adr
+    d.qpos[a : a + 3], d.qpos[a + 3 : a + 7] = palm, q
     mujoco.mj_kinematics(m, d)
-    tm = make_taxel_model(scene)
-    world = d.xpos[tm.link_body] + np.einsum("tij,tj->ti", d.xmat[tm.link_body].reshape(-1, 3, 3), tm.pos_local_m)
-    obs = np.array(_obs(d.site_xpos[scene.ee_site_id]))
+    ee = d.site_xpos[scene.ee_site_id]
+    obs = np.array(_obs(ee))
     o = obs[OBS_SIZE : 2 * OBS_SIZE]
     e = np.asarray(_euler_xyz(jnp.asarray(q, jnp.float32)))
     o[3:9] = np.concatenate([np.sin(e), np.cos(e)])
@@ -381,10 +377,10 @@ def test_a_contact_is_located_at_the_active_taxels():
     obs[OBS_SIZE : 2 * OBS_SIZE] = o
     _, s = h.act(cfg, h.init_state(cfg), jnp.asarray(obs))
     assert int(s.phase) == h.EXPLORE
-    want = (0.6 * world[40] + 0.2 * world[700]) / 0.8
+    want = (0.6 * np.asarray(world[40]) + 0.2 * np.asarray(world[700])) / 0.8
     np.testing.assert_allclose(s.contact, want, atol=2e-4)
     np.testing.assert_allclose(s.centre, want[:2], atol=2e-4)
-    assert np.linalg.norm(want - d.site_xpos[scene.ee_site_id]) > 0.03  # the EE centre would be far off
+    assert np.linalg.norm(want - ee) > 0.03  # the EE centre would be far off
 
 
 def test_revisit_forgets_explored_places_when_the_raster_ends():
