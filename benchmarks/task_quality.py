@@ -13,7 +13,6 @@ import os
 import sys
 import tempfile
 import time
-from pathlib import Path
 
 sys.path.insert(0, os.path.dirname(__file__))
 
@@ -21,19 +20,11 @@ from _common import emit  # noqa: E402
 
 
 def _task(args):
-    """The evaluated task's config: the run's experiment (a training run or its bc/ folder), or
-    --config/--set for the heuristic."""
-    from tactful_jax.agents.experiment import ExperimentConfig
+    """The evaluated task's config (the run's experiment, or --config/--set for the heuristic)."""
     from tactful_jax.cli.config import load_config
+    from tactful_jax.cli.learn import run_experiment
 
-    run = Path(args.run)
-    for folder in (run, run.parent):
-        if args.run != "heuristic" and (folder / "experiment.json").is_file():
-            exp = load_config(str(folder / "experiment.json"), cls=ExperimentConfig)
-            break
-    else:
-        exp = load_config(args.config, json.loads(args.set) if args.set else {}, cls=ExperimentConfig)
-    return load_config(exp.task)
+    return load_config(run_experiment(args.run, args)[0].task)
 
 
 def main() -> None:

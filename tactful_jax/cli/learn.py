@@ -214,6 +214,22 @@ def _tensorboard(out: Path):
     return SummaryWriter(str(out / "tb"))
 
 
+def run_experiment(run_arg: str, args):
+    """(experiment config, is_bc) of a training run, a BC folder (…/bc) or 'heuristic' (which
+    uses --config/--set)."""
+    from tactful_jax.agents.experiment import ExperimentConfig
+    from tactful_jax.config_utils import build_config
+
+    if run_arg == HEURISTIC:
+        return _experiment(args), False
+    run = Path(run_arg)
+    is_bc = not (run / "experiment.json").is_file() and (run.parent / "experiment.json").is_file()
+    path = run.parent / "experiment.json" if is_bc else run / "experiment.json"
+    if not path.is_file():
+        raise ValueError(f"{run_arg} is not a training or BC run (no experiment.json); or pass 'heuristic'")
+    return build_config(ExperimentConfig, json.loads(path.read_text())), is_bc
+
+
 def load_policy(run_arg: str, args):
     """(experiment, env, policy, policy_state, method) for a training run, a BC folder (…/bc) or
     'heuristic' (which uses --config/--set). The policy is `(state, obs_state, key) -> (action, state)`."""
@@ -221,21 +237,8 @@ def load_policy(run_arg: str, args):
 
     from tactful_jax import checkpoints
     from tactful_jax.agents.ppo import make_ppo
-    from tactful_jax.config_utils import build_config
 
-    run = Path(run_arg)
-    is_bc = (
-        run_arg != HEURISTIC and not (run / "experiment.json").is_file() and (run.parent / "experiment.json").is_file()
-    )
-    if run_arg == HEURISTIC:
-        exp = _experiment(args)
-    else:
-        from tactful_jax.agents.experiment import ExperimentConfig
-
-        path = run.parent / "experiment.json" if is_bc else run / "experiment.json"
-        if not path.is_file():
-            raise ValueError(f"{run_arg} is not a training or BC run (no experiment.json); or pass 'heuristic'")
-        exp = build_config(ExperimentConfig, json.loads(path.read_text()))
+    exp, is_bc = run_experiment(run_arg, args)
     env = _env(exp)
     if run_arg == HEURISTIC:
         policy, pstate = _heuristic_policy(env)
