@@ -69,6 +69,12 @@ class HeuristicConfig:
     backoff_threshold: float = 1.01
     """A taxel above this fraction of full scale means pressing too hard: retreat straight up for
     the step (above 1: off). `make_heuristic` sets 0.3, well below the 40 N link-force limit."""
+    link_backoff: float = 0.0
+    """The readings (fractions of full scale) of one hand link's taxels summing above this also
+    mean pressing too hard (0: off; needs `kinematics` for the taxels' links). A link's contact
+    force is spread over its touching taxels, so a finger pressed flat onto an object reached the
+    40 N limit with no taxel above 0.17 of full scale (CPU diagnosis, no benchmark line).
+    `make_heuristic` sets 1.5 (15 N at the nominal 10 N full scale)."""
     low_speed: float = 1.0
     """Fraction of the largest step used below the walls' top (inside the bin): an arm driven at
     full speed into an object sees a one-step force spike well past the safety limit before any
@@ -270,6 +276,12 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     speed = jnp.where(touching, config.touch_speed, jnp.where(low, config.low_speed, 1.0))
     translate = jnp.clip(step, -speed, speed)
     pressing = jnp.max(taxels) > config.backoff_threshold
+    if config.link_backoff > 0:
+        if config.kinematics is None:
+            raise ValueError("HeuristicConfig.link_backoff needs kinematics (the taxels' links)")
+        link = jnp.asarray(config.kinematics.taxel_link)
+        per_link = jax.ops.segment_sum(taxels, link, num_segments=len(config.kinematics.parent))
+        pressing = pressing | (jnp.max(per_link) > config.link_backoff)
     translate = jnp.where(pressing, jnp.array([0.0, 0.0, 1.0]), translate)
 
     # Hand: opening while sweeping; in a probe a full grasp at even probes, a partial one (with a
@@ -330,6 +342,7 @@ def make_heuristic(env) -> HeuristicConfig:
         probe_heights_m=(0.02, 0.05),
         travel_clearance_m=0.05,
         backoff_threshold=0.3,
+        link_backoff=1.5,
         max_objects=0 if per_object else 1,
         revisit=per_object,
         wall_clearance_m=0.09,

@@ -412,3 +412,34 @@ def test_make_heuristic_explores_every_object_when_scored_per_object():
                                            workspace_lower=lo, workspace_upper=hi))  # fmt: skip
     assert (whole.max_objects, whole.revisit) == (1, False)
     assert (per.max_objects, per.revisit) == (0, True) and per.explore_steps > whole.explore_steps
+
+
+def test_backs_off_when_one_links_taxels_sum_past_link_backoff():
+    """A link's contact force is spread over its touching taxels: 20 taxels of one finger link at
+    0.1 of full scale each (none near `backoff_threshold`) press as hard as one at 2.0, so the
+    heuristic retreats; the same readings spread one per link do not make it retreat."""
+    import dataclasses
+
+    from tactful_jax import sim
+    from tactful_jax.sim.kinematics import make_hand_kinematics
+
+    kin = make_hand_kinematics(sim.make_scene(sim.SceneConfig()).mj_model)
+    cfg = dataclasses.replace(CFG, bin_lower_m=(0.45, -0.2), bin_upper_m=(0.95, 0.2), backoff_threshold=0.3,
+                              link_backoff=1.5, kinematics=kin)  # fmt: skip
+    links = np.asarray(kin.taxel_link)
+    busiest = np.bincount(links).argmax()
+    one_link = np.flatnonzero(links == busiest)[:20]
+    spread = np.array([np.flatnonzero(links == b)[0] for b in np.unique(links)])
+    assert len(one_link) == 20 and len(spread) >= 10
+
+    def action(taxel_ids, value):
+        obs = np.array(_obs(h.raster(cfg)[0] + np.array([0.3, 0.0, 0.0])))
+        obs[OBS_SIZE + cfg.taxel_offset + taxel_ids] = value
+        a, _ = h.act(cfg, h.init_state(cfg), jnp.asarray(obs))
+        return np.asarray(a[:3])
+
+    np.testing.assert_allclose(action(one_link, 0.1), [0.0, 0.0, 1.0])  # sum 2.0 on one link: straight up
+    assert abs(action(spread[:20], 0.1)[0]) > 0.1  # at most 0.1 per link: explores
+    assert not np.allclose(action(one_link[:14], 0.1), [0.0, 0.0, 1.0])  # 1.4 < 1.5 on one link: explores
+    with pytest.raises(ValueError, match="kinematics"):
+        h.act(dataclasses.replace(cfg, kinematics=None), h.init_state(cfg), _obs(np.zeros(3)))
