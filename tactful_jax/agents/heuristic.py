@@ -67,8 +67,8 @@ class HeuristicConfig:
     travel_clearance_m: float = 0.12
     """Travel between distant targets happens this far above the walls."""
     backoff_threshold: float = 1.01
-    """A taxel above this fraction of full scale means pressing too hard: retreat straight up for
-    the step (above 1: off). `make_heuristic` sets 0.3, well below the 40 N link-force limit."""
+    """A taxel above this fraction of full scale means pressing too hard: below the walls' top,
+    retreat straight up for the step (above 1: off). `make_heuristic` sets 0.3, well below the 40 N link-force limit."""
     link_backoff: float = 0.0
     """The readings (fractions of full scale) of one hand link's taxels summing above this also
     mean pressing too hard (0: off; needs `kinematics` for the taxels' links). A link's contact
@@ -282,6 +282,10 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
         link = jnp.asarray(config.kinematics.taxel_link)
         per_link = jax.ops.segment_sum(taxels, link, num_segments=len(config.kinematics.parent))
         pressing = pressing | (jnp.max(per_link) > config.link_backoff)
+    # Only below the walls' top: above them nothing is pressed on but an object the hand carries
+    # (a cup hooked on a finger read 3.6 N all the way up, and the retreat drove the hand out of
+    # the workspace: CPU diagnosis, no benchmark line); the hand goes on to its target instead.
+    pressing = pressing & low
     translate = jnp.where(pressing, jnp.array([0.0, 0.0, 1.0]), translate)
 
     # Hand: opening while sweeping; in a probe a full grasp at even probes, a partial one (with a

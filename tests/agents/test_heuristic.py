@@ -127,6 +127,9 @@ def test_sweeps_low_inside_the_bin_and_backs_off_when_pressing():
     np.testing.assert_allclose(np.asarray(a[:3]), [0.0, 0.0, 1.0])
     a, _ = h.act(cfg, h.init_state(cfg), _obs(far_along_row, touch=0.1))  # a light touch: explore it
     assert abs(float(a[0])) > 0.5  # off to its first probe, not straight up
+    carried = far_along_row + np.array([0.0, 0.0, cfg.wall_height_m + 0.05])  # above the walls: an object held
+    a, _ = h.act(cfg, h.init_state(cfg), _obs(carried, touch=0.5))
+    assert float(a[2]) < 0.0  # no retreat out of the workspace: down to the probe
 
 
 def test_moves_slowly_inside_the_bin_and_slower_while_touching():
