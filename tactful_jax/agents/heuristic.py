@@ -76,7 +76,7 @@ class HeuristicConfig:
     40 N limit with no taxel above 0.17 of full scale (CPU diagnosis, no benchmark line).
     `make_heuristic` sets 1.5 (15 N at the nominal 10 N full scale)."""
     low_speed: float = 1.0
-    """Fraction of the largest step used below the walls' top (inside the bin): an arm driven at
+    """Fraction of the largest step used below the walls' top (inside the bin), except upwards: an arm driven at
     full speed into an object sees a one-step force spike well past the safety limit before any
     taxel reading can trigger the retreat. `make_heuristic` sets 0.25."""
     touch_speed: float = 1.0
@@ -274,7 +274,10 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     step = (target - ee) / config.max_translation_m
     low = ee[2] < config.wall_height_m + config.tip_offset_m
     speed = jnp.where(touching, config.touch_speed, jnp.where(low, config.low_speed, 1.0))
-    translate = jnp.clip(step, -speed, speed)
+    # Rising, nothing is in the way (the hand came down through that space): full speed unless
+    # touching. The one-way rows' climbs out of the bin and back took ~110 of each row's ~250 steps.
+    up_speed = jnp.where(touching, config.touch_speed, 1.0)
+    translate = jnp.clip(step, -speed, jnp.stack([speed, speed, up_speed]))
     pressing = jnp.max(taxels) > config.backoff_threshold
     if config.link_backoff > 0:
         if config.kinematics is None:

@@ -147,6 +147,11 @@ def test_moves_slowly_inside_the_bin_and_slower_while_touching():
     s = h.init_state(cfg)
     a, s = h.act(cfg, s, _obs(low, touch=0.1))  # contact: explore, at touch speed
     assert int(s.phase) == h.EXPLORE and 0.2 < float(jnp.max(jnp.abs(a[:3]))) <= 0.25 + 1e-6
+    rising = np.array([wp[0, 0], wp[0, 1], wp[0, 2] - 0.05])  # below the first waypoint: straight up
+    a, _ = h.act(cfg, h.init_state(cfg), _obs(rising))
+    np.testing.assert_allclose(np.asarray(a[:3]), [0.0, 0.0, 1.0], atol=1e-5)  # rising at full speed
+    a, _ = h.act(cfg, h.init_state(cfg), _obs(wp[0] + np.array([0.0, 0.0, 0.05])))
+    np.testing.assert_allclose(float(a[2]), -0.4, atol=1e-6)  # but coming down slowly
     high = np.array([0.40, 0.25, cfg.wall_height_m + cfg.tip_offset_m + 0.05])  # above the walls
     a, _ = h.act(cfg, h.init_state(cfg), _obs(high))
     assert float(jnp.max(jnp.abs(a[:3]))) == 1.0
