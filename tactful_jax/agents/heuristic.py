@@ -54,12 +54,6 @@ class HeuristicConfig:
     row_spacing_m: float = 0.08
     sweep_margin_m: float = 0.06
     """Keep the raster this far inside the bin (or, without bin bounds, the workspace box)."""
-    row_start_margin_m: float | None = None
-    """With `one_way_rows`, the rows start this far inside the bin's -x wall (default
-    `sweep_margin_m`): the back of the hand faces that wall, only 1.2 cm behind the end-effector
-    centre, and an object nearer the wall than the rows' start lay behind the hand, never touched
-    (a traced scene: an object at x = 0.499 with rows from 0.53; no benchmark line).
-    `make_heuristic` sets 0.04."""
     bin_lower_m: tuple[float, float] | None = None
     bin_upper_m: tuple[float, float] | None = None
     """The bin's inner walls in x, y (the raster is laid out inside them when given)."""
@@ -147,8 +141,6 @@ def raster(config: HeuristicConfig) -> np.ndarray:
     else:
         lo = np.asarray(config.workspace_lower[:2]) + config.sweep_margin_m
         hi = np.asarray(config.workspace_upper[:2]) - config.sweep_margin_m
-    if config.one_way_rows and config.row_start_margin_m is not None:
-        lo[0] += config.row_start_margin_m - config.sweep_margin_m
     ys = np.arange(lo[1], hi[1] + 1e-9, config.row_spacing_m)
     z = config.sweep_height_m + config.tip_offset_m
     pts = []
@@ -352,7 +344,6 @@ def make_heuristic(env) -> HeuristicConfig:
         bin_upper_m=tuple(float(x) for x in cfg.scene.bin.upper_m[:2]),
         wall_height_m=float(cfg.scene.bin.wall_height_m),
         sweep_margin_m=0.08,
-        row_start_margin_m=0.04,
         tip_offset_m=float(FINGER_REACH_M - EE_OFFSET_M[2]),
         sweep_height_m=0.035,
         probe_heights_m=(0.02, 0.05),

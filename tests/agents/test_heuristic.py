@@ -314,10 +314,6 @@ def test_one_way_rows_sweep_towards_plus_x_and_return_above_the_walls():
         elif abs(d[0]) > 1e-6:
             assert d[0] < 0 and not low[i] and not low[(i + 1) % len(wp)]  # back to the row start, high
     assert np.sum(low) == 2 * len(np.unique(np.round(wp[:, 1], 6)))
-    np.testing.assert_allclose(wp[low, 0].min(), 0.45 + cfg.sweep_margin_m, atol=1e-6)
-    near = h.raster(dataclasses.replace(cfg, row_start_margin_m=0.03))  # rows start nearer the -x wall
-    np.testing.assert_allclose(near[near[:, 2] < cfg.wall_height_m, 0].min(), 0.45 + 0.03, atol=1e-6)
-    np.testing.assert_allclose(near[:, 0].max(), wp[:, 0].max())  # and end where they did
 
 
 def test_sweeping_one_way_turns_the_palm_to_plus_x():
