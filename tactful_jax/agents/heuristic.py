@@ -68,7 +68,8 @@ class HeuristicConfig:
     """Travel between distant targets happens this far above the walls."""
     backoff_threshold: float = 1.01
     """A taxel above this fraction of full scale means pressing too hard: below the walls' top,
-    retreat straight up for the step (above 1: off). `make_heuristic` sets 0.3, well below the 40 N link-force limit."""
+    retreat straight up for the step (above 1: off). `make_heuristic` sets 0.3, well below the
+    40 N link-force limit."""
     link_backoff: float = 0.0
     """The readings (fractions of full scale) of one hand link's taxels summing above this also
     mean pressing too hard (0: off; needs `kinematics` for the taxels' links). A link's contact
@@ -76,8 +77,8 @@ class HeuristicConfig:
     40 N limit with no taxel above 0.17 of full scale (CPU diagnosis, no benchmark line).
     `make_heuristic` sets 1.5 (15 N at the nominal 10 N full scale)."""
     low_speed: float = 1.0
-    """Fraction of the largest step used below the walls' top (inside the bin), except upwards: an arm driven at
-    full speed into an object sees a one-step force spike well past the safety limit before any
+    """Fraction of the largest step used below the walls' top (inside the bin), except upwards:
+    an arm driven at full speed into an object sees a one-step force spike well past the safety limit before any
     taxel reading can trigger the retreat. `make_heuristic` sets 0.25."""
     touch_speed: float = 1.0
     """Fraction of the largest step while a taxel reads contact. `make_heuristic` sets 0.2."""
@@ -118,6 +119,10 @@ class HeuristicConfig:
     hand's length from the fingertips. `make_heuristic` sets the scene's."""
     hand_ranges: tuple[tuple[float, float], ...] = hand_lib.ACTUATOR_RANGES
     """Range of each actuated hand angle (h_t is normalised to it)."""
+
+    def __post_init__(self):
+        if self.link_backoff > 0 and self.kinematics is None:
+            raise ValueError("HeuristicConfig.link_backoff needs kinematics (the taxels' links)")
 
 
 @struct.dataclass
@@ -280,8 +285,6 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     translate = jnp.clip(step, -speed, jnp.stack([speed, speed, up_speed]))
     pressing = jnp.max(taxels) > config.backoff_threshold
     if config.link_backoff > 0:
-        if config.kinematics is None:
-            raise ValueError("HeuristicConfig.link_backoff needs kinematics (the taxels' links)")
         link = jnp.asarray(config.kinematics.taxel_link)
         per_link = jax.ops.segment_sum(taxels, link, num_segments=len(config.kinematics.parent))
         pressing = pressing | (jnp.max(per_link) > config.link_backoff)

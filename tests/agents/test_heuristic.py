@@ -449,5 +449,5 @@ def test_backs_off_when_one_links_taxels_sum_past_link_backoff():
     np.testing.assert_allclose(action(one_link, 0.1), [0.0, 0.0, 1.0])  # sum 2.0 on one link: straight up
     assert abs(action(spread[:20], 0.1)[0]) > 0.1  # at most 0.1 per link: explores
     assert not np.allclose(action(one_link[:14], 0.1), [0.0, 0.0, 1.0])  # 1.4 < 1.5 on one link: explores
-    with pytest.raises(ValueError, match="kinematics"):
-        h.act(dataclasses.replace(cfg, kinematics=None), h.init_state(cfg), _obs(np.zeros(3)))
+    with pytest.raises(ValueError, match="kinematics"):  # a bad config is refused when made
+        dataclasses.replace(cfg, kinematics=None)
