@@ -52,6 +52,9 @@ class HeuristicConfig:
     max_translation_m: float = 0.01
     sweep_height_m: float = 0.06
     row_spacing_m: float = 0.08
+    """Rows at most this far apart. Sweeping with the palm ahead, the open hand's finger pads span
+    6.8 cm across (the thumb rides above the walls' top), so at `make_heuristic`'s 0.10 only an
+    object narrower than 3.2 cm could pass between two rows (the paper's three are 6 cm across or more)."""
     sweep_margin_m: float = 0.06
     """Keep the raster this far inside the bin (or, without bin bounds, the workspace box)."""
     bin_lower_m: tuple[float, float] | None = None
@@ -113,6 +116,14 @@ class HeuristicConfig:
     open_wall_clearance_m: float = 0.05
     """A probe whose grasp pose `wall_clearance_m` would pull off its ring (an object by a wall)
     goes in with the hand open, as close as this to the walls (the open hand's half width)."""
+    open_sweep: bool = False
+    """Sweep as close as `open_wall_clearance_m` to the walls once the hand is open (observed
+    hand angles all below `open_hand_max`), not the grasp's `wall_clearance_m`. At the grasp's
+    9 cm the rows started 1 cm past the faces of objects standing by the -x wall and ended short
+    of those by the +x wall: 2 of the 5 columns of placements were seldom touched (the targets of
+    3 of 12 CPU eval scenes, never). `make_heuristic` sets it."""
+    open_hand_max: float = 0.1
+    """The hand counts as open while every observed actuated angle is below this fraction of its range."""
     kinematics: HandKinematics | None = None
     """The hand's kinematics: with it, a contact is located where the active taxels are (forward
     kinematics from p_t and h_t, as the robot would), not at the end-effector centre, which is a
@@ -123,6 +134,13 @@ class HeuristicConfig:
     def __post_init__(self):
         if self.link_backoff > 0 and self.kinematics is None:
             raise ValueError("HeuristicConfig.link_backoff needs kinematics (the taxels' links)")
+        clearance = sweep_clearance(self)
+        if self.bin_lower_m is not None and self.sweep_margin_m < clearance - 1e-9:
+            raise ValueError(
+                f"HeuristicConfig.sweep_margin_m {self.sweep_margin_m} is less than the sweep's wall clearance "
+                f"{clearance} ({'open_wall_clearance_m' if self.open_sweep else 'wall_clearance_m'}): "
+                "the raster's waypoints by the walls could never be reached"
+            )
 
 
 @struct.dataclass
@@ -138,15 +156,24 @@ class HeuristicState:
     explored_mask: jax.Array  # [max_explored] bool
 
 
+def sweep_clearance(config: HeuristicConfig) -> float:
+    """How close to the bin's inner walls (x, y) the sweep may take the end-effector centre (m)."""
+    if config.wall_clearance_m <= 0:
+        return 0.0
+    return config.open_wall_clearance_m if config.open_sweep else config.wall_clearance_m
+
+
 def raster(config: HeuristicConfig) -> np.ndarray:
-    """Lawn-mower waypoints over the bin (NumPy, static): [n, 3] metres."""
+    """Waypoints over the bin (NumPy, static): [n, 3] metres. The rows (along x) are spread
+    evenly from one margin to the other in y, at most `row_spacing_m` apart."""
     if config.bin_lower_m is not None:
         lo = np.asarray(config.bin_lower_m[:2]) + config.sweep_margin_m
         hi = np.asarray(config.bin_upper_m[:2]) - config.sweep_margin_m
     else:
         lo = np.asarray(config.workspace_lower[:2]) + config.sweep_margin_m
         hi = np.asarray(config.workspace_upper[:2]) - config.sweep_margin_m
-    ys = np.arange(lo[1], hi[1] + 1e-9, config.row_spacing_m)
+    n_rows = int(np.ceil((hi[1] - lo[1]) / config.row_spacing_m - 1e-6)) + 1
+    ys = np.linspace(lo[1], hi[1], max(n_rows, 1))
     z = config.sweep_height_m + config.tip_offset_m
     pts = []
     for i, y in enumerate(ys):
@@ -179,7 +206,8 @@ def _newest(config: HeuristicConfig, policy_obs: jax.Array):
     lo, hi = jnp.asarray(config.workspace_lower), jnp.asarray(config.workspace_upper)
     ee = lo + (o[:3] + 1.0) * 0.5 * (hi - lo)
     taxels = o[config.taxel_offset : config.taxel_offset + config.num_taxels]
-    return ee, taxels, palm_direction(o[3:9]), _contact_point(config, o, ee, taxels)
+    hand = o[config.taxel_offset - len(config.hand_ranges) : config.taxel_offset]  # h_t, just before f_t
+    return ee, taxels, palm_direction(o[3:9]), _contact_point(config, o, ee, taxels), hand
 
 
 def _contact_point(config: HeuristicConfig, o: jax.Array, ee: jax.Array, taxels: jax.Array) -> jax.Array:
@@ -218,7 +246,7 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     """One step: (memory, obs["state"] [k*D + k]) -> (action [12] in [-1, 1], memory)."""
     waypoints = jnp.asarray(raster(config))
     n_wp = waypoints.shape[0]
-    ee, taxels, palm, touch = _newest(config, policy_obs)
+    ee, taxels, palm, touch, hand_angles = _newest(config, policy_obs)
     touching = jnp.max(taxels) > config.contact_threshold
     near_explored = jnp.any(
         state.explored_mask
@@ -274,7 +302,9 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
         grasp_xy = jnp.clip(target[:2], blo + config.wall_clearance_m, bhi - config.wall_clearance_m)
         open_xy = jnp.clip(target[:2], blo + config.open_wall_clearance_m, bhi - config.open_wall_clearance_m)
         near_wall = below_top & (phase == EXPLORE) & jnp.any(jnp.abs(grasp_xy - target[:2]) > 1e-3)
-        kept = jnp.where(near_wall, open_xy, grasp_xy)
+        # Sweeping with the hand open, as close as a probe that goes in open-handed.
+        open_sweep = config.open_sweep & (phase == SWEEP) & jnp.all(hand_angles < config.open_hand_max)
+        kept = jnp.where(near_wall | open_sweep, open_xy, grasp_xy)
         target = target.at[:2].set(jnp.where(below_top, kept, target[:2]))
     step = (target - ee) / config.max_translation_m
     low = ee[2] < config.wall_height_m + config.tip_offset_m
@@ -346,7 +376,9 @@ def make_heuristic(env) -> HeuristicConfig:
         bin_lower_m=tuple(float(x) for x in cfg.scene.bin.lower_m[:2]),
         bin_upper_m=tuple(float(x) for x in cfg.scene.bin.upper_m[:2]),
         wall_height_m=float(cfg.scene.bin.wall_height_m),
-        sweep_margin_m=0.08,
+        sweep_margin_m=0.05,
+        row_spacing_m=0.10,
+        open_sweep=True,
         tip_offset_m=float(FINGER_REACH_M - EE_OFFSET_M[2]),
         sweep_height_m=0.035,
         probe_heights_m=(0.02, 0.05),

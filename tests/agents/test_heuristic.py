@@ -28,7 +28,60 @@ def test_raster_covers_the_bin_inside_the_margin():
     assert wp.shape[1] == 3 and len(wp) % 2 == 0
     assert wp[:, 0].min() >= LO[0] + CFG.sweep_margin_m - 1e-6 and wp[:, 0].max() <= HI[0] - CFG.sweep_margin_m + 1e-6
     ys = np.unique(np.round(wp[:, 1], 6))
-    np.testing.assert_allclose(np.diff(ys), CFG.row_spacing_m, atol=1e-6)
+    np.testing.assert_allclose(np.diff(ys), CFG.row_spacing_m, atol=1e-6)  # 0.48 m wide: 7 rows, 0.08 apart
+
+
+def test_raster_rows_span_both_margins_at_most_row_spacing_apart():
+    import dataclasses
+
+    for spacing, rows in ((0.10, [-0.15, -0.05, 0.05, 0.15]), (0.08, [-0.15, -0.075, 0.0, 0.075, 0.15])):
+        cfg = dataclasses.replace(CFG, bin_lower_m=(0.45, -0.2), bin_upper_m=(0.95, 0.2), sweep_margin_m=0.05,
+                                  row_spacing_m=spacing)  # fmt: skip
+        wp = h.raster(cfg)
+        np.testing.assert_allclose(np.unique(np.round(wp[:, 1], 6)), rows, atol=1e-6)
+        np.testing.assert_allclose([wp[:, 0].min(), wp[:, 0].max()], [0.50, 0.90], atol=1e-6)
+
+
+def _hand_obs(ee, hand):
+    """`_obs` with the observed actuated hand angles h_t (fractions of their ranges) set."""
+    obs = np.array(_obs(ee))
+    obs[OBS_SIZE + CFG.taxel_offset - 6 : OBS_SIZE + CFG.taxel_offset] = hand
+    return jnp.asarray(obs)
+
+
+def test_open_handed_sweep_reaches_every_waypoint_by_the_walls():
+    """With `open_sweep` the rows run `open_wall_clearance_m` from the walls once the hand is open,
+    and a kinematic hand following the heuristic reaches every waypoint in turn (none is pulled
+    off by a clearance: a raster 4 cm from the -x wall under the grasp's 9 cm stalled at its first
+    waypoint for a whole CPU eval); a hand still closed keeps the grasp's `wall_clearance_m`; a
+    raster inside a clearance it may not cross is refused."""
+    import dataclasses
+
+    import jax
+
+    cfg = dataclasses.replace(CFG, bin_lower_m=(0.45, -0.2), bin_upper_m=(0.95, 0.2), wall_height_m=0.15,
+                              wall_clearance_m=0.09, open_wall_clearance_m=0.05, sweep_margin_m=0.05,
+                              row_spacing_m=0.10, one_way_rows=True, open_sweep=True)  # fmt: skip
+    wp = h.raster(cfg)
+    assert wp[:, 0].min() < 0.45 + 0.09 - 0.03 and np.abs(wp[:, 1]).max() > 0.2 - 0.09 + 0.03  # past the grasp's
+    act = jax.jit(lambda s, o: h.act(cfg, s, o))
+
+    def follow(hand, steps):
+        s, ee, reached = h.init_state(cfg), wp[0] + np.array([0.2, 0.1, 0.1]), []
+        for _ in range(steps):
+            before = int(s.waypoint)
+            a, s = act(s, _hand_obs(ee, hand))
+            if int(s.waypoint) != before:
+                reached.append(before)
+            ee = ee + np.asarray(a[:3]) * cfg.max_translation_m
+        return reached, ee
+
+    reached, _ = follow(0.0, 600)
+    assert reached[: len(wp)] == list(range(len(wp)))  # every waypoint, in order, once around
+    reached, ee = follow(1.0, 200)  # the hand closed: held 9 cm off both walls, short of the first
+    assert reached == [] and ee[0] >= 0.45 + 0.09 - 1e-3 and ee[1] >= -0.2 + 0.09 - 1e-3
+    with pytest.raises(ValueError, match="sweep_margin_m"):
+        dataclasses.replace(cfg, open_sweep=False)  # the rows at 5 cm, but the clearance 9 cm
 
 
 def test_sweep_heads_for_the_waypoint_then_explores_a_contact_then_resumes():
@@ -177,7 +230,8 @@ def test_probes_keep_the_hand_off_the_walls():
     import dataclasses
 
     cfg = dataclasses.replace(CFG, bin_lower_m=(0.45, -0.2), bin_upper_m=(0.95, 0.2), wall_clearance_m=0.09,
-                              open_wall_clearance_m=0.05, wall_height_m=0.15, explore_steps=120)  # fmt: skip
+                              open_wall_clearance_m=0.05, wall_height_m=0.15, explore_steps=120,
+                              sweep_margin_m=0.09)  # fmt: skip
     contact = np.array([0.86, 0.12, 0.05])
     s = h.init_state(cfg)
     _, s = h.act(cfg, s, _obs(contact, touch=0.5))
@@ -244,7 +298,8 @@ def test_probes_by_a_wall_go_in_open_handed_closer_to_it():
     import dataclasses
 
     cfg = dataclasses.replace(CFG, bin_lower_m=(0.45, -0.2), bin_upper_m=(0.95, 0.2), wall_clearance_m=0.09,
-                              open_wall_clearance_m=0.05, wall_height_m=0.15, explore_steps=120)  # fmt: skip
+                              open_wall_clearance_m=0.05, wall_height_m=0.15, explore_steps=120,
+                              sweep_margin_m=0.09)  # fmt: skip
     contact = np.array([0.88, 0.0, 0.05])  # by the +x wall, mid-y
     s = h.init_state(cfg)
     _, s = h.act(cfg, s, _obs(contact, touch=0.5))
