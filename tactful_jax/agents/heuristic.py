@@ -34,7 +34,13 @@ from flax import struct
 
 from tactful_jax.geometry.transforms import mat_to_quat
 from tactful_jax.sim import hand as hand_lib
-from tactful_jax.sim.kinematics import HandKinematics, make_hand_kinematics, palm_from_ee, taxel_positions
+from tactful_jax.sim.kinematics import (
+    HandKinematics,
+    link_actuators,
+    make_hand_kinematics,
+    palm_from_ee,
+    taxel_positions,
+)
 from tactful_jax.sim.scene import EE_OFFSET_M, FINGER_REACH_M
 
 SWEEP, EXPLORE = 0, 1
@@ -122,6 +128,13 @@ class HeuristicConfig:
     9 cm the rows started 1 cm past the faces of objects standing by the -x wall and ended short
     of those by the +x wall: 2 of the 5 columns of placements were seldom touched (the targets of
     3 of 12 CPU eval scenes, never). `make_heuristic` sets it."""
+    guarded_grasp: bool = False
+    """While a grasp closes, each actuated angle holds (hand action 0) once a taxel on a link it
+    moves reads contact: the fingers close onto the object, not through it (needs `kinematics`).
+    Closing blindly, the position servos squeeze on. Objects moved 2-9 cm (some tipped or
+    lifted), mostly while explored, and their earlier points no longer lay on them: the target's
+    Chamfer rose from 0.022-0.033 m to 0.06-0.11 m in 4 of 12 CPU eval scenes (an ad-hoc trace of
+    3 of them, no benchmark line). `make_heuristic` sets it."""
     open_hand_max: float = 0.1
     """The hand counts as open while every observed actuated angle is below this fraction of its range."""
     kinematics: HandKinematics | None = None
@@ -134,6 +147,8 @@ class HeuristicConfig:
     def __post_init__(self):
         if self.link_backoff > 0 and self.kinematics is None:
             raise ValueError("HeuristicConfig.link_backoff needs kinematics (the taxels' links)")
+        if self.guarded_grasp and self.kinematics is None:
+            raise ValueError("HeuristicConfig.guarded_grasp needs kinematics (which links each finger moves)")
         clearance = sweep_clearance(self)
         if self.bin_lower_m is not None and self.sweep_margin_m < clearance - 1e-9:
             raise ValueError(
@@ -330,6 +345,12 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     grasp = jnp.where((frac >= 0.45) & (frac < 0.8), 1.0, -1.0)
     hand_sweep = jnp.full(6, -0.2)
     hand_explore = jnp.where(probe % 2 == 0, grasp, 0.5 * grasp) * jnp.ones(6)
+    if config.guarded_grasp:
+        moves = jnp.asarray(link_actuators(config.kinematics, 6))  # [B, 6]
+        link = jnp.asarray(config.kinematics.taxel_link)
+        link_touch = jax.ops.segment_max(taxels, link, num_segments=moves.shape[0]) > config.contact_threshold
+        held = jnp.any(link_touch[:, None] & moves, axis=0)  # [6] angles whose links touch
+        hand_explore = jnp.where(held & (hand_explore > 0), 0.0, hand_explore)
     hand = jnp.where(phase == EXPLORE, jnp.where(near_wall, -1.0, hand_explore), hand_sweep)
     wrist = jnp.where((phase == EXPLORE) & (probe % 2 == 1), jnp.sin(2 * jnp.pi * frac), 0.0)
     # Aim: turn about world z so that the palm faces the object (a grasp from the ring then closes
@@ -379,6 +400,7 @@ def make_heuristic(env) -> HeuristicConfig:
         sweep_margin_m=0.05,
         row_spacing_m=0.10,
         open_sweep=True,
+        guarded_grasp=True,
         tip_offset_m=float(FINGER_REACH_M - EE_OFFSET_M[2]),
         sweep_height_m=0.035,
         probe_heights_m=(0.02, 0.05),

@@ -103,6 +103,18 @@ def make_hand_kinematics(mj_model: mujoco.MjModel) -> HandKinematics:
     )
 
 
+def link_actuators(kin: HandKinematics, num_actuated: int = len(hand_lib.ACTUATOR_JOINTS)) -> np.ndarray:
+    """[B, A] bool: which actuated angles move each link (those driving a joint on its path from
+    the palm). The palm is moved by none; the index's distal link by the index's angle alone."""
+    out = np.zeros((len(kin.parent), num_actuated), bool)
+    for i, p in enumerate(kin.parent):
+        if p >= 0:
+            out[i] = out[p]
+        for j in kin.joints[i]:
+            out[i, kin.jnt_source[j]] = True
+    return out
+
+
 def link_poses(kin: HandKinematics, palm_pos: jax.Array, palm_quat: jax.Array, actuated: jax.Array):
     """World poses of the hand's bodies: (pos [B, 3], quat [B, 4]) from the palm's pose and the six
     actuated angles (rad, `hand.ACTUATOR_JOINTS` order); MuJoCo's hinge convention (rotation about

@@ -506,3 +506,66 @@ def test_backs_off_when_one_links_taxels_sum_past_link_backoff():
     assert not np.allclose(action(one_link[:14], 0.1), [0.0, 0.0, 1.0])  # 1.4 < 1.5 on one link: explores
     with pytest.raises(ValueError, match="kinematics"):  # a bad config is refused when made
         dataclasses.replace(cfg, kinematics=None)
+
+
+@pytest.fixture(scope="module")
+def hand_kinematics():
+    from tactful_jax import sim
+    from tactful_jax.sim.kinematics import make_hand_kinematics
+
+    return make_hand_kinematics(sim.make_scene(sim.SceneConfig()).mj_model)
+
+
+def test_link_actuators_are_the_angles_that_move_each_link(hand_kinematics):
+    """Against forward kinematics: a link's taxels move when, and only when, an angle it lists
+    changes (the index's links by the index alone, the palm by none)."""
+    from tactful_jax.sim import hand as hand_lib
+    from tactful_jax.sim.kinematics import link_actuators, taxel_positions
+
+    kin = hand_kinematics
+    moves = link_actuators(kin)
+    base = jnp.asarray([0.5 * (lo + hi) for lo, hi in hand_lib.ACTUATOR_RANGES], jnp.float32)
+    pos0, _ = taxel_positions(kin, jnp.zeros(3), jnp.array([1.0, 0.0, 0.0, 0.0]), base)
+    for a in range(len(hand_lib.ACTUATOR_RANGES)):
+        pos, _ = taxel_positions(kin, jnp.zeros(3), jnp.array([1.0, 0.0, 0.0, 0.0]), base.at[a].add(0.05))
+        moved = np.linalg.norm(np.asarray(pos - pos0), axis=-1) > 1e-5
+        for b in range(len(kin.parent)):
+            on_b = np.asarray(kin.taxel_link) == b
+            if on_b.any():
+                assert moved[on_b].any() == moves[b, a], (hand_lib.HAND_BODIES[b], a)
+    bodies = list(hand_lib.HAND_BODIES)
+    assert not moves[bodies.index("palm")].any()
+    np.testing.assert_array_equal(moves[bodies.index("index_dist")], [0, 0, 1, 0, 0, 0])
+
+
+def test_guarded_grasp_holds_each_finger_once_it_touches(hand_kinematics):
+    """Closing a grasp, an angle whose links read contact holds (action 0); the others close on;
+    opening is never held; without `guarded_grasp` every finger closes."""
+    import dataclasses
+
+    from tactful_jax.sim import hand as hand_lib
+
+    kin = hand_kinematics
+    cfg = dataclasses.replace(CFG, kinematics=kin, guarded_grasp=True, explore_steps=120)
+    per_probe = cfg.explore_steps // cfg.probes
+    links = np.asarray(kin.taxel_link)
+    bodies = list(hand_lib.HAND_BODIES)
+
+    def hand_action(link_names, frac, config=cfg):
+        obs = np.array(_obs(np.array([0.6, 0.0, 0.05])))
+        for name in link_names:
+            obs[OBS_SIZE + cfg.taxel_offset + np.flatnonzero(links == bodies.index(name))[:3]] = 0.5
+        s = h.init_state(config).replace(phase=jnp.int32(h.EXPLORE), timer=jnp.int32(int(frac * per_probe)),
+                                         centre=jnp.array([0.6, 0.0]), contact=jnp.array([0.6, 0.0, 0.05]))  # fmt: skip
+        a, _ = h.act(config, s, jnp.asarray(obs))
+        return np.asarray(a[6:])
+
+    np.testing.assert_allclose(hand_action([], 0.6), np.ones(6))  # probe 0 closing: a full grasp
+    np.testing.assert_allclose(hand_action(["index_dist"], 0.6), [1, 1, 0, 1, 1, 1])
+    np.testing.assert_allclose(hand_action(["thumb_dist", "ring_prox"], 0.6), [0, 0, 1, 1, 0, 1])
+    np.testing.assert_allclose(hand_action(["palm"], 0.6), np.ones(6))  # the palm moves with no finger
+    np.testing.assert_allclose(hand_action(["index_dist"], 0.9), -np.ones(6))  # opening again
+    blind = dataclasses.replace(cfg, guarded_grasp=False)
+    np.testing.assert_allclose(hand_action(["index_dist"], 0.6, blind), np.ones(6))
+    with pytest.raises(ValueError, match="guarded_grasp needs kinematics"):
+        dataclasses.replace(cfg, kinematics=None)
