@@ -127,7 +127,7 @@ class HeuristicConfig:
     hand angles all below `open_hand_max`), not the grasp's `wall_clearance_m`. At the grasp's
     9 cm the rows started 1 cm past the faces of objects standing by the -x wall and ended short
     of those by the +x wall: 2 of the 5 columns of placements were seldom touched (the targets of
-    3 of 12 CPU eval scenes, never). `make_heuristic` sets it."""
+    2 of the 12 CPU eval scenes never, a third's in one of two runs). `make_heuristic` sets it."""
     guarded_grasp: bool = False
     """While a grasp closes, each actuated angle holds (hand action 0) once a taxel on a link it
     moves reads contact: the fingers close onto the object, not through it (needs `kinematics`).
