@@ -222,17 +222,16 @@ def _newest(config: HeuristicConfig, policy_obs: jax.Array):
     ee = lo + (o[:3] + 1.0) * 0.5 * (hi - lo)
     taxels = o[config.taxel_offset : config.taxel_offset + config.num_taxels]
     hand = o[config.taxel_offset - len(config.hand_ranges) : config.taxel_offset]  # h_t, just before f_t
-    return ee, taxels, palm_direction(o[3:9]), _contact_point(config, o, ee, taxels), hand
+    return ee, taxels, palm_direction(o[3:9]), _contact_point(config, o, ee, taxels, hand), hand
 
 
-def _contact_point(config: HeuristicConfig, o: jax.Array, ee: jax.Array, taxels: jax.Array) -> jax.Array:
+def _contact_point(config: HeuristicConfig, o: jax.Array, ee: jax.Array, taxels: jax.Array, h: jax.Array) -> jax.Array:
     """Where the hand touches: the reading-weighted mean of the active taxels' positions (forward
     kinematics of the observed hand pose and angles), or the end-effector centre without
     kinematics or contact."""
     if config.kinematics is None:
         return ee
     r = jnp.asarray(config.hand_ranges)
-    h = o[config.taxel_offset - len(config.hand_ranges) : config.taxel_offset]  # h_t, just before f_t
     actuated = r[:, 0] + h * (r[:, 1] - r[:, 0])
     rot = euler_matrix(o[3:9])
     pos, _ = taxel_positions(config.kinematics, palm_from_ee(config.kinematics, ee, rot), mat_to_quat(rot), actuated)
@@ -329,8 +328,8 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     up_speed = jnp.where(touching, config.touch_speed, 1.0)
     translate = jnp.clip(step, -speed, jnp.stack([speed, speed, up_speed]))
     pressing = jnp.max(taxels) > config.backoff_threshold
+    link = None if config.kinematics is None else jnp.asarray(config.kinematics.taxel_link)
     if config.link_backoff > 0:
-        link = jnp.asarray(config.kinematics.taxel_link)
         per_link = jax.ops.segment_sum(taxels, link, num_segments=len(config.kinematics.parent))
         pressing = pressing | (jnp.max(per_link) > config.link_backoff)
     # Only below the walls' top: above them nothing is pressed on but an object the hand carries
@@ -346,8 +345,7 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     hand_sweep = jnp.full(6, -0.2)
     hand_explore = jnp.where(probe % 2 == 0, grasp, 0.5 * grasp) * jnp.ones(6)
     if config.guarded_grasp:
-        moves = jnp.asarray(link_actuators(config.kinematics, 6))  # [B, 6]
-        link = jnp.asarray(config.kinematics.taxel_link)
+        moves = jnp.asarray(link_actuators(config.kinematics, len(config.hand_ranges)))  # [B, 6]
         link_touch = jax.ops.segment_max(taxels, link, num_segments=moves.shape[0]) > config.contact_threshold
         held = jnp.any(link_touch[:, None] & moves, axis=0)  # [6] angles whose links touch
         hand_explore = jnp.where(held & (hand_explore > 0), 0.0, hand_explore)
