@@ -24,11 +24,12 @@ def _commit() -> str:
 
 def cmd_train(args) -> int:
     from tactful_jax import checkpoints
-    from tactful_jax.perception import PerceptionConfig, init_state, make_train_step
+    from tactful_jax.perception import PerceptionConfig, init_state, initial_params, make_train_step
 
     out = Path(args.out)
     config = _resumed_config(args, out, PerceptionConfig)
-    state = init_state(config)
+    # A resumed run's state is its checkpoint's; a fresh one may start from `init_from` weights.
+    state = init_state(config, params=None if args.resume else initial_params(config))
     if args.resume:
         step, state = checkpoints.restore_latest(out, state)
         print(f"resumed {out} at step {step}", file=sys.stderr)

@@ -9,6 +9,7 @@ from tactful_jax.perception.data import (
     make_object_bank,
     poisson_disk_subset,
     random_quat,
+    sample_coverage,
     sample_view,
     sample_views,
 )
@@ -30,6 +31,7 @@ from tactful_jax.perception.train import (
     TrainState,
     evaluate,
     init_state,
+    initial_params,
     make_train_step,
 )
 
@@ -57,6 +59,7 @@ __all__ = [
     "icp",
     "identify",
     "init_state",
+    "initial_params",
     "initial_rotations",
     "kabsch",
     "make_library",
@@ -66,6 +69,7 @@ __all__ = [
     "point_spacing",
     "poisson_disk_subset",
     "random_quat",
+    "sample_coverage",
     "sample_view",
     "sample_views",
 ]

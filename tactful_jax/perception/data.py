@@ -3,7 +3,8 @@
 A partial view imitates what the hand's accumulated tactile cloud looks like on one object:
 points on a few surface patches around random contact centres, at the taxel spacing (a 5 mm
 Poisson-disk subset of the surface, as the point buffer's novelty rule leaves it), with
-sensor-like noise, covering a random 20-50 % of the surface, at a random pose in the bin.
+sensor-like noise, covering a random 20-50 % of the surface (or any range, also log-uniformly),
+at a random pose in the bin.
 It comes paired with the object's dense ground-truth surface at the same pose.
 
 Everything after `make_object_bank` (NumPy, once) is a pure function of a key, so a batch is
@@ -34,7 +35,10 @@ class ViewConfig:
     spacing_m: float = 0.005
     """Taxel spacing: partial points come from a Poisson-disk subset of the surface at this radius."""
     coverage: tuple[float, float] = (0.2, 0.5)
-    """Fraction of the (spacing-thinned) surface covered, drawn uniformly."""
+    """Fraction of the (spacing-thinned) surface covered, drawn uniformly (or see below)."""
+    coverage_log_uniform: bool = False
+    """Draw the coverage log-uniformly in `coverage` (as many views at 2-5 % as at 20-50 %, say),
+    for models that must also complete the sparse clouds of early exploration."""
     max_patches: int = 4
     """Contact patches per view: 1..max_patches, drawn uniformly."""
     noise_m: float = 0.001
@@ -117,6 +121,14 @@ def _take_first(valid: jax.Array, order: jax.Array, capacity: int):
     return idx, filled
 
 
+def sample_coverage(key: jax.Array, config: ViewConfig) -> jax.Array:
+    """[] a view's surface fraction: uniform in `config.coverage`, or log-uniform."""
+    lo, hi = config.coverage
+    if config.coverage_log_uniform:
+        return jnp.exp(jax.random.uniform(key, minval=np.log(lo), maxval=np.log(hi)))
+    return jax.random.uniform(key, minval=lo, maxval=hi)
+
+
 def sample_view(key: jax.Array, bank: ObjectBank, config: ViewConfig, object_index: jax.Array | None = None):
     """Draw one partial view of a bank object (random object unless `object_index` is given)."""
     k_obj, k_rot, k_pos, k_cov, k_np, k_centres, k_keep, k_noise, k_gt = jax.random.split(key, 9)
@@ -134,7 +146,7 @@ def sample_view(key: jax.Array, bank: ObjectBank, config: ViewConfig, object_ind
     d = jnp.linalg.norm(thin[:, None] - centres[None], axis=-1)
     d = jnp.where(jnp.arange(config.max_patches)[None] < n_patches, d, jnp.inf).min(axis=1)
     d = jnp.where(thin_mask, d, jnp.inf)
-    coverage = jax.random.uniform(k_cov, minval=config.coverage[0], maxval=config.coverage[1])
+    coverage = sample_coverage(k_cov, config)
     n_view = jnp.maximum(jnp.round(coverage * n_thin).astype(jnp.int32), 1)
     rank = jnp.argsort(d)
     in_view = jnp.zeros(thin.shape[0], bool).at[rank].set(jnp.arange(thin.shape[0]) < n_view)

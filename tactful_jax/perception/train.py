@@ -46,6 +46,10 @@ class PerceptionConfig:
     """DDIM steps of the evaluation sampler."""
     completion_points: int = 1024
     """Points in a completed cloud."""
+    init_from: str = ""
+    """Fine-tune: start from these weights (a shipped name such as "default", or a weights or run
+    folder) instead of fresh parameters; the optimiser, schedule and step start afresh. The
+    network and cloud sizes must be the same as theirs."""
 
     def __post_init__(self):
         check_object_names(self.train_objects)
@@ -84,12 +88,32 @@ def init_params(config: PerceptionConfig, key: jax.Array) -> dict:
     return CompletionModel(config.network).init(key, *dummy)
 
 
-def init_state(config: PerceptionConfig, key: jax.Array | None = None) -> TrainState:
+def init_state(config: PerceptionConfig, key: jax.Array | None = None, params: dict | None = None) -> TrainState:
+    """A step-0 state: fresh parameters, or `params` (fine-tuning; see `initial_params`)."""
     key = jax.random.PRNGKey(config.seed) if key is None else key
     k_init, k_next = jax.random.split(key)
-    params = init_params(config, k_init)
+    params = init_params(config, k_init) if params is None else params
     opt_state = make_optimizer(config).init(params)
     return TrainState(params, params, opt_state, jnp.zeros((), jnp.int32), k_next)
+
+
+def initial_params(config: PerceptionConfig) -> dict | None:
+    """The parameters `config.init_from` names (None when it is empty), checked against the
+    config: a different network or cloud size is a `ValueError` naming the fields."""
+    if not config.init_from:
+        return None
+    from tactful_jax.perception.pretrained import available, load_run_or_weights, weights_path
+
+    path = weights_path(config.init_from) if config.init_from in available() else config.init_from
+    source, params = load_run_or_weights(path)
+    theirs = {"network": source.network, "views.partial_points": source.views.partial_points,
+              "views.gt_points": source.views.gt_points}  # fmt: skip
+    ours = {"network": config.network, "views.partial_points": config.views.partial_points,
+            "views.gt_points": config.views.gt_points}  # fmt: skip
+    differ = [f"{k}: {ours[k]} here, {theirs[k]} in {path}" for k in ours if ours[k] != theirs[k]]
+    if differ:
+        raise ValueError(f"init_from {config.init_from!r} does not fit this config: " + "; ".join(differ))
+    return params
 
 
 def training_batch(config: PerceptionConfig, bank: ObjectBank, key: jax.Array):

@@ -54,6 +54,20 @@ def test_partial_views_lie_on_the_posed_surface_with_requested_coverage(bank):
     assert np.all(np.asarray(views.points)[~np.asarray(views.mask)] == 0.0)
 
 
+def test_log_uniform_coverage_matches_scipy_loguniform():
+    from scipy import stats
+
+    lo, hi = 0.02, 0.5
+    keys = jax.random.split(jax.random.PRNGKey(5), 4000)
+    draw = lambda cfg: np.asarray(jax.vmap(lambda k: pc.sample_coverage(k, cfg))(keys))  # noqa: E731
+    log = draw(pc.ViewConfig(coverage=(lo, hi), coverage_log_uniform=True))
+    flat = draw(pc.ViewConfig(coverage=(lo, hi)))
+    assert lo <= log.min() and log.max() <= hi
+    assert stats.kstest(log, stats.loguniform(lo, hi).cdf).pvalue > 0.01
+    assert stats.kstest(flat, stats.loguniform(lo, hi).cdf).pvalue < 1e-6  # the test tells them apart
+    assert stats.kstest(flat, stats.uniform(lo, hi - lo).cdf).pvalue > 0.01
+
+
 def test_view_config_rejects_bad_ranges():
     with pytest.raises(ValueError, match="coverage"):
         pc.ViewConfig(coverage=(0.6, 0.3))
@@ -161,6 +175,27 @@ def test_train_step_runs_and_updates(bank):
     again, loss2 = step(state, 3)
     for x, y in zip(jax.tree.leaves(new), jax.tree.leaves(again), strict=True):
         np.testing.assert_array_equal(x, y)
+
+
+def test_init_from_starts_at_the_named_weights_and_refuses_another_network():
+    from tactful_jax.checkpoints import CheckpointError
+    from tactful_jax.perception.pretrained import load_pretrained
+
+    source, weights = load_pretrained("smoke")
+    cfg = dataclasses.replace(source, init_from="smoke", steps=5, learning_rate=1e-4)
+    state = pc.init_state(cfg, params=pc.initial_params(cfg))
+    assert int(state.step) == 0
+    for a, b, c in zip(jax.tree.leaves(weights), jax.tree.leaves(state.params), jax.tree.leaves(state.ema_params),
+                       strict=True):  # fmt: skip
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(a, c)
+    assert pc.initial_params(dataclasses.replace(cfg, init_from="")) is None
+    with pytest.raises(ValueError, match="network"):
+        pc.initial_params(dataclasses.replace(cfg, network=TINY))
+    with pytest.raises(ValueError, match="partial_points"):
+        pc.initial_params(dataclasses.replace(cfg, views=dataclasses.replace(cfg.views, partial_points=7)))
+    with pytest.raises(CheckpointError, match="no config.json"):
+        pc.initial_params(dataclasses.replace(cfg, init_from="/nonexistent/weights"))
 
 
 # ----------------------------------------------------------------------------- clustering
