@@ -116,7 +116,7 @@ def main():
         type=float,
         default=None,
         metavar=("LOW", "HIGH"),
-        help="quality views' surface coverage (default the config's, 0.2-0.5)",
+        help="quality views' surface coverage, drawn uniformly (default 0.2-0.5, whatever the training range)",
     )
     p.add_argument("--groups", nargs="*", default=["paper", "held_out"], choices=["paper", "held_out"])
     p.add_argument("--out", default=None)
@@ -131,7 +131,7 @@ def main():
     if "quality" not in args.skip:
         groups = {"paper": PAPER_OBJECTS, "held_out": HELD_OUT_OBJECTS}
         for i, (method, cfg, prm, steps) in enumerate(todo):
-            cov = tuple(args.coverage) if args.coverage else cfg.views.coverage
+            cov = tuple(args.coverage) if args.coverage else (0.2, 0.5)  # the issue's goal regime
             coverage = "-".join(f"{c:g}" for c in cov)
             for group in args.groups:
                 res = evaluate(

@@ -158,10 +158,14 @@ def evaluate(
 ) -> dict[str, dict[str, float]]:
     """Completion and raw Chamfer against the truth on fresh (held-out) views, per object.
 
+    Views are drawn as in training, or with their coverage uniform in `coverage` when it is given
+    (so models trained on different coverage ranges are compared on the same views).
     Returns {object: {"completion_chamfer_m", "raw_chamfer_m", "completion_std_m", "raw_std_m"}}.
     """
     objects = tuple(objects or config.eval_objects)
-    views_cfg = config.views if coverage is None else dataclasses.replace(config.views, coverage=coverage)
+    views_cfg = config.views
+    if coverage is not None:
+        views_cfg = dataclasses.replace(views_cfg, coverage=tuple(coverage), coverage_log_uniform=False)
     bank = make_object_bank(objects, views_cfg.spacing_m)
     steps = sampler_steps or config.eval_sampler_steps
 
