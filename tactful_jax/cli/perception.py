@@ -11,13 +11,16 @@ import time
 from pathlib import Path
 
 
-def _commit() -> str:
+def _commit(cwd: str | Path | None = None) -> str:
+    """The git revision of this code for manifests, with "+dirty" when tracked files differ from
+    it (the run's code is then not exactly that commit); TACTFUL_COMMIT overrides."""
     if os.environ.get("TACTFUL_COMMIT"):
         return os.environ["TACTFUL_COMMIT"]
+    git = lambda *a: subprocess.run(["git", *a], capture_output=True, text=True, check=True,  # noqa: E731
+                                    cwd=cwd or Path(__file__).resolve().parent).stdout.strip()  # fmt: skip
     try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
-                             cwd=Path(__file__).resolve().parent)  # fmt: skip
-        return out.stdout.strip()
+        head = git("rev-parse", "HEAD")
+        return head + ("+dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
 

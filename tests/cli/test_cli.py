@@ -25,3 +25,25 @@ def test_help_lists_the_commands(capsys):
 def test_bad_input_is_a_clear_error_not_a_trace(argv, message, capsys):
     assert main(argv) == 2
     assert message in capsys.readouterr().err
+
+
+def test_manifest_commit_says_when_the_tree_is_dirty(tmp_path, monkeypatch):
+    import subprocess
+
+    from tactful_jax.cli.perception import _commit
+
+    monkeypatch.delenv("TACTFUL_COMMIT", raising=False)
+    git = lambda *a: subprocess.run(["git", "-C", str(tmp_path), *a], check=True, capture_output=True,  # noqa: E731
+                                    text=True).stdout.strip()  # fmt: skip
+    git("init", "-q")
+    (tmp_path / "f.py").write_text("a = 1\n")
+    git("add", "f.py")
+    git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "x")
+    head = git("rev-parse", "HEAD")
+    assert _commit(tmp_path) == head
+    (tmp_path / "new.py").write_text("untracked files do not count\n")
+    assert _commit(tmp_path) == head
+    (tmp_path / "f.py").write_text("a = 2\n")
+    assert _commit(tmp_path) == head + "+dirty"
+    monkeypatch.setenv("TACTFUL_COMMIT", "abc")
+    assert _commit(tmp_path) == "abc"
