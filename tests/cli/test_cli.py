@@ -47,3 +47,29 @@ def test_manifest_commit_says_when_the_tree_is_dirty(tmp_path, monkeypatch):
     assert _commit(tmp_path) == head + "+dirty"
     monkeypatch.setenv("TACTFUL_COMMIT", "abc")
     assert _commit(tmp_path) == "abc"
+
+
+def test_every_shipped_config_builds_and_names_what_exists():
+    """Each configs/*.json builds into the config class its name says, and what it names (a task
+    config, shipped weights) is there: a typo in a shipped recipe fails here, not on a GPU."""
+    from tactful_jax.agents.distill import DistillConfig
+    from tactful_jax.agents.experiment import ExperimentConfig
+    from tactful_jax.cli.config import CONFIG_DIR, load_config
+    from tactful_jax.envs import TaskConfig
+    from tactful_jax.perception import PerceptionConfig
+    from tactful_jax.perception.pretrained import available
+    from tactful_jax.perception.sampler import SamplerConfig
+
+    kinds = {"experiment": ExperimentConfig, "perception": PerceptionConfig, "sampler": SamplerConfig,
+             "distill": DistillConfig, "smoke": TaskConfig, "paper": TaskConfig}  # fmt: skip
+    names = sorted(p.stem for p in CONFIG_DIR.glob("*.json"))
+    assert {"smoke", "paper", "perception", "perception_sparse", "experiment_paper"} <= set(names)
+    for name in names:
+        cls = kinds.get(name.split("_")[0])
+        assert cls is not None, f"configs/{name}.json: no config class for this name"
+        cfg = load_config(name, cls=cls)
+        if cls is ExperimentConfig:
+            load_config(cfg.task)
+            assert cfg.perception is None or cfg.perception in available(), name
+        if cls is PerceptionConfig and cfg.init_from:
+            assert cfg.init_from in available(), name
