@@ -1,0 +1,11 @@
+#!/usr/bin/env bash
+# Build .whl/ (git-ignored, ~21 MB): the wheels a device call carries, for the GPU machine's
+# Python 3.12 (it has JAX with CUDA, flax, optax, orbax, but no MuJoCo). Run here, then pass
+# carry [".whl"] to the device call; benchmarks/gpu_*.sh install them into /tmp/site.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+mkdir -p .whl
+python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
+  --platform manylinux_2_28_x86_64 --platform manylinux2014_x86_64 --platform manylinux_2_17_x86_64 -d .whl \
+  "mujoco==4.0.1" "mujoco-core==4.0.1" "mujoco-mjx==3.17.0" trimesh "brax==0.14.2" jaxopt glfw pyopengl
+du -sh .whl
