@@ -106,10 +106,9 @@ def initial_params(config: PerceptionConfig) -> dict | None:
 
     path = weights_path(config.init_from) if config.init_from in available() else config.init_from
     source, params = load_run_or_weights(path)
-    theirs = {"network": source.network, "views.partial_points": source.views.partial_points,
-              "views.gt_points": source.views.gt_points}  # fmt: skip
-    ours = {"network": config.network, "views.partial_points": config.views.partial_points,
-            "views.gt_points": config.views.gt_points}  # fmt: skip
+    sizes = lambda c: {"network": c.network, "views.partial_points": c.views.partial_points,  # noqa: E731
+                       "views.gt_points": c.views.gt_points}  # fmt: skip
+    ours, theirs = sizes(config), sizes(source)
     differ = [f"{k}: {ours[k]} here, {theirs[k]} in {path}" for k in ours if ours[k] != theirs[k]]
     if differ:
         raise ValueError(f"init_from {config.init_from!r} does not fit this config: " + "; ".join(differ))
