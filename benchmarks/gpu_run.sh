@@ -18,7 +18,7 @@ for what in "$@"; do
         timeout 150 python3 benchmarks/scene_speed.py --batch 4096 --repeats 10 --skip-control $v --out "$OUT/scene_speed.jsonl"; done ;;
     geometry) timeout ${GEOMETRY_S:-240} python3 benchmarks/geometry_speed.py --batch 4096 --points 2048 --out "$OUT/geometry_speed.jsonl" ;;
     task) timeout ${TASK_S:-330} python3 benchmarks/task_speed.py --config paper --batch ${TASK_BATCHES:-1024 4096 8192} \
-        --out "$OUT/task_speed.jsonl" ;;
+        ${TASK_PARTS:+--parts} --set "${TASK_SET:-{\}}" --out "$OUT/task_speed.jsonl" ;;
     train) timeout 420 python3 benchmarks/train_speed.py --config experiment_paper --updates 3 \
         --out "$OUT/train_speed.jsonl" ;;
     pspeed) timeout ${PSPEED_S:-150} python3 benchmarks/perception_quality.py --weights default --skip quality identification \

@@ -1,15 +1,20 @@
 """Full task step (physics + taxels + point buffer + voxels + Chamfer + observation) vs physics alone.
 
 Metrics: task_steps_per_s, physics_control_steps_per_s (sim.step alone: IK + substeps, same scene),
-task_over_physics_ratio (task step time / physics-alone step time).
+task_over_physics_ratio (task step time / physics-alone step time), task_compile_s (first call of
+the batched task step), and with --parts task_part_ms (`part`: sense = taxels + sensor model +
+point buffer + voxels, score = reconstruction and Chamfers, observe = observation history and c_t),
+each jitted alone on the same states.
 
   python benchmarks/task_speed.py --config smoke --batch 16             # CPU
   python benchmarks/task_speed.py --config paper --batch 1024 4096 8192 # GPU
+  python benchmarks/task_speed.py --config paper --batch 4096 --parts --set '{"identify_per_step": 2}'
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 
@@ -29,23 +34,42 @@ def main() -> None:
     ap.add_argument("--config", default="smoke")
     ap.add_argument("--batch", type=int, nargs="+", default=[16])
     ap.add_argument("--out", default=None)
+    ap.add_argument("--set", default="{}", help="JSON overrides of the task config")
+    ap.add_argument("--parts", action="store_true", help="also time the step's parts alone")
     args = ap.parse_args()
-    env = BinSearchEnv(load_config(args.config))
+    overrides = json.loads(args.set)
+    env = BinSearchEnv(load_config(args.config, overrides))
     reset = jax.jit(jax.vmap(env.reset))
     task_step = jax.jit(jax.vmap(env.step))
     physics_step = jax.jit(jax.vmap(lambda s, a: sim.step(env.scene, s, a)))
     fields = dict(config=args.config, history=env.config.history, point_capacity=env.config.point_capacity,
                   gt_points=env.config.gt_points, identify_gt_points=env.config.identify_gt_points,
-                  recon_every=env.config.recon_every)  # fmt: skip
+                  recon_every=env.config.recon_every, per_object=env.config.per_object,
+                  identify_per_step=env.config.identify_per_step, chamfer_chunk=env.config.chamfer_chunk,
+                  overrides=overrides)  # fmt: skip
     for b in args.batch:
         state = reset(jax.random.split(jax.random.PRNGKey(0), b))
         action = jnp.zeros((b, 12)).at[:, 2].set(-0.5)
-        _, t_task, _ = timed(task_step, state, action, repeats=5)
+        compile_s, t_task, _ = timed(task_step, state, action, repeats=5)
+        emit("task_speed", "task_compile_s", round(compile_s, 2), "s", args.out, batch=b, **fields)
         _, t_phys, _ = timed(physics_step, state.pipeline_state.sim, action, repeats=5)
         emit("task_speed", "task_steps_per_s", round(b / t_task), "steps/s", args.out, batch=b, **fields)
         emit("task_speed", "physics_control_steps_per_s", round(b / t_phys), "steps/s", args.out, batch=b, **fields)
         emit("task_speed", "task_over_physics_ratio", round(t_task / t_phys, 3), "ratio", args.out, batch=b,
              task_ms=round(t_task * 1e3, 3), physics_ms=round(t_phys * 1e3, 3), **fields)  # fmt: skip
+        if args.parts:
+            ts = state.pipeline_state
+            keys = jax.random.split(jax.random.PRNGKey(1), b)
+            sensed = jax.jit(jax.vmap(env._sense_and_accumulate))(ts)
+            parts = {
+                "sense": (jax.jit(jax.vmap(env._sense_and_accumulate)), (ts,)),
+                "score": (jax.jit(jax.vmap(env._chamfers)), (ts, keys)),
+                "observe": (jax.jit(jax.vmap(lambda t, c: env._obs(env._push_observation(t, c)))), (ts, sensed[3])),
+            }
+            for part, (fn, part_args) in parts.items():
+                _, t_part, _ = timed(fn, *part_args, repeats=5)
+                emit("task_speed", "task_part_ms", round(t_part * 1e3, 3), "ms", args.out, batch=b, part=part,
+                     fraction_of_physics=round(t_part / t_phys, 3), **fields)  # fmt: skip
         if jax.devices()[0].platform != "cpu":
             emit("task_speed", "gpu_memory_gb", round(peak_memory_gb() or float("nan"), 3), "GiB", args.out,
                  batch=b, **fields)  # fmt: skip

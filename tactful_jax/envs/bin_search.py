@@ -40,6 +40,7 @@ Every object is scored at the coarser `identify_gt_points`, the target's reward 
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Callable
 
 import jax
@@ -104,6 +105,15 @@ class TaskConfig:
     """Ground-truth points per object (target included, so all compete at one resolution) for the
     identification test behind the failure rule. Coarser than `gt_points` because it is scored
     against every object each step: it is what makes the full step cheap next to physics."""
+    identify_per_step: int = 1
+    """Per object: distractors whose identification (own shape, and the target's at four yaws) is
+    recomputed each step, cycling through them; the others keep their last values, so with n
+    objects each is at most ceil((n - 1) / identify_per_step) - 1 steps old. n - 1 (or more)
+    recomputes all every step; the target's own Chamfer is recomputed every step regardless."""
+    chamfer_chunk: int | str | None = "auto"
+    """Tile size of the scoring's nearest-neighbour search (`geometry.chamfer_distance`); None: all
+    pairs in one fused reduction (no loops: the fast form on accelerators, memory O(N M) on the
+    CPU); "auto": None on accelerators, 256 on the CPU (the backend at env construction)."""
     recon_every: int = 1
     """Recompute the reconstruction's Chamfer every n steps (kept in between). Under `vmap` the
     `lax.cond` becomes a select and both branches run, so this saves time only unbatched."""
@@ -141,8 +151,13 @@ class TaskConfig:
             errors.append("point_capacity, gt_points and identify_gt_points must be >= 1")
         if self.completion_min_points < 1:
             errors.append(f"completion_min_points must be >= 1, got {self.completion_min_points}")
-        if self.recon_every < 1 or self.success_steps < 1:
-            errors.append("recon_every and success_steps must be >= 1")
+        if self.recon_every < 1 or self.success_steps < 1 or self.identify_per_step < 1:
+            errors.append("recon_every, success_steps and identify_per_step must be >= 1")
+        chunk = self.chamfer_chunk
+        if not (
+            chunk is None or chunk == "auto" or (isinstance(chunk, int) and not isinstance(chunk, bool) and chunk >= 1)
+        ):
+            errors.append(f"chamfer_chunk must be a tile size >= 1, None or 'auto', got {chunk!r}")
         if self.target is not None and self.target not in self.scene.objects:
             errors.append(f"target {self.target!r} is not in the scene's objects {list(self.scene.objects)}")
         if errors:
@@ -248,6 +263,10 @@ class BinSearchEnv(Env):
         """[n_obj, G, 3] object frames; only the target's row is scored at this resolution."""
         self.identify_points = np.stack([subsample(p, config.identify_gt_points) for p in surfaces]).astype(np.float32)
         """[n_obj, Gi, 3] object frames, for the identification test."""
+        chunk = config.chamfer_chunk
+        if chunk == "auto":
+            chunk = 256 if jax.default_backend() == "cpu" else None
+        self._chamfer = functools.partial(chamfer_distance, chunk=chunk)
         self.weights = reward_weights or RewardWeights(n_max=float(config.taxels.max_points), v_max=1.0)
         rf = np.random.default_rng(0)
         self._rff_w = (rf.normal(size=(3, OBS_SIZES["c"] // 2)) * 8.0).astype(np.float32)
@@ -428,33 +447,39 @@ class BinSearchEnv(Env):
         ident = jnp.asarray(self.identify_points)
         if not self.config.per_object:
             pts, mask = self.reconstruction(ts.points, key)
-            target = chamfer_distance(pts, target_gt, mask).total
-            every = jax.vmap(lambda g, p, q: chamfer_distance(pts, place(g, p, q), mask).total)(
-                ident, obj_pos, obj_quat
-            )
+            target = self._chamfer(pts, target_gt, mask).total
+            every = jax.vmap(lambda g, p, q: self._chamfer(pts, place(g, p, q), mask).total)(ident, obj_pos, obj_quat)
             return target, every, jnp.full_like(every, jnp.inf)
         n_obj = obj_pos.shape[0]
+        none = jnp.full(n_obj, jnp.inf, jnp.float32)
         labels = self.point_objects(ts)
-        keys = jax.random.split(key, n_obj)
-        recon = jax.vmap(lambda o, k: self.reconstruction(ts.points, k, labels == o))(jnp.arange(n_obj), keys)
-        pts, mask = recon  # [n_obj, M, 3], [n_obj, M]
-        target = chamfer_distance(pts[ts.target], target_gt, mask[ts.target]).total
-        # Identification only for the distractors (the target's own score is `target`).
+        k_target, k_others = jax.random.split(key)
+        pts, mask = self.reconstruction(ts.points, k_target, labels == ts.target)
+        target = self._chamfer(pts, target_gt, mask).total
+        if n_obj == 1:
+            return target, none, none
+        # Identification only for the distractors (the target's own score is `target`), a few per
+        # step in turn (`identify_per_step`); the rest keep their last values.
+        k = min(self.config.identify_per_step, n_obj - 1)
         others = (ts.target + 1 + jnp.arange(n_obj - 1)) % n_obj
-        c, m, p, q = pts[others], mask[others], obj_pos[others], obj_quat[others]
-        own = jax.vmap(lambda c, m, g, p, q: chamfer_distance(c, place(g, p, q), m).total)(c, m, ident[others], p, q)
+        sel = others[(ts.step * k + jnp.arange(k)) % (n_obj - 1)]
+        recon = jax.vmap(lambda o, kk: self.reconstruction(ts.points, kk, labels == o))(
+            sel, jax.random.split(k_others, k)
+        )
+        c, m = recon  # [k, M, 3], [k, M]
+        p, q = obj_pos[sel], obj_quat[sel]
+        own = jax.vmap(lambda c, m, g, p, q: self._chamfer(c, place(g, p, q), m).total)(c, m, ident[sel], p, q)
         yaws = jnp.arange(4) * (jnp.pi / 2)
         turn = jnp.stack([jnp.cos(yaws / 2), 0 * yaws, 0 * yaws, jnp.sin(yaws / 2)], -1)  # about the object's z
 
         def like_target(c, m, p, q):
-            turned = lambda t: chamfer_distance(c, place(ident[ts.target], p, quat_mul(q, t)), m).total  # noqa: E731
+            turned = lambda t: self._chamfer(c, place(ident[ts.target], p, quat_mul(q, t)), m).total  # noqa: E731
             return jnp.min(jax.vmap(turned)(turn))
 
         like = jax.vmap(like_target)(c, m, p, q)
         some = jnp.sum(m, axis=1) > 0
-        none = jnp.full(n_obj, jnp.inf, jnp.float32)
-        like = none.at[others].set(jnp.where(some, like, jnp.inf))
-        return target, like, none.at[others].set(jnp.where(some, own, jnp.inf))
+        like = ts.identify_chamfer_m.at[sel].set(jnp.where(some, like, jnp.inf))
+        return target, like, ts.own_chamfer_m.at[sel].set(jnp.where(some, own, jnp.inf))
 
     def _confidently_wrong(self, target: jax.Array, chamfer: jax.Array, own: jax.Array) -> jax.Array:
         """[] bool: this step a distractor is confidently taken for the target."""

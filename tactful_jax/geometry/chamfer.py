@@ -5,7 +5,10 @@ Euclidean (not squared), in metres. Point sets are fixed-size arrays with boolea
 
 Memory: nearest-neighbour distances are computed over tiles of `chunk` x `chunk` points with a
 running minimum (`lax.scan` over tiles of the target), so a single call never holds more than
-`chunk * chunk` distances per batch element; a naive all-pairs version is kept for benchmarks.
+`chunk * chunk` distances per batch element. `chunk=None` is the all-pairs form: one min-reduction
+over the [N, M] distances, which XLA fuses on the GPU (the distances are never stored; fastest
+there, no loops) but may materialise on the CPU (memory O(N M)). `naive_chamfer_distance` is that
+form, kept under its own name for benchmarks.
 
 Empty sets: the mean over an empty source set is 0; the distance *to* an empty target set is
 `empty_value` (default `inf`), so `chamfer_distance` of a non-empty and an empty cloud is
@@ -46,20 +49,24 @@ def _check_cloud(name: str, x: jax.Array, mask: jax.Array | None) -> jax.Array:
     return mask.astype(bool)
 
 
-def nearest_distance(p: jax.Array, q: jax.Array, q_mask: jax.Array | None = None, chunk: int = 256) -> jax.Array:
+def nearest_distance(p: jax.Array, q: jax.Array, q_mask: jax.Array | None = None, chunk: int | None = 256) -> jax.Array:
     """Distance from every point of `p` to its nearest valid point of `q`.
 
     Args:
       p: [N, 3] query points (m).
       q: [M, 3] target points (m).
       q_mask: [M] validity of q (default all valid).
-      chunk: tile size; memory per call is O(chunk^2).
+      chunk: tile size; memory per call is O(chunk^2). None: all pairs at once (see module docstring).
 
     Returns:
       [N] distances in metres; `inf` where q has no valid point.
     """
     q_mask = _check_cloud("q", q, q_mask)
     _check_cloud("p", p, None)
+    if chunk is None:
+        return _naive_nearest(p, q, q_mask)
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1 or None, got {chunk}")
     n, m = p.shape[0], q.shape[0]
     cp, cq = min(chunk, n), min(chunk, m)
     n_pad, m_pad = -(-n // cp) * cp, -(-m // cq) * cq
@@ -105,7 +112,7 @@ def chamfer_distance(
     p_mask: jax.Array | None = None,
     q_mask: jax.Array | None = None,
     *,
-    chunk: int = 256,
+    chunk: int | None = 256,
     empty_value: float = float("inf"),
 ) -> ChamferResult:
     """Chamfer-L2 between two masked clouds (paper's definition, not squared), in metres.
@@ -113,7 +120,8 @@ def chamfer_distance(
     Args:
       p: [N, 3] points (m); q: [M, 3] points (m).
       p_mask, q_mask: [N], [M] validity masks (default all valid).
-      chunk: tile size of the nearest-neighbour search (memory O(chunk^2) per cloud pair).
+      chunk: tile size of the nearest-neighbour search (memory O(chunk^2) per cloud pair); None:
+        all pairs in one fused reduction (see the module docstring).
       empty_value: distance to an empty target set (see module docstring).
     """
     return _chamfer(p, q, p_mask, q_mask, empty_value, lambda a, b, m: nearest_distance(a, b, m, chunk))

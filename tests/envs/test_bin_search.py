@@ -217,6 +217,11 @@ def test_bad_configs_raise_clear_errors():
         load_config("smoke", {"scene": {"objects": ["cube", "kettle"]}})
     with pytest.raises(ValueError, match="not in the scene"):
         TaskConfig(target="sphere")
+    with pytest.raises(ValueError, match="identify_per_step"):
+        TaskConfig(identify_per_step=0)
+    for bad in (0, "fast", True):
+        with pytest.raises(ValueError, match="chamfer_chunk"):
+            TaskConfig(chamfer_chunk=bad)
     with pytest.raises(ValueError, match="unknown config key 'horizn'"):
         load_config("smoke", {"horizn": 3})
     with pytest.raises(ValueError, match="named configs"):
@@ -227,9 +232,10 @@ def test_bad_configs_raise_clear_errors():
 
 def test_per_object_scoring_reconstructs_each_object_from_its_own_points(env, fns):
     """per_object: points are assigned to the nearest object's surface; the target is scored on its
-    own points only (a distractor's points no longer spoil it), each object against itself and
-    against the target's shape stood in its place (best of four yaws), all equal to a NumPy brute
-    force; and the failure rule fires only for a distractor taken for the target."""
+    own points only (a distractor's points no longer spoil it), each distractor against itself and
+    against the target's shape stood in its place (best of four yaws), one distractor per step in
+    turn, all equal to a NumPy brute force; and the failure rule fires only for a distractor taken
+    for the target."""
     from scipy.spatial.transform import Rotation
 
     from tactful_jax.geometry import insert_points, make_point_buffer
@@ -250,21 +256,31 @@ def test_per_object_scoring_reconstructs_each_object_from_its_own_points(env, fn
     names = env.config.scene.objects
     pick = lambda o, n: rot(o).apply(load_object(names[o]).surface_points[rng.choice(  # noqa: E731
         len(load_object(names[o]).surface_points), n, replace=False)]) + pos[o]  # fmt: skip
-    cloud = np.concatenate([pick(t, 40), pick(d, 25)]).astype(np.float32)
+    d2 = (t + 2) % len(pos)
+    assert len(pos) == 3
+    cloud = np.concatenate([pick(t, 40), pick(d, 25), pick(d2, 20)]).astype(np.float32)
     buf, _ = insert_points(make_point_buffer(env.config.point_capacity), jnp.asarray(cloud),
                            jnp.ones(len(cloud), bool), 1e-4)  # fmt: skip
     ts = ts.replace(points=buf)
     n = int(buf.count)
     stored = np.asarray(buf.points)[:n]
     labels = np.asarray(per.point_objects(ts))[:n]
-    np.testing.assert_array_equal(labels, np.r_[np.full(40, t), np.full(25, d)])
+    np.testing.assert_array_equal(labels, np.r_[np.full(40, t), np.full(25, d), np.full(20, d2)])
 
     def chamfer(p, q):
         dist = np.linalg.norm(p[:, None] - q[None], axis=-1)
         return dist.min(1).mean() + dist.min(0).mean()
 
     world = lambda g, o, r=None: (r or rot(o)).apply(g) + pos[o]  # noqa: E731
-    target, like, own = jax.jit(per._chamfers)(ts, jax.random.PRNGKey(0))  # as inside the jitted step
+    # One distractor is identified per step, in turn (identify_per_step=1): after step 1 one of
+    # them is scored and the other still unknown; after step 2 both, equal to scoring all at once.
+    chamfers = jax.jit(per._chamfers)  # as inside the jitted step
+    first = chamfers(ts.replace(step=jnp.int32(1)), jax.random.PRNGKey(0))
+    assert int(np.sum(np.isfinite(np.asarray(first[1])))) == 1
+    ts2 = ts.replace(step=jnp.int32(2), identify_chamfer_m=first[1], own_chamfer_m=first[2])
+    target, like, own = chamfers(ts2, jax.random.PRNGKey(0))
+    every = BinSearchEnv(dataclasses.replace(per.config, identify_per_step=2))._chamfers(ts, jax.random.PRNGKey(0))
+    np.testing.assert_allclose(np.asarray(every[1:]), np.asarray([like, own]), rtol=1e-6)
     mine = stored[labels == t]
     np.testing.assert_allclose(target, chamfer(mine, world(env.gt_points[t], t)), rtol=1e-4)
     whole_target, _, _ = whole._chamfers(ts, jax.random.PRNGKey(0))

@@ -14,7 +14,7 @@ def _reference(p, q):
     return d_pq.mean() + d_qp.mean(), d_pq.mean(), d_qp.mean()
 
 
-@pytest.mark.parametrize("n,m,chunk", [(7, 300, 64), (500, 129, 64), (1000, 1000, 256), (33, 33, 8)])
+@pytest.mark.parametrize("n,m,chunk", [(7, 300, 64), (500, 129, 64), (1000, 1000, 256), (33, 33, 8), (300, 200, None)])
 def test_matches_ckdtree_with_masks(n, m, chunk):
     rng = np.random.default_rng(n * 1000 + m)
     # Clouds far from the origin, as in the bin (float32 conditioning matters there).
@@ -79,3 +79,5 @@ def test_nearest_distance_bad_shapes():
         nearest_distance(jnp.zeros((3, 2)), jnp.zeros((4, 3)))
     with pytest.raises(ValueError, match="q_mask"):
         nearest_distance(jnp.zeros((3, 3)), jnp.zeros((4, 3)), jnp.ones(5, bool))
+    with pytest.raises(ValueError, match="chunk must be >= 1 or None"):
+        nearest_distance(jnp.zeros((3, 3)), jnp.zeros((4, 3)), chunk=0)
