@@ -13,6 +13,8 @@ for what in "$@"; do
     scene) timeout 150 python3 benchmarks/scene_speed.py --batch 4096 --repeats 10 --out "$OUT/scene_speed.jsonl" ;;
     scene_more) timeout 90 python3 benchmarks/scene_speed.py --batch 8192 1024 --repeats 10 --skip-control \
         --out "$OUT/scene_speed.jsonl" ;;
+    stages) timeout ${STAGES_S:-200} python3 benchmarks/scene_speed.py --batch 4096 --repeats 10 --skip-control --stages \
+        --out "$OUT/scene_speed.jsonl" ;;
     depth) TACTFUL_OUT="$OUT/chain_depth_ops.jsonl" timeout 40 python3 benchmarks/chain_depth_ops.py 4 6 9 12 ;;
     variants) for v in "--iterations 2" "--iterations 2 --ls-iterations 4 --max-contact-points 32" "--max-geom-pairs 12"; do
         timeout 150 python3 benchmarks/scene_speed.py --batch 4096 --repeats 10 --skip-control $v --out "$OUT/scene_speed.jsonl"; done ;;

@@ -2,6 +2,9 @@
 
 Metrics: cpu_batched_compile_s, cpu_step_ms (CPU), physics_steps_per_s, control_steps_per_s,
 gpu_memory_gb (GPU). A control step is IK + `substeps` physics steps (20 Hz policy, 200 Hz physics).
+With --stages, physics_stage_ms (`stage`: collision, make_constraint, solve, and the full mjx.step),
+each jitted alone and batched on the same states (after 20 control steps pressing down), to show
+where a physics step's time goes.
 
   python benchmarks/scene_speed.py --batch 16                 # CPU target: batch 16
   python benchmarks/scene_speed.py --batch 1024 4096 8192     # GPU
@@ -33,6 +36,7 @@ def main() -> None:
     ap.add_argument("--max-contact-points", type=int, default=None)
     ap.add_argument("--max-geom-pairs", type=int, default=None)
     ap.add_argument("--skip-control", action="store_true", help="time the physics step only")
+    ap.add_argument("--stages", action="store_true", help="also time collision, constraints and solver alone")
     args = ap.parse_args()
     overrides = {
         k: v
@@ -62,6 +66,8 @@ def main() -> None:
             emit("scene_speed", "cpu_step_ms", round(step_s * 1e3, 3), "ms", args.out, batch=b, **common)
         emit("scene_speed", "physics_steps_per_s", round(b / step_s), "steps/s", args.out, batch=b,
              method="mjx.step", **common)  # fmt: skip
+        if args.stages:
+            stage_ms(scene, states, b, args, common)
         if args.skip_control:
             continue
         action = jnp.zeros((b, 12)).at[:, 2].set(-0.3).at[:, 6:].set(0.2)
@@ -73,6 +79,28 @@ def main() -> None:
         if not on_cpu:
             emit("scene_speed", "gpu_memory_gb", round(peak_memory_gb() or float("nan"), 3), "GiB", args.out,
                  batch=b, **common)  # fmt: skip
+
+
+def stage_ms(scene, states, b, args, common) -> None:
+    from mujoco.mjx._src import collision_driver, constraint, solver
+
+    m = scene.mjx_model
+    press = jax.jit(jax.vmap(lambda s, a: sim.step(scene, s, a)))
+    action = jnp.zeros((b, 12)).at[:, 2].set(-0.5).at[:, 6:].set(0.3)
+    for _ in range(20):
+        states = press(states, action)
+    d = jax.jit(jax.vmap(lambda d: mjx.forward(m, d)))(states.data)
+    stages = {
+        "collision": lambda d: collision_driver.collision(m, d),
+        "make_constraint": lambda d: constraint.make_constraint(m, d),
+        "solve": lambda d: solver.solve(m, d),
+        "step": lambda d: mjx.step(m, d),
+    }
+    contacts = float(jnp.mean(jnp.sum(d._impl.contact.dist < 0, axis=-1)))
+    for stage, fn in stages.items():
+        _, t, _ = timed(jax.jit(jax.vmap(fn)), d, repeats=args.repeats)
+        emit("scene_speed", "physics_stage_ms", round(t * 1e3, 3), "ms", args.out, batch=b, stage=stage,
+             mean_penetrating_contacts=round(contacts, 2), **common)  # fmt: skip
 
 
 if __name__ == "__main__":
