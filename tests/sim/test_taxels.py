@@ -140,3 +140,45 @@ def test_tactile_points_drop_bin_surfaces(cube_scene, pressed):
     as_bin = reading.replace(touched=jnp.full_like(reading.touched, 1))
     _, mask, _ = tx.tactile_points(model, as_bin)
     assert int(mask.sum()) == 0
+
+
+def test_shape_sdf_places_any_shape_at_any_pose_like_scipy():
+    """Any library shape stood at any pose (repeats allowed), against SciPy's trilinear
+    `map_coordinates` on the same grid plus the distance to the grid box outside it."""
+    from scipy.ndimage import map_coordinates as scipy_map
+    from scipy.spatial.transform import Rotation
+
+    scene = sim.make_scene(sim.SceneConfig())
+    model = tx.make_taxel_model(scene)
+    rng = np.random.default_rng(11)
+    shape = np.array([2, 0, 2, 1])
+    pos = rng.uniform([0.5, -0.1, 0.0], [0.7, 0.1, 0.05], size=(4, 3))
+    quat = Rotation.random(4, random_state=1).as_quat()[:, [3, 0, 1, 2]]
+    points = pos[0] + rng.normal(scale=0.06, size=(300, 3))  # inside and outside the grids
+    got = np.asarray(tx.shape_sdf(model, jnp.asarray(shape), jnp.asarray(pos, jnp.float32),
+                                  jnp.asarray(quat, jnp.float32), jnp.asarray(points, jnp.float32)))  # fmt: skip
+    for k, s in enumerate(shape):
+        local = Rotation.from_quat(quat[k][[1, 2, 3, 0]]).inv().apply(points - pos[k])
+        clamped = np.clip(local, model.sdf_lower_m[s], model.sdf_upper_m[s])
+        coords = ((clamped - model.sdf_lower_m[s]) / model.sdf_resolution_m).T
+        ref = scipy_map(model.sdf[s], coords, order=1, mode="nearest") + np.linalg.norm(local - clamped, axis=-1)
+        np.testing.assert_allclose(got[k], ref, atol=2e-6)
+    np.testing.assert_allclose(
+        np.asarray(
+            tx.object_sdf(
+                model,
+                jnp.asarray(pos[:3], jnp.float32),
+                jnp.asarray(quat[:3], jnp.float32),
+                jnp.asarray(points, jnp.float32),
+            )
+        ),  # fmt: skip
+        np.asarray(
+            tx.shape_sdf(
+                model,
+                jnp.arange(3),
+                jnp.asarray(pos[:3], jnp.float32),
+                jnp.asarray(quat[:3], jnp.float32),
+                jnp.asarray(points, jnp.float32),
+            )
+        ),  # fmt: skip
+    )
