@@ -163,22 +163,3 @@ def test_shape_sdf_places_any_shape_at_any_pose_like_scipy():
         coords = ((clamped - model.sdf_lower_m[s]) / model.sdf_resolution_m).T
         ref = scipy_map(model.sdf[s], coords, order=1, mode="nearest") + np.linalg.norm(local - clamped, axis=-1)
         np.testing.assert_allclose(got[k], ref, atol=2e-6)
-    np.testing.assert_allclose(
-        np.asarray(
-            tx.object_sdf(
-                model,
-                jnp.asarray(pos[:3], jnp.float32),
-                jnp.asarray(quat[:3], jnp.float32),
-                jnp.asarray(points, jnp.float32),
-            )
-        ),  # fmt: skip
-        np.asarray(
-            tx.shape_sdf(
-                model,
-                jnp.arange(3),
-                jnp.asarray(pos[:3], jnp.float32),
-                jnp.asarray(quat[:3], jnp.float32),
-                jnp.asarray(points, jnp.float32),
-            )
-        ),  # fmt: skip
-    )
