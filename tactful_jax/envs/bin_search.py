@@ -54,11 +54,11 @@ from tactful_jax.geometry import (
     PointBuffer,
     VoxelGrid,
     VoxelGridSpec,
-    chamfer_distance,
     insert_points,
     make_point_buffer,
     make_voxel_grid,
     mark_voxels,
+    nearest_distance,
     quat_mul,
     quat_rotate,
     quat_to_mat,
@@ -266,7 +266,7 @@ class BinSearchEnv(Env):
         chunk = config.chamfer_chunk
         if chunk == "auto":
             chunk = 256 if jax.default_backend() == "cpu" else None
-        self._chamfer = functools.partial(chamfer_distance, chunk=chunk)
+        self._nearest = functools.partial(nearest_distance, chunk=chunk)
         self.weights = reward_weights or RewardWeights(n_max=float(config.taxels.max_points), v_max=1.0)
         rf = np.random.default_rng(0)
         self._rff_w = (rf.normal(size=(3, OBS_SIZES["c"] // 2)) * 8.0).astype(np.float32)
@@ -436,26 +436,38 @@ class BinSearchEnv(Env):
         d = tx.object_sdf(self.taxel_model, obj_pos, obj_quat, ts.points.points)  # [n_obj, C]
         return jnp.argmin(jnp.abs(d), axis=0).astype(jnp.int32)
 
+    def _surface_chamfer(self, shape, pos, quat, gt_local, pts, mask) -> jax.Array:
+        """[K] Chamfer-L2 of one cloud (`pts` [M, 3], `mask` [M]) to library shapes `shape` [K]
+        placed at `pos` [K, 3], `quat` [K, 4]: accuracy (cloud to surface) is the mean |SDF| of
+        the valid points, exact up to the grid's interpolation, not limited by a sampling of the
+        surface; completeness (surface to cloud) the mean distance of the shape's samples
+        `gt_local` [K, G, 3] to their nearest valid point. inf without valid points."""
+        acc = jnp.abs(tx.shape_sdf(self.taxel_model, shape, pos, quat, pts))  # [K, M]
+        count = jnp.sum(mask)
+        acc = jnp.sum(jnp.where(mask, acc, 0.0), axis=-1) / jnp.maximum(count, 1)
+        gt = quat_rotate(quat[:, None], gt_local) + pos[:, None]  # [K, G, 3]
+        comp = jax.vmap(lambda g: jnp.mean(self._nearest(g, pts, mask)))(gt)
+        return jnp.where(count > 0, acc + comp, jnp.inf)
+
     def _chamfers(self, ts: TaskState, key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
         """(Chamfer of the target's reconstruction at `gt_points` [], identification Chamfers
         [n_obj], own-shape Chamfers [n_obj]) against the objects' true current poses (see
         `TaskState.identify_chamfer_m`)."""
         obj_pos = sim.object_positions(self.scene, ts.sim)
         obj_quat = sim.object_quats(self.scene, ts.sim)
-        place = lambda g, p, q: quat_rotate(q[None], g) + p  # noqa: E731
-        target_gt = place(jnp.asarray(self.gt_points)[ts.target], obj_pos[ts.target], obj_quat[ts.target])
-        ident = jnp.asarray(self.identify_points)
+        n_obj = obj_pos.shape[0]
+        gt, ident = jnp.asarray(self.gt_points), jnp.asarray(self.identify_points)
+        t = ts.target[None]
+        none = jnp.full(n_obj, jnp.inf, jnp.float32)
         if not self.config.per_object:
             pts, mask = self.reconstruction(ts.points, key)
-            target = self._chamfer(pts, target_gt, mask).total
-            every = jax.vmap(lambda g, p, q: self._chamfer(pts, place(g, p, q), mask).total)(ident, obj_pos, obj_quat)
-            return target, every, jnp.full_like(every, jnp.inf)
-        n_obj = obj_pos.shape[0]
-        none = jnp.full(n_obj, jnp.inf, jnp.float32)
+            target = self._surface_chamfer(t, obj_pos[t], obj_quat[t], gt[t], pts, mask)[0]
+            every = self._surface_chamfer(jnp.arange(n_obj), obj_pos, obj_quat, ident, pts, mask)
+            return target, every, none
         labels = self.point_objects(ts)
         k_target, k_others = jax.random.split(key)
         pts, mask = self.reconstruction(ts.points, k_target, labels == ts.target)
-        target = self._chamfer(pts, target_gt, mask).total
+        target = self._surface_chamfer(t, obj_pos[t], obj_quat[t], gt[t], pts, mask)[0]
         if n_obj == 1:
             return target, none, none
         # Identification only for the distractors (the target's own score is `target`), a few per
@@ -463,23 +475,22 @@ class BinSearchEnv(Env):
         k = min(self.config.identify_per_step, n_obj - 1)
         others = (ts.target + 1 + jnp.arange(n_obj - 1)) % n_obj
         sel = others[(ts.step * k + jnp.arange(k)) % (n_obj - 1)]
-        recon = jax.vmap(lambda o, kk: self.reconstruction(ts.points, kk, labels == o))(
-            sel, jax.random.split(k_others, k)
-        )
-        c, m = recon  # [k, M, 3], [k, M]
-        p, q = obj_pos[sel], obj_quat[sel]
-        own = jax.vmap(lambda c, m, g, p, q: self._chamfer(c, place(g, p, q), m).total)(c, m, ident[sel], p, q)
+        keys = jax.random.split(k_others, k)
+        c, m = jax.vmap(lambda o, kk: self.reconstruction(ts.points, kk, labels == o))(sel, keys)  # [k, M, 3], [k, M]
         yaws = jnp.arange(4) * (jnp.pi / 2)
         turn = jnp.stack([jnp.cos(yaws / 2), 0 * yaws, 0 * yaws, jnp.sin(yaws / 2)], -1)  # about the object's z
 
-        def like_target(c, m, p, q):
-            turned = lambda t: self._chamfer(c, place(ident[ts.target], p, quat_mul(q, t)), m).total  # noqa: E731
-            return jnp.min(jax.vmap(turned)(turn))
+        def identify(o, c, m):
+            own = self._surface_chamfer(o[None], obj_pos[o][None], obj_quat[o][None], ident[o][None], c, m)[0]
+            quats = jax.vmap(lambda r: quat_mul(obj_quat[o], r))(turn)  # the target's shape in o's place
+            shape, pos = jnp.broadcast_to(t, (4,)), jnp.broadcast_to(obj_pos[o], (4, 3))
+            like = self._surface_chamfer(
+                shape, pos, quats, jnp.broadcast_to(ident[ts.target], (4, *ident.shape[1:])), c, m
+            )
+            return jnp.min(like), own
 
-        like = jax.vmap(like_target)(c, m, p, q)
-        some = jnp.sum(m, axis=1) > 0
-        like = ts.identify_chamfer_m.at[sel].set(jnp.where(some, like, jnp.inf))
-        return target, like, ts.own_chamfer_m.at[sel].set(jnp.where(some, own, jnp.inf))
+        like, own = jax.vmap(identify)(sel, c, m)
+        return target, ts.identify_chamfer_m.at[sel].set(like), ts.own_chamfer_m.at[sel].set(own)
 
     def _confidently_wrong(self, target: jax.Array, chamfer: jax.Array, own: jax.Array) -> jax.Array:
         """[] bool: this step a distractor is confidently taken for the target."""

@@ -267,11 +267,16 @@ def test_per_object_scoring_reconstructs_each_object_from_its_own_points(env, fn
     labels = np.asarray(per.point_objects(ts))[:n]
     np.testing.assert_array_equal(labels, np.r_[np.full(40, t), np.full(25, d), np.full(20, d2)])
 
-    def chamfer(p, q):
-        dist = np.linalg.norm(p[:, None] - q[None], axis=-1)
-        return dist.min(1).mean() + dist.min(0).mean()
+    import trimesh
 
-    world = lambda g, o, r=None: (r or rot(o)).apply(g) + pos[o]  # noqa: E731
+    def chamfer(p, shape, o, r=None, gt=None):
+        """Chamfer-L2 of cloud p to `shape` placed at object o's pose (turned to r): accuracy to the
+        exact mesh (trimesh), completeness from the shape's ground-truth samples (brute force)."""
+        r = r or rot(o)
+        acc = np.abs(trimesh.proximity.signed_distance(load_object(names[shape]).mesh(), r.inv().apply(p - pos[o])))
+        q = r.apply((env.gt_points if gt else env.identify_points)[shape]) + pos[o]
+        return acc.mean() + np.linalg.norm(p[:, None] - q[None], axis=-1).min(0).mean()
+
     # One distractor is identified per step, in turn (identify_per_step=1): after step 1 one of
     # them is scored and the other still unknown; after step 2 both, equal to scoring all at once.
     chamfers = jax.jit(per._chamfers)  # as inside the jitted step
@@ -282,7 +287,7 @@ def test_per_object_scoring_reconstructs_each_object_from_its_own_points(env, fn
     every = BinSearchEnv(dataclasses.replace(per.config, identify_per_step=2))._chamfers(ts, jax.random.PRNGKey(0))
     np.testing.assert_allclose(np.asarray(every[1:]), np.asarray([like, own]), rtol=1e-6)
     mine = stored[labels == t]
-    np.testing.assert_allclose(target, chamfer(mine, world(env.gt_points[t], t)), rtol=1e-4)
+    np.testing.assert_allclose(target, chamfer(mine, t, t, gt=True), atol=5e-4)
     whole_target, _, _ = whole._chamfers(ts, jax.random.PRNGKey(0))
     assert whole_target > target + 0.01  # the distractor's points spoil the whole cloud's score
     for o in range(len(pos)):
@@ -290,10 +295,11 @@ def test_per_object_scoring_reconstructs_each_object_from_its_own_points(env, fn
         if o == t or not len(part):  # the target's own score is `target`; untouched objects: none
             assert np.isinf(like[o]) and np.isinf(own[o])
             continue
-        np.testing.assert_allclose(own[o], chamfer(part, world(env.identify_points[o], o)), rtol=1e-4)
+        np.testing.assert_allclose(own[o], chamfer(part, o, o), atol=5e-4)
         turned = [rot(o) * Rotation.from_euler("z", k * np.pi / 2) for k in range(4)]
-        ref = min(chamfer(part, world(env.identify_points[t], o, r)) for r in turned)
-        np.testing.assert_allclose(like[o], ref, rtol=1e-4)
+        ref = min(chamfer(part, t, o, r) for r in turned)
+        np.testing.assert_allclose(like[o], ref, atol=1e-3)
+        assert like[o] > own[o] + 0.005  # the points are the distractor's: its own shape fits them better
     # The failure rule: only a distractor nearer the target's shape than its own, below threshold.
     thr, margin = per.config.success_chamfer_m, per.config.identify_margin_m
     inf = np.inf
