@@ -34,7 +34,12 @@ with the target's ground-truth surface at its true pose. Two ways to score it:
   `success_chamfer_m`; `success_steps` such steps in a row are the failure. So exploring a
   distractor is a detour, not a loss, unless its reconstruction is ambiguous.
 
-Every object is scored at the coarser `identify_gt_points`, the target's reward at `gt_points`.
+Chamfer-L2 to a shape at its pose: accuracy (cloud to surface) is the mean |SDF| of the cloud's
+points in the shape's grid (exact surface up to interpolation, no sampling bias); completeness
+(surface to cloud) the mean distance of the shape's ground-truth samples to their nearest point:
+`gt_points` for the target's reward and success, the coarser `identify_gt_points` for the
+identification. Per object, `identify_per_step` distractors are identified each step, in turn.
+On accelerators the nearest-neighbour search is one fused all-pairs reduction (`chamfer_chunk`).
 """
 
 from __future__ import annotations
