@@ -20,6 +20,7 @@ sys.path.insert(0, os.path.dirname(__file__))
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
+import mujoco  # noqa: E402
 from _common import emit, peak_memory_gb, timed  # noqa: E402
 from mujoco import mjx  # noqa: E402
 
@@ -101,6 +102,30 @@ def stage_ms(scene, states, b, args, common) -> None:
         _, t, _ = timed(jax.jit(jax.vmap(fn)), d, repeats=args.repeats)
         emit("scene_speed", "physics_stage_ms", round(t * 1e3, 3), "ms", args.out, batch=b, stage=stage,
              mean_penetrating_contacts=round(contacts, 2), **common)  # fmt: skip
+    # Each collision function group alone (as collision_driver.collision runs it: broad-phase top-k
+    # of max_geom_pairs, then the narrow phase).
+    max_pairs = int(scene.config.max_geom_pairs)
+    for key, pairs in collision_driver._geom_groups(m).items():
+
+        def group(d, key=key):
+            contact = collision_driver._contact_groups(m, d)[key]
+            geom = contact.geom
+            if (
+                max_pairs > -1
+                and geom.shape[0] > max_pairs
+                and not set(key.types) & collision_driver._GEOM_NO_BROADPHASE
+            ):
+                pos1, pos2 = d.geom_xpos[geom.T]
+                size1, size2 = m.geom_rbound[geom.T]
+                _, idx = jax.lax.top_k(-(jnp.linalg.norm(pos2 - pos1, axis=-1) - (size1 + size2)), k=max_pairs)
+                geom = geom[idx]
+            return collision_driver._COLLISION_FUNC[key.types](m, d, key, geom)
+
+        _, t, _ = timed(jax.jit(jax.vmap(group)), d, repeats=args.repeats)
+        types = "-".join(mujoco.mjtGeom(int(x)).name.removeprefix("mjGEOM_").lower() for x in key.types)
+        emit("scene_speed", "collision_group_ms", round(t * 1e3, 3), "ms", args.out, batch=b, types=types,
+             mesh_ids=[int(x) for x in key.data_ids], pairs=len(pairs), narrow_pairs=min(len(pairs), max_pairs)
+             if max_pairs > -1 else len(pairs), **common)  # fmt: skip
 
 
 if __name__ == "__main__":

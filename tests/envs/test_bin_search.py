@@ -121,26 +121,41 @@ def test_pressing_into_the_target_gives_points_falling_chamfer_and_success(env, 
     _check_chamfers_against_brute_force(env, s.pipeline_state)
 
 
-def _check_chamfers_against_brute_force(env, ts):
-    """The env's Chamfers (target at gt_points, every object at identify_gt_points) equal a NumPy
-    brute force over the same cloud and the objects' true poses."""
-    from scipy.spatial.transform import Rotation
+def _reference_chamfer(cloud, name, rot, pos, samples):
+    """Chamfer-L2 of `cloud` to library shape `name` at (rot, pos): accuracy to the exact mesh
+    (trimesh), completeness from the shape's ground-truth `samples` (brute force)."""
+    import trimesh
 
-    def chamfer(p, q):
-        d = np.linalg.norm(p[:, None] - q[None], axis=-1)
-        return d.min(1).mean() + d.min(0).mean()
+    from tactful_jax.sim.objects import load_object
+
+    acc = np.abs(trimesh.proximity.signed_distance(load_object(name).mesh(), rot.inv().apply(cloud - pos)))
+    q = rot.apply(samples) + pos
+    return acc.mean() + np.linalg.norm(cloud[:, None] - q[None], axis=-1).min(0).mean()
+
+
+def _check_chamfers_against_brute_force(env, ts):
+    """The env's Chamfers (target at gt_points, every object at identify_gt_points) equal the
+    reference over the same cloud and the objects' true poses: within 0.5 mm for the target (the
+    cloud lies on it: the SDF grid's interpolation error), within 5 % for the other objects (the
+    cloud is off them, partly beyond their SDF grids, where the grid's value is a bound)."""
+    from scipy.spatial.transform import Rotation
 
     pos = np.asarray(jax.vmap(lambda s: sim.object_positions(env.scene, s))(ts.sim))
     quat = np.asarray(jax.vmap(lambda s: sim.object_quats(env.scene, s))(ts.sim))
+    names = env.config.scene.objects
     assert env.gt_points.shape[1] == env.config.gt_points
     assert env.identify_points.shape[1] == env.config.identify_gt_points
     for b in range(B):
         cloud = np.asarray(ts.points.points[b])[: int(ts.points.count[b])]
-        world = lambda g, o, b=b: Rotation.from_quat(quat[b, o][[1, 2, 3, 0]]).apply(g) + pos[b, o]  # noqa: E731
+        rot = lambda o, b=b: Rotation.from_quat(quat[b, o][[1, 2, 3, 0]])  # noqa: E731
         t = int(ts.target[b])
-        np.testing.assert_allclose(ts.chamfer_m[b], chamfer(cloud, world(env.gt_points[t], t)), rtol=1e-4)
-        ref = [chamfer(cloud, world(env.identify_points[o], o)) for o in range(len(env.identify_points))]
-        np.testing.assert_allclose(ts.identify_chamfer_m[b], ref, rtol=1e-4)
+        ref = _reference_chamfer(cloud, names[t], rot(t), pos[b, t], env.gt_points[t])
+        np.testing.assert_allclose(ts.chamfer_m[b], ref, atol=5e-4)
+        ref = [
+            _reference_chamfer(cloud, names[o], rot(o), pos[b, o], env.identify_points[o]) for o in range(len(names))
+        ]
+        np.testing.assert_allclose(ts.identify_chamfer_m[b][t], ref[t], atol=5e-4)
+        np.testing.assert_allclose(ts.identify_chamfer_m[b], ref, rtol=0.05)
 
 
 def test_leaving_the_workspace_is_a_safety_failure(env, fns):
@@ -267,15 +282,9 @@ def test_per_object_scoring_reconstructs_each_object_from_its_own_points(env, fn
     labels = np.asarray(per.point_objects(ts))[:n]
     np.testing.assert_array_equal(labels, np.r_[np.full(40, t), np.full(25, d), np.full(20, d2)])
 
-    import trimesh
-
-    def chamfer(p, shape, o, r=None, gt=None):
-        """Chamfer-L2 of cloud p to `shape` placed at object o's pose (turned to r): accuracy to the
-        exact mesh (trimesh), completeness from the shape's ground-truth samples (brute force)."""
-        r = r or rot(o)
-        acc = np.abs(trimesh.proximity.signed_distance(load_object(names[shape]).mesh(), r.inv().apply(p - pos[o])))
-        q = r.apply((env.gt_points if gt else env.identify_points)[shape]) + pos[o]
-        return acc.mean() + np.linalg.norm(p[:, None] - q[None], axis=-1).min(0).mean()
+    def chamfer(p, shape, o, r=None, gt=False):
+        samples = (env.gt_points if gt else env.identify_points)[shape]
+        return _reference_chamfer(p, names[shape], r or rot(o), pos[o], samples)
 
     # One distractor is identified per step, in turn (identify_per_step=1): after step 1 one of
     # them is scored and the other still unknown; after step 2 both, equal to scoring all at once.
