@@ -4,19 +4,16 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import time
 
 import jax
 
+from tactful_jax.provenance import code_revision
+
 
 def commit() -> str:
-    if os.environ.get("TACTFUL_COMMIT"):
-        return os.environ["TACTFUL_COMMIT"]
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
+    """The measured code's git revision ("+dirty" when tracked files differ; TACTFUL_COMMIT overrides)."""
+    return code_revision(os.path.dirname(os.path.abspath(__file__)))
 
 
 def device_name() -> str:

@@ -4,25 +4,11 @@ perception-export-sampler`: the completion model's jobs."""
 from __future__ import annotations
 
 import json
-import os
-import subprocess
 import sys
 import time
 from pathlib import Path
 
-
-def _commit(cwd: str | Path | None = None) -> str:
-    """The git revision of this code for manifests, with "+dirty" when tracked files differ from
-    it (the run's code is then not exactly that commit); TACTFUL_COMMIT overrides."""
-    if os.environ.get("TACTFUL_COMMIT"):
-        return os.environ["TACTFUL_COMMIT"]
-    git = lambda *a: subprocess.run(["git", *a], capture_output=True, text=True, check=True,  # noqa: E731
-                                    cwd=cwd or Path(__file__).resolve().parent).stdout.strip()  # fmt: skip
-    try:
-        head = git("rev-parse", "HEAD")
-        return head + ("+dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
+from tactful_jax.provenance import code_revision
 
 
 def cmd_train(args) -> int:
@@ -58,7 +44,7 @@ def _train_loop(args, out: Path, config, state, train, provenance: dict, names: 
     step, last_ckpt, rec = start, start, {}
     made = checkpoints.read_manifest(out)
     commands = [*made.get("commands", []), " ".join(sys.argv)]
-    provenance = {**made, **provenance, "commands": commands, "commit": _commit()}
+    provenance = {**made, **provenance, "commands": commands, "commit": code_revision()}
     while step < total:
         n = min(chunk, total - step)
         state, logs = train(state, n)
@@ -139,7 +125,7 @@ def cmd_export_sampler(args) -> int:
     _, teacher = load_weights(dest)  # the sampler belongs to these weights: they must be there
     config, step, state = sm.load_run(run, teacher)
     made = checkpoints.read_manifest(run)
-    manifest = {"trained_by": made, "steps": int(step), "exported_by": " ".join(sys.argv), "commit": _commit()}
+    manifest = {"trained_by": made, "steps": int(step), "exported_by": " ".join(sys.argv), "commit": code_revision()}
     checkpoints.save(dest / SAMPLER_DIR, step, state.ema_params, config, max_to_keep=1, extra=manifest)
     print(json.dumps({"sampler": str(dest / SAMPLER_DIR), "steps": int(step)}))
     return 0
@@ -172,7 +158,7 @@ def cmd_export(args) -> int:
     config = build_config(PerceptionConfig, checkpoints.read_config(run))
     step, state = checkpoints.restore_latest(run, init_state(config))
     made = checkpoints.read_manifest(run)
-    manifest = {"trained_by": made, "steps": int(step), "exported_by": " ".join(sys.argv), "commit": _commit()}
+    manifest = {"trained_by": made, "steps": int(step), "exported_by": " ".join(sys.argv), "commit": code_revision()}
     checkpoints.save(Path(args.out), step, state.ema_params, config, max_to_keep=1, extra=manifest)
     print(json.dumps({"weights": args.out, "steps": int(step)}))
     return 0

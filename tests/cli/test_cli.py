@@ -30,7 +30,7 @@ def test_bad_input_is_a_clear_error_not_a_trace(argv, message, capsys):
 def test_manifest_commit_says_when_the_tree_is_dirty(tmp_path, monkeypatch):
     import subprocess
 
-    from tactful_jax.cli.perception import _commit
+    from tactful_jax.provenance import code_revision as _commit
 
     monkeypatch.delenv("TACTFUL_COMMIT", raising=False)
     git = lambda *a: subprocess.run(["git", "-C", str(tmp_path), *a], check=True, capture_output=True,  # noqa: E731
