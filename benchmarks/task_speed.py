@@ -60,9 +60,10 @@ def main() -> None:
         if args.parts:
             ts = state.pipeline_state
             keys = jax.random.split(jax.random.PRNGKey(1), b)
-            sensed = jax.jit(jax.vmap(env._sense_and_accumulate))(ts)
+            sense = jax.jit(jax.vmap(env._sense_and_accumulate))
+            sensed = sense(ts)
             parts = {
-                "sense": (jax.jit(jax.vmap(env._sense_and_accumulate)), (ts,)),
+                "sense": (sense, (ts,)),
                 "score": (jax.jit(jax.vmap(env._chamfers)), (ts, keys)),
                 "observe": (jax.jit(jax.vmap(lambda t, c: env._obs(env._push_observation(t, c)))), (ts, sensed[3])),
             }

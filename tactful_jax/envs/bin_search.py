@@ -116,7 +116,7 @@ class TaskConfig:
     objects each is at most ceil((n - 1) / identify_per_step) - 1 steps old. n - 1 (or more)
     recomputes all every step; the target's own Chamfer is recomputed every step regardless."""
     chamfer_chunk: int | str | None = "auto"
-    """Tile size of the scoring's nearest-neighbour search (`geometry.chamfer_distance`); None: all
+    """Tile size of the scoring's nearest-neighbour search (`geometry.nearest_distance`); None: all
     pairs in one fused reduction (no loops: the fast form on accelerators, memory O(N M) on the
     CPU); "auto": None on accelerators, 256 on the CPU (the backend at env construction)."""
     recon_every: int = 1

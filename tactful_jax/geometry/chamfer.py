@@ -133,5 +133,5 @@ def _naive_nearest(p, q, q_mask):
 
 
 def naive_chamfer_distance(p, q, p_mask=None, q_mask=None, *, empty_value: float = float("inf")):
-    """All-pairs Chamfer (builds the full [N, M] tensor); the baseline for benchmarks."""
-    return _chamfer(p, q, p_mask, q_mask, empty_value, _naive_nearest)
+    """All-pairs Chamfer (`chamfer_distance` with chunk=None); the baseline for benchmarks."""
+    return chamfer_distance(p, q, p_mask, q_mask, chunk=None, empty_value=empty_value)

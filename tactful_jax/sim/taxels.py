@@ -25,6 +25,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import struct
+from jax.scipy.ndimage import map_coordinates
 from mujoco import mjx
 
 from tactful_jax.assets import mjcf_path
@@ -141,30 +142,20 @@ def object_sdf(model: TaxelModel, obj_pos: jax.Array, obj_quat: jax.Array, point
 def shape_sdf(model: TaxelModel, shape: jax.Array, pos: jax.Array, quat: jax.Array, points: jax.Array) -> jax.Array:
     """Signed distance (m) of `points` [P, 3] to the scene's object shapes `shape` [K] (indices,
     may repeat) each placed at its own pose (`pos` [K, 3], `quat` [K, 4]): [K, P]. E.g. the
-    target's shape stood where a distractor is. Trilinear in the stacked grids, as `object_sdf`;
-    only the 8 grid values around each point are gathered (never a whole grid per pose)."""
+    target's shape stood where a distractor is. Trilinear in the stacked grids, indexed by shape
+    (an exact integer coordinate), so only the values around each point are gathered, never a
+    whole grid per pose."""
     grids = jnp.asarray(model.sdf)
-    n, dims = grids.shape[0], np.array(grids.shape[1:])
-    flat = grids.reshape(-1)
-    res = model.sdf_resolution_m
     lower_all, upper_all = jnp.asarray(model.sdf_lower_m), jnp.asarray(model.sdf_upper_m)
-    corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)])  # [8, 3]
-    strides = np.array([dims[1] * dims[2], dims[2], 1])
 
     def one(s, p, q):
-        lower, upper = lower_all[s], upper_all[s]
         local = (points - p) @ quat_to_mat(q)  # R^T (x - p), row vectors
-        clamped = jnp.clip(local, lower, upper)
-        u = (clamped - lower) / res
-        i0 = jnp.clip(jnp.floor(u), 0, dims - 2).astype(jnp.int32)  # [P, 3]
-        f = u - i0
-        idx = s * int(np.prod(dims)) + jnp.sum((i0[:, None, :] + corners) * strides, axis=-1)  # [P, 8]
-        w = jnp.prod(jnp.where(corners == 1, f[:, None, :], 1.0 - f[:, None, :]), axis=-1)  # [P, 8]
-        inside = jnp.sum(flat[idx] * w, axis=-1)
+        clamped = jnp.clip(local, lower_all[s], upper_all[s])
+        coords = ((clamped - lower_all[s]) / model.sdf_resolution_m).T
+        layer = jnp.full(points.shape[0], s, points.dtype)
+        inside = map_coordinates(grids, [layer, *coords], order=1, mode="nearest")
         return inside + jnp.linalg.norm(local - clamped, axis=-1)
 
-    if n == 0:
-        raise ValueError("the scene has no objects")
     return jax.vmap(one)(jnp.asarray(shape, jnp.int32), pos, quat)
 
 
