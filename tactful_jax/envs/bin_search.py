@@ -39,7 +39,7 @@ points in the shape's grid (exact surface up to interpolation, no sampling bias)
 (surface to cloud) the mean distance of the shape's ground-truth samples to their nearest point:
 `gt_points` for the target's reward and success, the coarser `identify_gt_points` for the
 identification. Per object, `identify_per_step` distractors are identified each step, in turn.
-On accelerators the nearest-neighbour search is one fused all-pairs reduction (`chamfer_chunk`).
+The nearest-neighbour search is tiled (`chamfer_chunk`: 512 on accelerators, 256 on the CPU).
 """
 
 from __future__ import annotations
@@ -117,8 +117,11 @@ class TaskConfig:
     recomputes all every step; the target's own Chamfer is recomputed every step regardless."""
     chamfer_chunk: int | str | None = "auto"
     """Tile size of the scoring's nearest-neighbour search (`geometry.nearest_distance`); None: all
-    pairs in one fused reduction (no loops: the fast form on accelerators, memory O(N M) on the
-    CPU); "auto": None on accelerators, 256 on the CPU (the backend at env construction)."""
+    pairs in one fused reduction (no loops; memory O(N M) on the CPU); "auto": 512 on accelerators,
+    256 on the CPU (the backend at env construction). Not None on the GPU: inside the task step
+    XLA's compile of the fused reductions did not finish in 180 s at 4096 scenes (H200, jax 0.11),
+    the tiled scoring compiles in 7 s (`benchmarks/task_compile.py`); task step / physics alone
+    was 1.50 with tiles of 256 and 1.45 with 512 there."""
     recon_every: int = 1
     """Recompute the reconstruction's Chamfer every n steps (kept in between). Under `vmap` the
     `lax.cond` becomes a select and both branches run, so this saves time only unbatched."""
@@ -270,7 +273,7 @@ class BinSearchEnv(Env):
         """[n_obj, Gi, 3] object frames, for the identification test."""
         chunk = config.chamfer_chunk
         if chunk == "auto":
-            chunk = 256 if jax.default_backend() == "cpu" else None
+            chunk = 256 if jax.default_backend() == "cpu" else 512
         self._nearest = functools.partial(nearest_distance, chunk=chunk)
         self.weights = reward_weights or RewardWeights(n_max=float(config.taxels.max_points), v_max=1.0)
         rf = np.random.default_rng(0)
