@@ -36,6 +36,7 @@ def main() -> None:
     ap.add_argument("--ls-iterations", type=int, default=None)
     ap.add_argument("--max-contact-points", type=int, default=None)
     ap.add_argument("--max-geom-pairs", type=int, default=None)
+    ap.add_argument("--max-hull-vertices", type=int, default=None, help="cap object collision hulls (SceneConfig)")
     ap.add_argument("--skip-control", action="store_true", help="time the physics step only")
     ap.add_argument("--stages", action="store_true", help="also time collision, constraints and solver alone")
     args = ap.parse_args()
@@ -46,6 +47,7 @@ def main() -> None:
             ls_iterations=args.ls_iterations,
             max_contact_points=args.max_contact_points,
             max_geom_pairs=args.max_geom_pairs,
+            max_hull_vertices=args.max_hull_vertices,
         ).items()
         if v is not None
     }
@@ -55,7 +57,7 @@ def main() -> None:
     c = scene.config
     common = dict(objects=list(c.objects), substeps=c.substeps, xla_flags=flags, solver_iterations=c.solver_iterations,
                   ls_iterations=c.ls_iterations, max_contact_points=c.max_contact_points,
-                  max_geom_pairs=c.max_geom_pairs)  # fmt: skip
+                  max_geom_pairs=c.max_geom_pairs, max_hull_vertices=c.max_hull_vertices)  # fmt: skip
     reset = jax.jit(jax.vmap(lambda k: sim.reset(scene, k)))
     physics = jax.jit(jax.vmap(lambda d: mjx.step(scene.mjx_model, d)))
     control = jax.jit(jax.vmap(lambda s, a: sim.step(scene, s, a)))

@@ -95,6 +95,12 @@ class SceneConfig:
     """MJX keeps this many deepest contacts per step (bounds the constraint solver's size)."""
     max_geom_pairs: int = 24
     """MJX narrow-phase tests at most this many nearest pairs per geom-type group (planes exempt)."""
+    max_hull_vertices: int | None = None
+    """Cap on the vertices of each object mesh's collision hull (MuJoCo's `maxhullvert`; None: the
+    full hull). MJX's convex-convex test checks every pair of the two hulls' edges, so coarser hulls
+    collide faster; the coarse hull lies inside the full one (24: the deformed cylinder's 42
+    vertices become 24, up to 2.2 mm inside its surface). Physics only: sensing and scoring use the
+    objects' full surfaces and SDF grids."""
 
     def __post_init__(self):
         object.__setattr__(self, "objects", check_object_names(self.objects))
@@ -103,6 +109,8 @@ class SceneConfig:
         ratio = self.control_dt_s / self.timestep_s
         if abs(ratio - round(ratio)) > 1e-6:
             raise ValueError(f"control_dt_s ({self.control_dt_s}) must be a multiple of timestep_s ({self.timestep_s})")
+        if self.max_hull_vertices is not None and self.max_hull_vertices < 4:
+            raise ValueError(f"max_hull_vertices must be None or >= 4 (a hull in 3-D), got {self.max_hull_vertices}")
 
     @property
     def substeps(self) -> int:
@@ -188,6 +196,17 @@ def _placement_cells(config: SceneConfig, footprints: np.ndarray):
     return centres.reshape(-1, 2), size / 2
 
 
+def _keep_full_inertia(body, name: str) -> None:
+    """Fix an object body's mass, centre of mass and inertia to those of its full-hull model (MuJoCo
+    derives a mesh's inertia from its hull, so capping the hull would otherwise lighten the object)."""
+    m = mujoco.MjSpec.from_file(str(mjcf_path("objects", f"{name}.xml"))).compile()
+    i = m.body(name).id
+    body.explicitinertial = True
+    body.mass, body.ipos, body.iquat, body.inertia = (
+        float(m.body_mass[i]), m.body_ipos[i].copy(), m.body_iquat[i].copy(), m.body_inertia[i].copy()
+    )
+
+
 def build_spec(config: SceneConfig) -> tuple[mujoco.MjSpec, list[str]]:
     """Compose the MjSpec of a scene; returns it and the object body names."""
     spec = mujoco.MjSpec.from_file(str(mjcf_path("scene_base.xml")))
@@ -206,6 +225,10 @@ def build_spec(config: SceneConfig) -> tuple[mujoco.MjSpec, list[str]]:
         frame = spec.worldbody.add_frame()
         prefix = f"obj{i}_"
         geoms = [g.name for g in child.body(name).geoms]
+        if config.max_hull_vertices is not None:
+            _keep_full_inertia(child.body(name), name)
+            for mesh in child.meshes:
+                mesh.maxhullvert = config.max_hull_vertices
         frame.attach_body(child.body(name), prefix, "")
         pieces = [prefix + g for g in geoms if not g.endswith("_hull")]
         hulls = [prefix + g for g in geoms if g.endswith("_hull")] or pieces

@@ -156,3 +156,59 @@ def test_bad_scene_configs_raise_clear_errors():
         sim.SceneConfig(timestep_s=0.004, control_dt_s=0.05)
     with pytest.raises(ValueError, match="positive"):
         sim.BinSpec(inner_half_m=(0.2, -0.1))
+    with pytest.raises(ValueError, match="max_hull_vertices"):
+        sim.SceneConfig(max_hull_vertices=3)
+
+
+def _quat_mat(q) -> np.ndarray:
+    mat = np.zeros(9)
+    mujoco.mju_quat2Mat(mat, np.asarray(q, np.float64))
+    return mat.reshape(3, 3)
+
+
+def _hulls(m: mujoco.MjModel) -> dict[str, np.ndarray]:
+    """{mesh name: its collision hull's vertices} (MuJoCo's hull graph, which MJX collides)."""
+    out = {}
+    for i in range(m.nmesh):
+        v = m.mesh_vert[m.mesh_vertadr[i] : m.mesh_vertadr[i] + m.mesh_vertnum[i]]
+        g = m.mesh_graph[m.mesh_graphadr[i] :]
+        out[m.mesh(i).name] = v[g[2 + g[0] : 2 + 2 * g[0]]]
+    return out
+
+
+def test_coarse_collision_hulls_lie_inside_the_full_ones_and_settle(start):
+    from scipy.spatial import ConvexHull
+
+    from tactful_jax.sim.scene import build_spec
+
+    full, _ = build_spec(sim.SceneConfig())
+    coarse, _ = build_spec(sim.SceneConfig(max_hull_vertices=24))
+    full_m, coarse_m = full.compile(), coarse.compile()
+    full_h, coarse_h = _hulls(full_m), _hulls(coarse_m)
+    assert len(full_h["obj1_deformed_cylinder_m0"]) > 24  # the cap changes something
+    # The same bodies: mass, centre of mass and inertia are the full hulls'.
+    for field in ("body_mass", "body_ipos", "body_inertia"):
+        np.testing.assert_allclose(getattr(coarse_m, field), getattr(full_m, field), rtol=1e-6, atol=1e-9)
+    for name, hv in coarse_h.items():
+        assert len(hv) <= 24, name
+        i = full_m.mesh(name).id  # both in the full mesh's frame (MuJoCo recentres meshes on their own centroid)
+        rot = lambda m, v: v @ _quat_mat(m.mesh_quat[i]).T + m.mesh_pos[i]  # noqa: E731
+        hv, full = rot(coarse_m, hv), rot(full_m, full_h[name])
+        eq = ConvexHull(full).equations  # n . x + d <= 0 inside
+        assert np.max(hv @ eq[:, :3].T + eq[:, 3]) < 1e-7, name  # inscribed: no collision outside the surface
+        eq_c = ConvexHull(hv).equations
+        outside = np.max(full @ eq_c[:, :3].T + eq_c[:, 3], axis=1)  # distance past the coarse hull
+        assert np.max(outside) < 0.003, (name, np.max(outside))  # the documented bound, 2.2 mm + margin
+    # MuJoCo C, from a reset of the full scene (same bodies and joints): objects dropped on the
+    # coarse hulls come to rest inside the bin.
+    d = mujoco.MjData(coarse_m)
+    for field in ("qpos", "ctrl", "mocap_pos", "mocap_quat"):
+        getattr(d, field)[:] = np.asarray(getattr(start.data, field)[0])
+    for _ in range(400):  # 2 s
+        mujoco.mj_step(coarse_m, d)
+    scene = sim.make_scene(sim.SceneConfig())
+    adr = scene.object_qpos_adr
+    pos = d.qpos[adr[:, None] + np.arange(3)]
+    bin_spec = scene.config.bin
+    assert np.isfinite(d.qpos).all() and np.abs(d.qvel).max() < 0.05
+    assert np.all(np.abs(pos[:, :2] - np.asarray(bin_spec.center_m[:2])) < np.asarray(bin_spec.inner_half_m)), pos
