@@ -192,7 +192,7 @@ def test_coarse_collision_hulls_lie_inside_the_full_ones_and_settle(start):
     for name, hv in coarse_h.items():
         assert len(hv) <= 24, name
         i = full_m.mesh(name).id  # both in the full mesh's frame (MuJoCo recentres meshes on their own centroid)
-        rot = lambda m, v: v @ _quat_mat(m.mesh_quat[i]).T + m.mesh_pos[i]  # noqa: E731
+        rot = lambda m, v, i=i: v @ _quat_mat(m.mesh_quat[i]).T + m.mesh_pos[i]  # noqa: E731
         hv, full = rot(coarse_m, hv), rot(full_m, full_h[name])
         eq = ConvexHull(full).equations  # n . x + d <= 0 inside
         assert np.max(hv @ eq[:, :3].T + eq[:, 3]) < 1e-7, name  # inscribed: no collision outside the surface
