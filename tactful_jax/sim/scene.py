@@ -203,7 +203,10 @@ def _keep_full_inertia(body, name: str) -> None:
     i = m.body(name).id
     body.explicitinertial = True
     body.mass, body.ipos, body.iquat, body.inertia = (
-        float(m.body_mass[i]), m.body_ipos[i].copy(), m.body_iquat[i].copy(), m.body_inertia[i].copy()
+        float(m.body_mass[i]),
+        m.body_ipos[i].copy(),
+        m.body_iquat[i].copy(),
+        m.body_inertia[i].copy(),
     )
 
 
