@@ -14,7 +14,8 @@ Per-step observation o_t (2171, in this order, normalised):
   c_t (1088) embedding of the accumulated tactile cloud by the `embedder` given to the env: the
             frozen, learned perception encoder (`tactful_jax.agents.make_env` wires the shipped
             one). Without one, a fixed placeholder: random Fourier features (seed 0) of the cloud
-            in bin coordinates, mean- and max-pooled over valid points (544 + 544).
+            in bin coordinates, mean- and max-pooled over valid points (544 + 544), accumulated
+            as points are stored (the buffer only appends), so each point is featurised once.
 
 Reconstruction: the accumulated cloud, or with `shape_completion` its completion by the
 `completer` (once the cloud has `completion_min_points`), compared every `recon_every` steps
@@ -183,6 +184,15 @@ class EpisodeStats:
 
 
 @struct.dataclass
+class PlaceholderFeatures:
+    """Running pools of the placeholder c_t's random Fourier features over the stored points."""
+
+    total: jax.Array  # [544] sum over the buffer's rows [:folded]
+    peak: jax.Array  # [544] max over them (-1, the cosines' floor, before any)
+    folded: jax.Array  # [] int32, buffer rows already pooled
+
+
+@struct.dataclass
 class TaskState:
     """Everything that changes during an episode, typed."""
 
@@ -206,6 +216,7 @@ class TaskState:
     sensor_state: tx.SensorState
     rng: jax.Array
     stats: EpisodeStats
+    placeholder_c: PlaceholderFeatures
 
 
 def randomize_model(model, key: jax.Array, friction=(0.6, 1.2), mass=(0.8, 1.2), actuator_gain=(0.8, 1.2)):
@@ -336,6 +347,11 @@ class BinSearchEnv(Env):
                 safety_events=jnp.zeros((), jnp.int32),
                 init_distance_m=jnp.linalg.norm(ee - obj_pos[target]),
                 clipped_actions=jnp.zeros((), jnp.int32),
+            ),
+            placeholder_c=PlaceholderFeatures(
+                total=jnp.zeros(OBS_SIZES["c"] // 2),
+                peak=jnp.full(OBS_SIZES["c"] // 2, -1.0),
+                folded=jnp.zeros((), jnp.int32),
             ),
         )
         ts, _, _, counts, _ = self._sense_and_accumulate(ts)
@@ -543,16 +559,40 @@ class BinSearchEnv(Env):
         h = (act - r[:, 0]) / (r[:, 1] - r[:, 0])
         f = counts / tx.FULL_SCALE_COUNTS
         if self.embedder is None:
-            c = self._placeholder_embedding(ts.points)
+            pooled, n = ts.placeholder_c, ts.points.count
+            mean = pooled.total / jnp.maximum(n, 1)
+            c = jnp.concatenate([mean, jnp.where(n > 0, pooled.peak, 0.0)])
         else:
             c = self.embedder(ts.points.points, ts.points.mask, lo, hi)
         return jnp.concatenate([p, j, h, f, c])
 
-    def _placeholder_embedding(self, points: PointBuffer) -> jax.Array:
+    def _rff(self, points: jax.Array) -> jax.Array:
+        """[N, 544] the placeholder's random Fourier features of world points [N, 3]."""
         b = self.config.scene.bin
         centre = jnp.array([b.center_m[0], b.center_m[1], b.wall_height_m / 2])
-        x = (points.points - centre) @ jnp.asarray(self._rff_w) + jnp.asarray(self._rff_b)
-        feat = jnp.cos(x)
+        return jnp.cos((points - centre) @ jnp.asarray(self._rff_w) + jnp.asarray(self._rff_b))
+
+    def _fold_placeholder(self, ts: TaskState, rows: int = 64) -> TaskState:
+        """Pool the features of the rows stored since the last call, `rows` at a time (a loop whose
+        trips, batched, follow the scene with the most new points, not the buffer's capacity)."""
+        buf = ts.points
+
+        def body(carry):
+            total, peak, start = carry
+            idx = start + jnp.arange(rows)
+            valid = (idx < buf.count)[:, None]
+            feat = self._rff(buf.points[jnp.minimum(idx, buf.capacity - 1)])
+            total = total + jnp.sum(jnp.where(valid, feat, 0.0), axis=0)
+            peak = jnp.maximum(peak, jnp.max(jnp.where(valid, feat, -1.0), axis=0))
+            return total, peak, start + rows
+
+        p = ts.placeholder_c
+        total, peak, _ = jax.lax.while_loop(lambda c: c[2] < buf.count, body, (p.total, p.peak, p.folded))
+        return ts.replace(placeholder_c=PlaceholderFeatures(total=total, peak=peak, folded=buf.count))
+
+    def _placeholder_embedding(self, points: PointBuffer) -> jax.Array:
+        """The placeholder c_t of a whole buffer at once (what the running pools equal)."""
+        feat = self._rff(points.points)
         m = points.mask[:, None]
         n = jnp.maximum(jnp.sum(points.mask), 1)
         mean = jnp.sum(jnp.where(m, feat, 0.0), axis=0) / n
@@ -560,6 +600,8 @@ class BinSearchEnv(Env):
         return jnp.concatenate([mean, mx])
 
     def _push_observation(self, ts: TaskState, counts: jax.Array) -> TaskState:
+        if self.embedder is None:
+            ts = self._fold_placeholder(ts)
         o = self._observation(ts, counts)
         o = jnp.where(jnp.isfinite(o), o, 0.0)
         history = jnp.concatenate([ts.history[1:], o[None]], axis=0)

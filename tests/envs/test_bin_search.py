@@ -8,7 +8,7 @@ from brax.envs.wrappers import training as brax_training
 
 from tactful_jax import sim
 from tactful_jax.cli.config import load_config
-from tactful_jax.envs import OBS_SIZE, BinSearchEnv, TaskConfig, randomize_model
+from tactful_jax.envs import OBS_SIZE, OBS_SIZES, BinSearchEnv, TaskConfig, randomize_model
 from tactful_jax.sim.scene import EE_OFFSET_M, FINGER_REACH_M
 
 B = 2
@@ -119,6 +119,32 @@ def test_pressing_into_the_target_gives_points_falling_chamfer_and_success(env, 
         assert len(c) > 2 and c[-1] < c[0]  # the reconstruction improves
     assert succeeded.all()
     _check_chamfers_against_brute_force(env, s.pipeline_state)
+    _check_placeholder_c_against_numpy(env, s.pipeline_state)
+
+
+def _check_placeholder_c_against_numpy(env, ts):
+    """c_t (pooled as points were stored) equals the features of the whole final cloud computed at
+    once in NumPy; so does pooling that cloud in two installments (half, then the rest), 2 rows at a
+    time."""
+    b = env.config.scene.bin
+    centre = np.array([b.center_m[0], b.center_m[1], b.wall_height_m / 2])
+    c = np.asarray(ts.history[:, -1, -OBS_SIZES["c"] :])
+    for i in range(c.shape[0]):
+        n = int(ts.points.count[i])
+        assert n >= 2
+        feat = np.cos((np.asarray(ts.points.points[i, :n], np.float64) - centre) @ env._rff_w + env._rff_b)
+        expected = np.concatenate([feat.mean(0), feat.max(0)])
+        np.testing.assert_allclose(c[i], expected, atol=2e-5)
+        one = jax.tree.map(lambda x, i=i: x[i], ts)
+        p = one.placeholder_c
+        fresh = one.replace(placeholder_c=p.replace(total=0 * p.total, peak=0 * p.peak - 1, folded=0 * p.folded))
+        part = fresh.replace(points=fresh.points.replace(count=jnp.asarray(n // 2, jnp.int32)))
+        part = env._fold_placeholder(part, rows=2)
+        done = env._fold_placeholder(part.replace(points=one.points), rows=2)
+        assert int(done.placeholder_c.folded) == n
+        pooled = done.placeholder_c
+        np.testing.assert_allclose(np.asarray(pooled.total) / n, feat.mean(0), atol=2e-5)
+        np.testing.assert_allclose(np.asarray(pooled.peak), feat.max(0), atol=2e-5)
 
 
 def _reference_chamfer(cloud, name, rot, pos, samples):
