@@ -65,7 +65,8 @@ def main() -> None:
             parts = {
                 "sense": (sense, (ts,)),
                 "score": (jax.jit(jax.vmap(env._chamfers)), (ts, keys)),
-                "observe": (jax.jit(jax.vmap(lambda t, c: env._obs(env._push_observation(t, c)))), (ts, sensed[3])),
+                # on the sensed state: its new points are pooled into the placeholder c_t
+                "observe": (jax.jit(jax.vmap(lambda t, c: env._obs(env._push_observation(t, c)))), (sensed[0], sensed[3])),
             }
             for part, (fn, part_args) in parts.items():
                 _, t_part, _ = timed(fn, *part_args, repeats=5)
