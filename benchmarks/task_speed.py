@@ -66,8 +66,10 @@ def main() -> None:
                 "sense": (sense, (ts,)),
                 "score": (jax.jit(jax.vmap(env._chamfers)), (ts, keys)),
                 # on the sensed state: its new points are pooled into the placeholder c_t
-                "observe": (jax.jit(jax.vmap(lambda t, c: env._obs(env._push_observation(t, c)))),
-                            (sensed[0], sensed[3])),  # fmt: skip
+                "observe": (
+                    jax.jit(jax.vmap(lambda t, c: env._obs(env._push_observation(t, c)))),
+                    (sensed[0], sensed[3]),
+                ),  # fmt: skip
             }
             for part, (fn, part_args) in parts.items():
                 _, t_part, _ = timed(fn, *part_args, repeats=5)
