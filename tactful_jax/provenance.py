@@ -9,7 +9,8 @@ from pathlib import Path
 
 def code_revision(cwd: str | Path | None = None) -> str:
     """The git revision of this code (of the repository at `cwd`), with "+dirty" when tracked
-    files differ from it (the run's code is then not exactly that commit); the TACTFUL_COMMIT
+    files differ from it (the run's code is then not exactly that commit; results appended under
+    benchmarks/results/ by the run itself do not count); the TACTFUL_COMMIT
     environment variable overrides (a device machine's copy has no .git); "unknown" outside git."""
     if os.environ.get("TACTFUL_COMMIT"):
         return os.environ["TACTFUL_COMMIT"]
@@ -17,6 +18,8 @@ def code_revision(cwd: str | Path | None = None) -> str:
                                     cwd=cwd or Path(__file__).resolve().parent).stdout.strip()  # fmt: skip
     try:
         head = git("rev-parse", "HEAD")
-        return head + ("+dirty" if git("status", "--porcelain", "--untracked-files=no") else "")
+        results = ":(top,exclude)benchmarks/results"
+        changed = git("status", "--porcelain", "--untracked-files=no", "--", ":(top)", results)
+        return head + ("+dirty" if changed else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"

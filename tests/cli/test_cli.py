@@ -37,12 +37,16 @@ def test_manifest_commit_says_when_the_tree_is_dirty(tmp_path, monkeypatch):
                                     text=True).stdout.strip()  # fmt: skip
     git("init", "-q")
     (tmp_path / "f.py").write_text("a = 1\n")
-    git("add", "f.py")
+    (tmp_path / "benchmarks" / "results").mkdir(parents=True)
+    (tmp_path / "benchmarks" / "results" / "r.jsonl").write_text("{}\n")
+    git("add", "f.py", "benchmarks")
     git("-c", "user.name=t", "-c", "user.email=t@t", "commit", "-qm", "x")
     head = git("rev-parse", "HEAD")
     assert _commit(tmp_path) == head
     (tmp_path / "new.py").write_text("untracked files do not count\n")
     assert _commit(tmp_path) == head
+    (tmp_path / "benchmarks" / "results" / "r.jsonl").write_text("{}\n{}\n")
+    assert _commit(tmp_path) == head  # a run appending its results does not make its code dirty
     (tmp_path / "f.py").write_text("a = 2\n")
     assert _commit(tmp_path) == head + "+dirty"
     monkeypatch.setenv("TACTFUL_COMMIT", "abc")
