@@ -141,16 +141,16 @@ def build(args):
         env = BinSearchEnv(load_config(args.config, json.loads(args.set)))
         state = jax.jit(jax.vmap(env.reset))(keys)
         return jax.jit(jax.vmap(env.step)), (state, action), dict(config=args.config, overrides=json.loads(args.set))
-    scene = sim.make_scene(sim.SceneConfig())
+    scene = sim.make_scene(sim.SceneConfig(**json.loads(args.scene)))
     states = jax.jit(jax.vmap(lambda k: sim.reset(scene, k)))(keys)
     press = jax.jit(jax.vmap(lambda s, a: sim.step(scene, s, a)))
     for _ in range(args.settle):  # in contact, as during exploration
         states = press(states, action)
     if args.target == "control":
-        return press, (states, action), {}
+        return press, (states, action), dict(scene=json.loads(args.scene))
     from mujoco import mjx
 
-    return jax.jit(jax.vmap(lambda d: mjx.step(scene.mjx_model, d))), (states.data,), {}
+    return jax.jit(jax.vmap(lambda d: mjx.step(scene.mjx_model, d))), (states.data,), dict(scene=json.loads(args.scene))
 
 
 def main() -> None:
@@ -158,6 +158,7 @@ def main() -> None:
     ap.add_argument("--target", choices=("physics", "control", "task"), default="physics")
     ap.add_argument("--config", default="smoke", help="task config (--target task)")
     ap.add_argument("--set", default="{}", help="JSON overrides of the task config")
+    ap.add_argument("--scene", default="{}", help="JSON SceneConfig overrides (physics, control)")
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--settle", type=int, default=20, help="control steps pressing down before profiling physics")
     ap.add_argument("--calls", type=int, default=3)
