@@ -97,10 +97,12 @@ class SceneConfig:
     """MJX narrow-phase tests at most this many nearest pairs per geom-type group (planes exempt)."""
     max_hull_vertices: int | None = None
     """Cap on the vertices of each object mesh's collision hull (MuJoCo's `maxhullvert`; None: the
-    full hull). MJX's convex-convex test checks every pair of the two hulls' edges, so coarser hulls
-    collide faster; the coarse hull lies inside the full one (24: the deformed cylinder's 42
-    vertices become 24, up to 2.2 mm inside its surface). Physics only: sensing and scoring use the
-    objects' full surfaces and SDF grids."""
+    full hull). MJX's convex-convex test checks every pair of the two hulls' edges; 24 gives the
+    deformed cylinder 24 vertices and 49 edges instead of 42 and 80, up to 2.2 mm inside its
+    surface (the coarse hull is inscribed; mass and inertia stay the full hull's). Physics only:
+    sensing and scoring use the objects' full surfaces and SDF grids. Measured on the CPU
+    (`step_profile.py`, 8 scenes) it did not pay: convex collision took 15 % longer (8.9-9.7 vs
+    7.6-8.4 ms); on a GPU it is `gpu_run.sh variants`."""
 
     def __post_init__(self):
         object.__setattr__(self, "objects", check_object_names(self.objects))
