@@ -440,9 +440,14 @@ class BinSearchEnv(Env):
         """The cloud the reconstruction is scored on: (points [M, 3], mask [M]), from the buffer's
         points (or those of them in `mask`, e.g. one object's). With shape completion, the
         completed cloud once there are enough points (else the raw cloud, padded)."""
+        return self._reconstruction(points, key, mask)[:2]
+
+    def _reconstruction(self, points: PointBuffer, key: jax.Array, mask: jax.Array | None = None):
+        """`reconstruction` and the number of its leading rows that can be valid (the buffer's
+        count; all rows once completed): the nearest-neighbour search stops there."""
         raw_mask = points.mask if mask is None else points.mask & mask
         if not self.config.shape_completion:
-            return points.points, raw_mask
+            return points.points, raw_mask, points.count
         dense = self.completer(key, points.points, raw_mask)
         raw_pts = points.points
         m = max(dense.shape[0], raw_pts.shape[0])
@@ -450,7 +455,7 @@ class BinSearchEnv(Env):
         enough = jnp.sum(raw_mask) >= self.config.completion_min_points
         pts = jnp.where(enough, pad(dense, 0.0), pad(raw_pts, 0.0))
         mask = jnp.where(enough, pad(jnp.ones(dense.shape[0], bool), False), pad(raw_mask, False))
-        return pts, mask
+        return pts, mask, jnp.where(enough, m, points.count)
 
     def point_objects(self, ts: TaskState) -> jax.Array:
         """[C] object index of each stored point: the object whose surface is nearest it
@@ -460,17 +465,18 @@ class BinSearchEnv(Env):
         d = tx.object_sdf(self.taxel_model, obj_pos, obj_quat, ts.points.points)  # [n_obj, C]
         return jnp.argmin(jnp.abs(d), axis=0).astype(jnp.int32)
 
-    def _surface_chamfer(self, shape, pos, quat, gt_local, pts, mask) -> jax.Array:
+    def _surface_chamfer(self, shape, pos, quat, gt_local, pts, mask, rows=None) -> jax.Array:
         """[K] Chamfer-L2 of one cloud (`pts` [M, 3], `mask` [M]) to library shapes `shape` [K]
         placed at `pos` [K, 3], `quat` [K, 4]: accuracy (cloud to surface) is the mean |SDF| of
         the valid points, exact up to the grid's interpolation, not limited by a sampling of the
         surface; completeness (surface to cloud) the mean distance of the shape's samples
-        `gt_local` [K, G, 3] to their nearest valid point. inf without valid points."""
+        `gt_local` [K, G, 3] to their nearest valid point (valid points only in the first `rows`,
+        when given). inf without valid points."""
         acc = jnp.abs(tx.shape_sdf(self.taxel_model, shape, pos, quat, pts))  # [K, M]
         count = jnp.sum(mask)
         acc = jnp.sum(jnp.where(mask, acc, 0.0), axis=-1) / jnp.maximum(count, 1)
         gt = quat_rotate(quat[:, None], gt_local) + pos[:, None]  # [K, G, 3]
-        comp = jax.vmap(lambda g: jnp.mean(self._nearest(g, pts, mask)))(gt)
+        comp = jax.vmap(lambda g: jnp.mean(self._nearest(g, pts, mask, q_count=rows)))(gt)
         return jnp.where(count > 0, acc + comp, jnp.inf)
 
     def _chamfers(self, ts: TaskState, key: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -484,14 +490,14 @@ class BinSearchEnv(Env):
         t = ts.target[None]
         none = jnp.full(n_obj, jnp.inf, jnp.float32)
         if not self.config.per_object:
-            pts, mask = self.reconstruction(ts.points, key)
-            target = self._surface_chamfer(t, obj_pos[t], obj_quat[t], gt[t], pts, mask)[0]
-            every = self._surface_chamfer(jnp.arange(n_obj), obj_pos, obj_quat, ident, pts, mask)
+            pts, mask, rows = self._reconstruction(ts.points, key)
+            target = self._surface_chamfer(t, obj_pos[t], obj_quat[t], gt[t], pts, mask, rows)[0]
+            every = self._surface_chamfer(jnp.arange(n_obj), obj_pos, obj_quat, ident, pts, mask, rows)
             return target, every, none
         labels = self.point_objects(ts)
         k_target, k_others = jax.random.split(key)
-        pts, mask = self.reconstruction(ts.points, k_target, labels == ts.target)
-        target = self._surface_chamfer(t, obj_pos[t], obj_quat[t], gt[t], pts, mask)[0]
+        pts, mask, rows = self._reconstruction(ts.points, k_target, labels == ts.target)
+        target = self._surface_chamfer(t, obj_pos[t], obj_quat[t], gt[t], pts, mask, rows)[0]
         if n_obj == 1:
             return target, none, none
         # Identification only for the distractors (the target's own score is `target`), a few per
@@ -500,20 +506,22 @@ class BinSearchEnv(Env):
         others = (ts.target + 1 + jnp.arange(n_obj - 1)) % n_obj
         sel = others[(ts.step * k + jnp.arange(k)) % (n_obj - 1)]
         keys = jax.random.split(k_others, k)
-        c, m = jax.vmap(lambda o, kk: self.reconstruction(ts.points, kk, labels == o))(sel, keys)  # [k, M, 3], [k, M]
+        c, m, r = jax.vmap(lambda o, kk: self._reconstruction(ts.points, kk, labels == o))(
+            sel, keys
+        )  # [k, M, 3], [k, M]
         yaws = jnp.arange(4) * (jnp.pi / 2)
         turn = jnp.stack([jnp.cos(yaws / 2), 0 * yaws, 0 * yaws, jnp.sin(yaws / 2)], -1)  # about the object's z
 
-        def identify(o, c, m):
-            own = self._surface_chamfer(o[None], obj_pos[o][None], obj_quat[o][None], ident[o][None], c, m)[0]
-            quats = jax.vmap(lambda r: quat_mul(obj_quat[o], r))(turn)  # the target's shape in o's place
+        def identify(o, c, m, r):
+            own = self._surface_chamfer(o[None], obj_pos[o][None], obj_quat[o][None], ident[o][None], c, m, r)[0]
+            quats = jax.vmap(lambda q: quat_mul(obj_quat[o], q))(turn)  # the target's shape in o's place
             shape, pos = jnp.broadcast_to(t, (4,)), jnp.broadcast_to(obj_pos[o], (4, 3))
             like = self._surface_chamfer(
-                shape, pos, quats, jnp.broadcast_to(ident[ts.target], (4, *ident.shape[1:])), c, m
+                shape, pos, quats, jnp.broadcast_to(ident[ts.target], (4, *ident.shape[1:])), c, m, r
             )
             return jnp.min(like), own
 
-        like, own = jax.vmap(identify)(sel, c, m)
+        like, own = jax.vmap(identify)(sel, c, m, r)
         return target, ts.identify_chamfer_m.at[sel].set(like), ts.own_chamfer_m.at[sel].set(own)
 
     def _confidently_wrong(self, target: jax.Array, chamfer: jax.Array, own: jax.Array) -> jax.Array:

@@ -49,7 +49,13 @@ def _check_cloud(name: str, x: jax.Array, mask: jax.Array | None) -> jax.Array:
     return mask.astype(bool)
 
 
-def nearest_distance(p: jax.Array, q: jax.Array, q_mask: jax.Array | None = None, chunk: int | None = 256) -> jax.Array:
+def nearest_distance(
+    p: jax.Array,
+    q: jax.Array,
+    q_mask: jax.Array | None = None,
+    chunk: int | None = 256,
+    q_count: jax.Array | None = None,
+) -> jax.Array:
     """Distance from every point of `p` to its nearest valid point of `q`.
 
     Args:
@@ -57,6 +63,10 @@ def nearest_distance(p: jax.Array, q: jax.Array, q_mask: jax.Array | None = None
       q: [M, 3] target points (m).
       q_mask: [M] validity of q (default all valid).
       chunk: tile size; memory per call is O(chunk^2). None: all pairs at once (see module docstring).
+      q_count: [] int, optional: q's valid points all lie in its first `q_count` rows (a point
+        buffer's count; the caller guarantees it). The tiled search then stops after the tiles
+        that hold them (under `vmap`, after the batch's largest count), so a buffer's unfilled
+        capacity costs nothing. Ignored with chunk=None.
 
     Returns:
       [N] distances in metres; `inf` where q has no valid point.
@@ -76,15 +86,27 @@ def nearest_distance(p: jax.Array, q: jax.Array, q_mask: jax.Array | None = None
     q_tiles = _pad_to(q - centre, m_pad, 0.0).reshape(m_pad // cq, cq, 3)
     mask_tiles = _pad_to(q_mask, m_pad, False).reshape(m_pad // cq, cq)
 
-    def per_p_tile(pt):
-        def body(best_sq, qm):
-            qt, mt = qm
-            d2 = jnp.sum((pt[:, None, :] - qt[None, :, :]) ** 2, axis=-1)
-            d2 = jnp.where(mt[None, :], d2, jnp.inf)
-            return jnp.minimum(best_sq, jnp.min(d2, axis=1)), None
+    def tile_min(best_sq, pt, qt, mt):
+        d2 = jnp.sum((pt[:, None, :] - qt[None, :, :]) ** 2, axis=-1)
+        d2 = jnp.where(mt[None, :], d2, jnp.inf)
+        return jnp.minimum(best_sq, jnp.min(d2, axis=1))
 
-        best_sq, _ = jax.lax.scan(body, jnp.full((cp,), jnp.inf, p.dtype), (q_tiles, mask_tiles))
-        return best_sq
+    if q_count is None:
+
+        def per_p_tile(pt):
+            body = lambda best_sq, qm: (tile_min(best_sq, pt, *qm), None)  # noqa: E731
+            return jax.lax.scan(body, jnp.full((cp,), jnp.inf, p.dtype), (q_tiles, mask_tiles))[0]
+
+    else:
+        n_tiles = jnp.minimum(-(-jnp.asarray(q_count, jnp.int32) // cq), m_pad // cq)
+
+        def per_p_tile(pt):
+            def body(carry):
+                i, best_sq = carry
+                return i + 1, tile_min(best_sq, pt, q_tiles[i], mask_tiles[i])
+
+            init = (jnp.zeros((), jnp.int32), jnp.full((cp,), jnp.inf, p.dtype))
+            return jax.lax.while_loop(lambda c: c[0] < n_tiles, body, init)[1]
 
     best_sq = jax.lax.map(per_p_tile, p_tiles).reshape(n_pad)[:n]
     return jnp.sqrt(best_sq)

@@ -90,7 +90,7 @@ def insert_points(
     if mask.shape != candidates.shape[:1]:
         raise ValueError(f"mask must have shape {candidates.shape[:1]}, got {mask.shape}")
     mask = mask.astype(bool)
-    far = nearest_distance(candidates, buffer.points, buffer.mask, chunk) > min_dist_m
+    far = nearest_distance(candidates, buffer.points, buffer.mask, chunk, q_count=buffer.count) > min_dist_m
     pair_d2 = jnp.sum((candidates[:, None, :] - candidates[None, :, :]) ** 2, axis=-1)
     conflict = pair_d2 <= min_dist_m**2
     novel = _first_come_independent_set(conflict, mask & far)

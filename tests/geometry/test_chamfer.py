@@ -29,6 +29,27 @@ def test_matches_ckdtree_with_masks(n, m, chunk):
     np.testing.assert_allclose([res.total, res.p_to_q, res.q_to_p], [total, a, b], rtol=1e-4, atol=2e-6)
 
 
+def test_prefix_count_skips_empty_tiles_batched():
+    """With q_count (valid points only in the first rows, as in a point buffer), the search over
+    the prefix's tiles equals cKDTree per scene, under vmap with a different count in each (0:
+    inf; one inside the first tile; one ending mid-tile; the whole capacity)."""
+    rng = np.random.default_rng(7)
+    cap, chunk = 300, 64
+    counts = np.array([0, 5, 141, cap])
+    q = rng.normal(size=(len(counts), cap, 3)) * 0.05 + [0.7, 0.1, 0.05]
+    qm = (np.arange(cap)[None] < counts[:, None]) & (rng.random((len(counts), cap)) < 0.8)
+    qm[1:, 0] = True
+    p = rng.normal(size=(len(counts), 90, 3)) * 0.05 + [0.7, 0.1, 0.05]
+    fn = jax.jit(jax.vmap(lambda p, q, m, c: nearest_distance(p, q, m, chunk, q_count=c)))
+    got = np.asarray(fn(*(jnp.asarray(x, jnp.float32) for x in (p, q)), jnp.asarray(qm), jnp.asarray(counts)))
+    assert np.isinf(got[0]).all()
+    for i in range(1, len(counts)):
+        np.testing.assert_allclose(got[i], cKDTree(q[i][qm[i]]).query(p[i])[0], rtol=1e-4, atol=2e-6)
+    # A count that hides valid rows changes the answer: the prefix is a promise the caller keeps.
+    short = np.asarray(fn(*(jnp.asarray(x, jnp.float32) for x in (p, q)), jnp.asarray(qm), jnp.asarray([0, 5, 64, 64])))
+    assert (short[3] >= got[3] - 1e-7).all() and (short[3] > got[3] + 1e-6).any()
+
+
 def test_symmetric_zero_for_identical_and_naive_agrees():
     rng = np.random.default_rng(1)
     p = jnp.asarray(rng.random((200, 3)), jnp.float32)
