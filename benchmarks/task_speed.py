@@ -4,7 +4,9 @@ Metrics: task_steps_per_s, physics_control_steps_per_s (sim.step alone: IK + sub
 task_over_physics_ratio (task step time / physics-alone step time), task_compile_s (first call of
 the batched task step), and with --parts task_part_ms (`part`: sense = taxels + sensor model +
 point buffer + voxels, score = reconstruction and Chamfers, observe = observation history and c_t),
-each jitted alone on the same states.
+each jitted alone on the same states. The states are fresh resets whose point buffers hold
+`--fill` points sampled on the objects' true surfaces (the search over a buffer costs what it holds,
+so an empty one would flatter the scoring and sensing).
 
   python benchmarks/task_speed.py --config smoke --batch 16             # CPU
   python benchmarks/task_speed.py --config paper --batch 1024 4096 8192 # GPU
@@ -27,6 +29,19 @@ from _common import emit, peak_memory_gb, timed  # noqa: E402
 from tactful_jax import sim  # noqa: E402
 from tactful_jax.cli.config import load_config  # noqa: E402
 from tactful_jax.envs import BinSearchEnv  # noqa: E402
+from tactful_jax.geometry.transforms import quat_rotate  # noqa: E402
+
+
+def fill_buffer(env, state, key, n: int):
+    """`state` with its point buffer holding n points drawn from the objects' ground-truth surface
+    samples at their current poses (and the placeholder c_t pooled over them)."""
+    ts = state.pipeline_state
+    pos, quat = sim.object_positions(env.scene, ts.sim), sim.object_quats(env.scene, ts.sim)
+    world = (quat_rotate(quat[:, None], jnp.asarray(env.gt_points)) + pos[:, None]).reshape(-1, 3)
+    pts = world[jax.random.choice(key, world.shape[0], (n,), replace=False)]
+    buf = ts.points.replace(points=ts.points.points.at[:n].set(pts), count=jnp.asarray(n, jnp.int32))
+    ts = ts.replace(points=buf)
+    return state.replace(pipeline_state=env._fold_placeholder(ts) if env.embedder is None else ts)
 
 
 def main() -> None:
@@ -36,6 +51,7 @@ def main() -> None:
     ap.add_argument("--out", default=None)
     ap.add_argument("--set", default="{}", help="JSON overrides of the task config")
     ap.add_argument("--parts", action="store_true", help="also time the step's parts alone")
+    ap.add_argument("--fill", type=int, default=512, help="points in each scene's buffer when timed")
     args = ap.parse_args()
     overrides = json.loads(args.set)
     env = BinSearchEnv(load_config(args.config, overrides))
@@ -46,9 +62,13 @@ def main() -> None:
                   gt_points=env.config.gt_points, identify_gt_points=env.config.identify_gt_points,
                   recon_every=env.config.recon_every, per_object=env.config.per_object,
                   identify_per_step=env.config.identify_per_step, chamfer_chunk=env.config.chamfer_chunk,
-                  overrides=overrides)  # fmt: skip
+                  overrides=overrides, fill=args.fill)  # fmt: skip
+    if not 0 <= args.fill <= min(env.config.point_capacity, env.gt_points.size // 3):
+        raise SystemExit(f"--fill must be in [0, {min(env.config.point_capacity, env.gt_points.size // 3)}]")
+    fill = jax.jit(jax.vmap(lambda st, k: fill_buffer(env, st, k, args.fill)))
     for b in args.batch:
         state = reset(jax.random.split(jax.random.PRNGKey(0), b))
+        state = fill(state, jax.random.split(jax.random.PRNGKey(2), b))
         action = jnp.zeros((b, 12)).at[:, 2].set(-0.5)
         compile_s, t_task, _ = timed(task_step, state, action, repeats=5)
         emit("task_speed", "task_compile_s", round(compile_s, 2), "s", args.out, batch=b, **fields)
