@@ -135,12 +135,16 @@ def build(args):
     keys = jax.random.split(jax.random.PRNGKey(0), args.batch)
     action = jnp.zeros((args.batch, 12)).at[:, 2].set(-0.5).at[:, 6:].set(0.3)
     if args.target == "task":
+        from task_speed import fill_buffer
+
         from tactful_jax.cli.config import load_config
         from tactful_jax.envs import BinSearchEnv
 
         env = BinSearchEnv(load_config(args.config, json.loads(args.set)))
         state = jax.jit(jax.vmap(env.reset))(keys)
-        return jax.jit(jax.vmap(env.step)), (state, action), dict(config=args.config, overrides=json.loads(args.set))
+        state = jax.jit(jax.vmap(lambda s, k: fill_buffer(env, s, k, args.fill)))(state, keys)
+        extra = dict(config=args.config, overrides=json.loads(args.set), fill=args.fill)
+        return jax.jit(jax.vmap(env.step)), (state, action), extra
     scene = sim.make_scene(sim.SceneConfig(**json.loads(args.scene)))
     states = jax.jit(jax.vmap(lambda k: sim.reset(scene, k)))(keys)
     press = jax.jit(jax.vmap(lambda s, a: sim.step(scene, s, a)))
@@ -158,6 +162,7 @@ def main() -> None:
     ap.add_argument("--target", choices=("physics", "control", "task"), default="physics")
     ap.add_argument("--config", default="smoke", help="task config (--target task)")
     ap.add_argument("--set", default="{}", help="JSON overrides of the task config")
+    ap.add_argument("--fill", type=int, default=512, help="points in each buffer (task; as task_speed.py)")
     ap.add_argument("--scene", default="{}", help="JSON SceneConfig overrides (physics, control)")
     ap.add_argument("--batch", type=int, default=4)
     ap.add_argument("--settle", type=int, default=20, help="control steps pressing down before profiling physics")
