@@ -63,8 +63,9 @@ def main() -> None:
                   recon_every=env.config.recon_every, per_object=env.config.per_object,
                   identify_per_step=env.config.identify_per_step, chamfer_chunk=env.config.chamfer_chunk,
                   overrides=overrides, fill=args.fill)  # fmt: skip
-    if not 0 <= args.fill <= min(env.config.point_capacity, env.gt_points.size // 3):
-        raise SystemExit(f"--fill must be in [0, {min(env.config.point_capacity, env.gt_points.size // 3)}]")
+    most = min(env.config.point_capacity, env.gt_points.shape[0] * env.gt_points.shape[1])
+    if not 0 <= args.fill <= most:
+        raise SystemExit(f"--fill must be in [0, {most}] (capacity, surface samples), got {args.fill}")
     fill = jax.jit(jax.vmap(lambda st, k: fill_buffer(env, st, k, args.fill)))
     for b in args.batch:
         state = reset(jax.random.split(jax.random.PRNGKey(0), b))

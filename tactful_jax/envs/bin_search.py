@@ -444,7 +444,7 @@ class BinSearchEnv(Env):
 
     def _reconstruction(self, points: PointBuffer, key: jax.Array, mask: jax.Array | None = None):
         """`reconstruction` and the number of its leading rows that can be valid (the buffer's
-        count; all rows once completed): the nearest-neighbour search stops there."""
+        count; the completion's size once completed): the nearest-neighbour search stops there."""
         raw_mask = points.mask if mask is None else points.mask & mask
         if not self.config.shape_completion:
             return points.points, raw_mask, points.count
@@ -455,7 +455,7 @@ class BinSearchEnv(Env):
         enough = jnp.sum(raw_mask) >= self.config.completion_min_points
         pts = jnp.where(enough, pad(dense, 0.0), pad(raw_pts, 0.0))
         mask = jnp.where(enough, pad(jnp.ones(dense.shape[0], bool), False), pad(raw_mask, False))
-        return pts, mask, jnp.where(enough, m, points.count)
+        return pts, mask, jnp.where(enough, dense.shape[0], points.count)
 
     def point_objects(self, ts: TaskState) -> jax.Array:
         """[C] object index of each stored point: the object whose surface is nearest it

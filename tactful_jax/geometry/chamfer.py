@@ -91,7 +91,7 @@ def nearest_distance(
         d2 = jnp.where(mt[None, :], d2, jnp.inf)
         return jnp.minimum(best_sq, jnp.min(d2, axis=1))
 
-    if q_count is None:
+    if q_count is None:  # a scan over every tile: reverse-differentiable, unlike the while loop below
 
         def per_p_tile(pt):
             body = lambda best_sq, qm: (tile_min(best_sq, pt, *qm), None)  # noqa: E731

@@ -176,7 +176,7 @@ def _hulls(m: mujoco.MjModel) -> dict[str, np.ndarray]:
     return out
 
 
-def test_coarse_collision_hulls_lie_inside_the_full_ones_and_settle(start):
+def test_coarse_collision_hulls_lie_inside_the_full_ones_and_settle(scene, start):
     from scipy.spatial import ConvexHull
 
     from tactful_jax.sim.scene import build_spec
@@ -206,7 +206,6 @@ def test_coarse_collision_hulls_lie_inside_the_full_ones_and_settle(start):
         getattr(d, field)[:] = np.asarray(getattr(start.data, field)[0])
     for _ in range(400):  # 2 s
         mujoco.mj_step(coarse_m, d)
-    scene = sim.make_scene(sim.SceneConfig())
     adr = scene.object_qpos_adr
     pos = d.qpos[adr[:, None] + np.arange(3)]
     bin_spec = scene.config.bin
