@@ -39,16 +39,18 @@ def main() -> None:
     rows = json.load(open(os.path.join(run, "distill_eval.json")))
     log = [json.loads(x) for x in open(os.path.join(run, "distill_metrics.jsonl"))]
     fields = dict(teacher=args.teacher, config=args.config, distill_config=args.distill_config,
-                  rounds=len(log), samples=log[-1]["samples"])  # fmt: skip
+                  distill_set=json.loads(args.distill_set or "{}"), rounds=len(log),
+                  samples=log[-1]["samples"])  # fmt: skip
     for r in rows:
         sr = r["sensor_randomisation"]
         if r.get("metric") == "student_success_ratio":
             emit("distill_quality", "student_success_ratio", r["value"], "ratio", args.out, method="student",
-                 sensor_randomisation=sr, teacher_success_rate=r["teacher_success_rate"], **fields)  # fmt: skip
+                 sensor_randomisation=sr, teacher_success_rate=r["teacher_success_rate"], batch=r["episodes"],
+                 steps=r["steps"], **fields)  # fmt: skip
             continue
         for metric, unit in (("success_rate", "fraction"), ("chamfer_m", "m")):
             emit("distill_quality", metric, r[metric], unit, args.out, method=r["method"], sensor_randomisation=sr,
-                 batch=r["episodes"], **fields)  # fmt: skip
+                 batch=r["episodes"], steps=r["steps"], **fields)  # fmt: skip
     emit("distill_quality", "imitation_mse", round(log[-1]["train_loss"], 5), "mse", args.out, method="student",
          **fields)  # fmt: skip
 

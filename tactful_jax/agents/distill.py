@@ -73,6 +73,8 @@ class DistillConfig:
     learning_rate: float = 1e-3
     randomize_latency: bool = True
     eval_envs: int = 16
+    eval_steps: int | None = None
+    """Control steps of the student-vs-teacher evaluation; None: the task's horizon (whole episodes)."""
     seed: int = 0
 
     def __post_init__(self):
@@ -80,6 +82,8 @@ class DistillConfig:
             raise ValueError(
                 f"bad distill config: rounds, envs, steps, epochs, batch_size, eval_envs must be >= 1: {self}"
             )
+        if self.eval_steps is not None and self.eval_steps < 1:
+            raise ValueError(f"bad distill config: eval_steps must be >= 1 or None (the horizon): {self.eval_steps}")
         if not 0 <= self.beta <= 1 or not 0 <= self.beta_decay <= 1:
             raise ValueError(f"beta and beta_decay must be in [0, 1], got {self.beta}, {self.beta_decay}")
 

@@ -33,13 +33,15 @@ def compare(exp, student, params, teacher, tstate, dcfg, seed: int = 7) -> list[
         env = _env(exp, {"randomize_sensor": randomised})
         key = jax.random.PRNGKey(seed)
         rollout = ds.make_rollout(env, student, teacher, dcfg.eval_envs, randomised and dcfg.randomize_latency)
-        res = {who: ds.evaluate(rollout, params, tstate, dcfg.steps, key, drive_teacher=who == "teacher")
+        steps = dcfg.eval_steps or env.config.horizon
+        res = {who: ds.evaluate(rollout, params, tstate, steps, key, drive_teacher=who == "teacher")
                for who in ("teacher", "student")}  # fmt: skip
         t, s = res["teacher"]["success_rate"], res["student"]["success_rate"]
         for who, r in res.items():
-            rows.append({"method": who, "sensor_randomisation": randomised, **r})
+            rows.append({"method": who, "sensor_randomisation": randomised, "steps": steps, **r})
         rows.append({"method": "student", "sensor_randomisation": randomised, "metric": "student_success_ratio",
-                     "value": s / t if t > 0 else None, "teacher_success_rate": t})  # fmt: skip
+                     "value": s / t if t > 0 else None, "teacher_success_rate": t, "steps": steps,
+                     "episodes": res["student"]["episodes"]})  # fmt: skip
     return rows
 
 
