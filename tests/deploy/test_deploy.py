@@ -206,3 +206,9 @@ def test_dagger_fits_the_teacher_and_exports(env, tmp_path):
     x = np.random.default_rng(0).uniform(-1, 1, (student.config.frames, student.frame_size)).astype(np.float32)
     np.testing.assert_allclose(nps.load_artefact(tmp_path).act(x), ds.apply(params, jnp.asarray(x.reshape(-1))),
                                atol=2e-5)  # fmt: skip
+
+
+@pytest.mark.parametrize("bad", [{"rounds": 0}, {"eval_steps": 0}, {"beta": 1.5}])
+def test_bad_distill_configs_are_refused(bad):
+    with pytest.raises(ValueError, match=next(iter(bad))):
+        ds.DistillConfig(**bad)
