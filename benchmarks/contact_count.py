@@ -8,8 +8,9 @@ sets much of a step's cost (constraint Jacobians and solver about a third of it 
 on) are counted per scene.
 
 Metrics: `contact_candidates` (the uncapped slot count), `active_contacts` (`stat` mean, p50, p95,
-p99, max over scenes x steps) and `steps_over_cap` (fraction of scene-steps with more active
-contacts than `cap`, for each `--caps`: where it is 0 a cap that size drops no acting contact).
+p99, max over the scene-steps of running episodes; a finished scene holds) and `steps_over_cap`
+(fraction of those scene-steps with more active contacts than `cap`, for each `--caps`: where it
+is 0 a cap that size drops no acting contact).
 
   python benchmarks/contact_count.py --config paper --batch 8 --steps 200     # CPU
 """
@@ -29,6 +30,7 @@ import numpy as np  # noqa: E402
 from _common import emit  # noqa: E402
 
 from tactful_jax.agents import heuristic  # noqa: E402
+from tactful_jax.agents.rollout import broadcast_batch, hold_finished  # noqa: E402
 from tactful_jax.cli.config import load_config  # noqa: E402
 from tactful_jax.envs import BinSearchEnv  # noqa: E402
 
@@ -36,24 +38,26 @@ UNCAPPED = 1_000_000
 
 
 def active_counts(env: BinSearchEnv, batch: int, steps: int, seed: int) -> tuple[int, np.ndarray]:
-    """(candidate contact slots, [steps, batch] active contacts) of a heuristic rollout."""
+    """(candidate contact slots, [steps, batch] active contacts, -1 once a scene's episode has ended)
+    of a heuristic rollout; finished scenes hold, as in `rollout.run_episodes`."""
     hcfg = heuristic.make_heuristic(env)
 
     @jax.jit
-    def step(state, memory):
+    def step(carry, _):
+        state, memory, finished = carry
         action, memory = jax.vmap(lambda m, o: heuristic.act(hcfg, m, o))(memory, state.obs["state"])
-        state = jax.vmap(env.step)(state, action)
-        contact = state.pipeline_state.sim.data._impl.contact
-        return state, memory, jnp.sum(contact.dist < 0, axis=-1)
+        nxt = hold_finished(finished, jax.vmap(env.step)(state, action), state)
+        active = jnp.sum(nxt.pipeline_state.sim.data._impl.contact.dist < 0, axis=-1)
+        return (nxt, memory, finished | (nxt.done > 0)), jnp.where(finished, -1, active)
 
     state = jax.jit(jax.vmap(env.reset))(jax.random.split(jax.random.PRNGKey(seed), batch))
-    memory = jax.tree.map(lambda x: jnp.broadcast_to(x, (batch, *jnp.shape(x))), heuristic.init_state(hcfg))
+    memory = broadcast_batch(heuristic.init_state(hcfg), batch)
     slots = int(state.pipeline_state.sim.data._impl.contact.dist.shape[-1])
-    counts = []
-    for _ in range(steps):
-        state, memory, n = step(state, memory)
-        counts.append(np.asarray(n))
-    return slots, np.stack(counts)
+    carry, counts = (state, memory, jnp.zeros(batch, bool)), []
+    for _ in range(steps):  # one compiled step, outputs left on the device until the end
+        carry, n = step(carry, None)
+        counts.append(n)
+    return slots, np.asarray(jnp.stack(counts))
 
 
 def main() -> None:
@@ -70,6 +74,7 @@ def main() -> None:
     scene = {**overrides.get("scene", {}), "max_contact_points": UNCAPPED}
     env = BinSearchEnv(load_config(args.config, {**overrides, "scene": scene}))
     slots, counts = active_counts(env, args.batch, args.steps, args.seed)
+    counts = counts[counts >= 0]  # scene-steps of running episodes
     fields = dict(config=args.config, overrides=overrides, steps=args.steps, seed=args.seed, policy="heuristic",
                   batch=args.batch)  # fmt: skip
     emit("contact_count", "contact_candidates", slots, "contacts", args.out, **fields)

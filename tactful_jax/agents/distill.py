@@ -28,7 +28,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from tactful_jax.agents.rollout import hold_finished
+from tactful_jax.agents.rollout import broadcast_batch, hold_finished
 from tactful_jax.deploy import student as np_student
 from tactful_jax.envs.bin_search import BinSearchEnv
 from tactful_jax.sim import hand as hand_lib
@@ -180,7 +180,7 @@ def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, la
         ring = jnp.repeat(f0[:, None], frames + lag, axis=1)
         delay = jax.random.randint(k_delay, (num_envs,), 0, lag + 1) if latency else jnp.zeros(num_envs, jnp.int32)
         drive = jax.random.uniform(k_drive, (num_envs,)) < beta
-        tstate = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_envs, *jnp.shape(x))), teacher_state)
+        tstate = broadcast_batch(teacher_state, num_envs)
         return state, tstate, ring, delay, drive, jnp.zeros(num_envs, bool)
 
     def window(ring, delay):

@@ -75,6 +75,11 @@ class Demos:
             return Demos(z["obs"], z["extra"], z["action"], z["episode"], z["t"], int(z["history"]))
 
 
+def broadcast_batch(tree, num_envs: int):
+    """One scene's pytree (a policy's memory) repeated for `num_envs` scenes."""
+    return jax.tree.map(lambda x: jnp.broadcast_to(x, (num_envs, *jnp.shape(x))), tree)
+
+
 def hold_finished(finished: jax.Array, new, old):
     """`old` for the scenes whose episode has finished ([B] bool), `new` for the others."""
     return jax.tree.map(lambda a, b: jnp.where(finished.reshape(-1, *([1] * (a.ndim - 1))), b, a), new, old)
@@ -87,7 +92,7 @@ def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.
     k_reset, k_run = jax.random.split(key)
     reset = jax.jit(jax.vmap(env.reset))
     state = reset(jax.random.split(k_reset, num_envs))
-    pstate = jax.tree.map(lambda x: jnp.broadcast_to(x, (num_envs, *jnp.shape(x))), policy_state)
+    pstate = broadcast_batch(policy_state, num_envs)
     if mesh is not None:
         from tactful_jax.agents import sharding
 
