@@ -15,11 +15,17 @@ gain, offset, noise and dead taxels per episode (`TaskConfig.randomize_sensor`),
 
 The teacher is any policy `(policy_state, obs_state, key) -> (action, policy_state)` on the env's
 own observation: a trained PPO actor, BC, or the heuristic.
+
+With a run folder, every round leaves the student (orbax, `checkpoint/` at step = rounds done)
+and its samples (`rounds/<r>.npz`) there, and `distill` on a folder that holds them resumes after
+the last saved round, with the result of a run that never stopped (a GPU call cut off at its
+time limit loses at most one round).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import time
 from pathlib import Path
 
@@ -28,6 +34,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
+from tactful_jax import checkpoints
 from tactful_jax.agents.rollout import broadcast_batch, hold_finished
 from tactful_jax.deploy import student as np_student
 from tactful_jax.envs.bin_search import BinSearchEnv
@@ -247,17 +254,69 @@ def imitation_loss(params, x, y) -> float:
     return float(jnp.mean((apply(params, jnp.asarray(x)) - jnp.asarray(y)) ** 2))
 
 
-def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = DistillConfig(), log=print):
-    """DAgger. Returns (student, params, history: one dict per round)."""
+RESUME_FREE = ("rounds", "eval_envs", "eval_steps")
+"""DistillConfig fields a resumed run may change: they do not alter the rounds already run."""
+
+
+def _resume(run_dir: Path, config: DistillConfig, params):
+    """(rounds done, params, xs, ys, history) saved in `run_dir`; (0, params, [], [], []) if none.
+    A folder made with another config (beyond RESUME_FREE) or holding more rounds than asked is
+    refused, as is one whose round files do not match its checkpoint."""
+    done = checkpoints.latest_step(run_dir / "checkpoint")
+    if done is None:
+        return 0, params, [], [], []
+    saved = checkpoints.read_config(run_dir / "checkpoint")
+    want = checkpoints.config_to_dict(config)
+    diff = sorted(k for k in set(saved) | set(want) if k not in RESUME_FREE and saved.get(k) != want.get(k))
+    if diff:
+        raise ValueError(f"{run_dir} holds a distillation with another config ({', '.join(diff)} differ); "
+                         "use another --out or the same config")  # fmt: skip
+    if done > config.rounds:
+        raise ValueError(f"{run_dir} holds {done} DAgger rounds, more than the {config.rounds} asked for")
+    files = [run_dir / "rounds" / f"{r:03d}.npz" for r in range(done)]
+    missing = [f.name for f in files if not f.is_file()]
+    if missing:
+        raise ValueError(f"{run_dir} has a checkpoint after round {done} but lacks rounds/{', '.join(missing)}")
+    _, state = checkpoints.restore_latest(run_dir / "checkpoint", {"params": params})
+    xs, ys, history = [], [], []
+    for f in files:
+        with np.load(f) as z:
+            xs.append(z["x"])
+            ys.append(z["y"])
+            history.append(json.loads(str(z["row"])))
+    return done, state["params"], xs, ys, history
+
+
+def _save_round(run_dir: Path, config: DistillConfig, r: int, params, x, y, row: dict) -> None:
+    """Round r's samples (written whole, then renamed), then the student after it."""
+    folder = run_dir / "rounds"
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = folder / f"{r:03d}.tmp.npz"
+    np.savez(tmp, x=x, y=y, row=json.dumps(row))
+    tmp.replace(folder / f"{r:03d}.npz")
+    checkpoints.save(run_dir / "checkpoint", r + 1, {"params": params}, config, max_to_keep=2)
+
+
+def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = DistillConfig(), log=print,
+            run_dir=None):  # fmt: skip
+    """DAgger. Returns (student, params, history: one dict per round). With `run_dir`, each round
+    is saved there and a folder holding saved rounds is resumed (module docstring)."""
     student = make_student(env, config.student)
     key = jax.random.PRNGKey(config.seed)
     key, k_init = jax.random.split(key)
     params = init_params(student, k_init)
+    start, xs, ys, history = 0, [], [], []
+    if run_dir is not None:
+        run_dir = Path(run_dir)
+        start, params, xs, ys, history = _resume(run_dir, config, params)
+        if start:
+            log({"resumed_after_round": start - 1, "samples": int(sum(len(a) for a in xs))})
     rollout = make_rollout(env, student, teacher, config.envs, config.randomize_latency)
-    xs, ys, history = [], [], []
     for r in range(config.rounds):
-        t0 = time.perf_counter()
         key, k_roll, k_fit = jax.random.split(key, 3)
+        if r < start:  # the keys of a saved round are drawn again, so a resumed run matches
+            continue
+        t0 = time.perf_counter()
         beta = config.beta * config.beta_decay**r
         x, y, m = run_round(rollout, params, teacher_state, beta, config.steps, k_roll)
         loss_before = imitation_loss(params, x, y)  # on the states this student (mix) visited
@@ -268,6 +327,8 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
                "train_loss": loss, "success": float(m["success"].mean()),
                "seconds": time.perf_counter() - t0}  # fmt: skip
         history.append(row)
+        if run_dir is not None:
+            _save_round(run_dir, config, r, params, x, y, row)
         log(row)
     return student, params, history
 

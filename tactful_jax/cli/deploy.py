@@ -3,7 +3,8 @@
 distill         DAgger from a teacher (a training run, a BC folder or 'heuristic') into a small
                 student that sees only what the robot gives; writes the student's checkpoint,
                 `distill_metrics.jsonl`, the NumPy artefact (`student/`) and `distill_eval.json`
-                (student vs teacher, with and without sensor randomisation)
+                (student vs teacher, with and without sensor randomisation). Each round and each
+                evaluation is kept as it ends: the same command on the same --out resumes
 export-student  re-export the NumPy artefact from a distill run's checkpoint
 run             drive the fixed-rate hardware loop with an artefact against the simulated robot
 """
@@ -21,8 +22,11 @@ def _distill_config(args):
     return load_config(args.distill_config, json.loads(args.distill_set) if args.distill_set else {}, cls=DistillConfig)
 
 
-def compare(exp, student, params, teacher, tstate, dcfg, seed: int = 7) -> list[dict]:
-    """Student vs teacher success and Chamfer, with and without sensor randomisation (same scenes)."""
+def compare(exp, student, params, teacher, tstate, dcfg, seed: int = 7, parts: Path | None = None) -> list[dict]:
+    """Student vs teacher success and Chamfer, with and without sensor randomisation (same scenes).
+    With `parts`, each condition's rows are kept there and reused by a later call for the same
+    student (rounds) and evaluation (eval_envs, eval_steps), so a cut-off run evaluates only what
+    is missing."""
     import jax
 
     from tactful_jax.agents import distill as ds
@@ -30,6 +34,13 @@ def compare(exp, student, params, teacher, tstate, dcfg, seed: int = 7) -> list[
 
     rows = []
     for randomised in (False, True):
+        tag = {"rounds": dcfg.rounds, "eval_envs": dcfg.eval_envs, "eval_steps": dcfg.eval_steps, "seed": seed}
+        part = parts / f"sensor_randomisation_{str(randomised).lower()}.json" if parts is not None else None
+        if part is not None and part.is_file():
+            kept = json.loads(part.read_text())
+            if kept["for"] == tag:
+                rows += kept["rows"]
+                continue
         env = _env(exp, {"randomize_sensor": randomised})
         key = jax.random.PRNGKey(seed)
         rollout = ds.make_rollout(env, student, teacher, dcfg.eval_envs, randomised and dcfg.randomize_latency)
@@ -42,6 +53,9 @@ def compare(exp, student, params, teacher, tstate, dcfg, seed: int = 7) -> list[
         rows.append({"method": "student", "sensor_randomisation": randomised, "metric": "student_success_ratio",
                      "value": s / t if t > 0 else None, "teacher_success_rate": t, "steps": steps,
                      "episodes": res["student"]["episodes"]})  # fmt: skip
+        if part is not None:
+            part.parent.mkdir(parents=True, exist_ok=True)
+            part.write_text(json.dumps({"for": tag, "rows": rows[-3:]}, indent=2))
     return rows
 
 
@@ -53,21 +67,30 @@ def cmd_distill(args) -> int:
     out = Path(args.out)
     exp, env, teacher, tstate, kind = load_policy(args.teacher, args)
     dcfg = _distill_config(args)
+    provenance = {"teacher": args.teacher, "teacher_kind": kind, "task": exp.task}
+    resuming = checkpoints.latest_step(out / "checkpoint") is not None
+    if resuming:  # ds.distill checks the distill config; the teacher and task are checked here
+        saved = checkpoints.read_manifest(out / "checkpoint")
+        saved_exp = json.loads((out / "experiment.json").read_text()) if (out / "experiment.json").is_file() else None
+        if saved.get("teacher") != args.teacher or saved_exp != checkpoints.config_to_dict(exp):
+            raise ValueError(f"{out} holds a distillation from another teacher or experiment "
+                             f"({saved.get('teacher')!r}); use another --out")  # fmt: skip
     out.mkdir(parents=True, exist_ok=True)
-    log = (out / "distill_metrics.jsonl").open("w")
+    (out / "experiment.json").write_text(json.dumps(checkpoints.config_to_dict(exp), indent=2))
+    (out / "checkpoint").mkdir(exist_ok=True)
+    (out / "checkpoint" / "manifest.json").write_text(json.dumps(provenance, indent=2))
+    log = (out / "distill_metrics.jsonl").open("a" if resuming else "w")
 
-    def record(row):
-        log.write(json.dumps(row) + "\n")
-        log.flush()
+    def record(row):  # distill_metrics.jsonl: one line per round (a resumed run's note is printed only)
+        if "round" in row:
+            log.write(json.dumps(row) + "\n")
+            log.flush()
         print(json.dumps(row), flush=True)
 
-    student, params, _ = ds.distill(env, teacher, tstate, dcfg, log=record)
+    student, params, _ = ds.distill(env, teacher, tstate, dcfg, log=record, run_dir=out)
     log.close()
-    provenance = {"teacher": args.teacher, "teacher_kind": kind, "task": exp.task}
-    checkpoints.save(out / "checkpoint", dcfg.rounds, {"params": params}, dcfg, extra=provenance)
-    (out / "experiment.json").write_text(json.dumps(checkpoints.config_to_dict(exp), indent=2))
     ds.export(out / "student", env, student, params, provenance)
-    rows = compare(exp, student, params, teacher, tstate, dcfg)
+    rows = compare(exp, student, params, teacher, tstate, dcfg, parts=out / "distill_eval_parts")
     (out / "distill_eval.json").write_text(json.dumps(rows, indent=2))
     print(json.dumps({"student": str(out / "student"), "eval": rows}, indent=2))
     return 0

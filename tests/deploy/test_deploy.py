@@ -193,13 +193,26 @@ def test_commands_outside_the_safety_box_are_refused(env, student, robot_and_loo
     assert robot.metrics["failure_safety"] == 0.0  # the env never saw the tool leave the workspace
 
 
-def test_dagger_fits_the_teacher_and_exports(env, tmp_path):
+def test_dagger_fits_the_teacher_exports_and_resumes_exactly(env, tmp_path):
     hcfg = heuristic.make_heuristic(env)
     teacher = lambda s, obs, key: heuristic.act(hcfg, s, obs)  # noqa: E731
     cfg = dataclasses.replace(ds.DistillConfig(student=SMALL), rounds=2, envs=2, steps=10, epochs=15,
                               batch_size=16, eval_envs=2)  # fmt: skip
-    student, params, history = ds.distill(env, teacher, heuristic.init_state(hcfg), cfg, log=lambda r: None)
+    run = lambda c, folder: ds.distill(env, teacher, heuristic.init_state(hcfg), c, lambda r: None, folder)  # noqa: E731
+    student, params, history = run(cfg, tmp_path / "whole")
     assert [h["beta"] for h in history] == [1.0, 0.5]
+    # Cut off after round 0, then the same folder with the whole config: the same student.
+    run(dataclasses.replace(cfg, rounds=1), tmp_path / "cut")
+    notes = []
+    _, resumed, again = ds.distill(env, teacher, heuristic.init_state(hcfg), cfg, notes.append, tmp_path / "cut")
+    assert notes[0] == {"resumed_after_round": 0, "samples": history[0]["samples"]}
+    assert [h["samples"] for h in again] == [h["samples"] for h in history]
+    for a, b in zip(jax.tree.leaves(resumed), jax.tree.leaves(params), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="another config .*envs"):
+        run(dataclasses.replace(cfg, envs=3), tmp_path / "cut")
+    with pytest.raises(ValueError, match="holds 2 DAgger rounds, more than the 1"):
+        run(dataclasses.replace(cfg, rounds=1), tmp_path / "whole")
     assert history[-1]["samples"] > history[0]["samples"] > 0
     assert history[-1]["train_loss"] < 0.5 * history[0]["loss_before"]  # it learns the teacher's actions
     ds.export(tmp_path, env, student, params)
