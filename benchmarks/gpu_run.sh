@@ -30,8 +30,11 @@ for what in "$@"; do
         cp /tmp/eval/eval_heuristic.json /tmp/eval/chamfer_heuristic.png "$OUT/" ;;
     profile) for t in physics task; do timeout ${PROFILE_S:-200} python3 benchmarks/step_profile.py --target $t --config paper \
         --batch 4096 --out "$OUT/step_profile.jsonl"; done ;;
+    # the run folder and the cache stay on a warm machine: the same call again resumes after the last
+    # round and evaluation kept (tactful distill), so the job may span several calls
     distill) JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache timeout ${DISTILL_S:-560} python3 benchmarks/distill_quality.py --teacher heuristic --config experiment_paper \
-        --distill-config distill --distill-set "${DISTILL_SET:-}" --out "$OUT/distill_quality.jsonl" ;;
+        --distill-config distill --distill-set "${DISTILL_SET:-}" --run /tmp/distill_run --out "$OUT/distill_quality.jsonl"
+        cp /tmp/distill_run/distill_metrics.jsonl /tmp/distill_run/distill_eval_parts/*.json "$OUT/" 2>/dev/null ;;
     taxel) timeout 80 python3 benchmarks/taxel_speed.py --batch 4096 --out "$OUT/taxel_speed.jsonl" ;;
   esac
 done
