@@ -10,10 +10,14 @@ import jax
 
 from tactful_jax.provenance import code_revision
 
+_REVISION = code_revision(os.path.dirname(os.path.abspath(__file__)))
+"""Read when the script starts: a commit made while a long benchmark runs is not the code it ran."""
+
 
 def commit() -> str:
-    """The measured code's git revision ("+dirty" when tracked files differ; TACTFUL_COMMIT overrides)."""
-    return code_revision(os.path.dirname(os.path.abspath(__file__)))
+    """The measured code's git revision ("+dirty" when tracked files differ; TACTFUL_COMMIT overrides),
+    as it was when the benchmark started."""
+    return _REVISION
 
 
 def device_name() -> str:

@@ -16,7 +16,7 @@ for what in "$@"; do
     stages) timeout ${STAGES_S:-200} python3 benchmarks/scene_speed.py --batch 4096 --repeats 10 --skip-control --stages \
         --out "$OUT/scene_speed.jsonl" ;;
     depth) TACTFUL_OUT="$OUT/chain_depth_ops.jsonl" timeout 40 python3 benchmarks/chain_depth_ops.py 4 6 9 12 ;;
-    variants) for v in "--iterations 2" "--iterations 2 --ls-iterations 4 --max-contact-points 32" "--max-geom-pairs 12" "--max-hull-vertices 24"; do
+    variants) for v in "--iterations 2" "--iterations 2 --ls-iterations 4 --max-contact-points 32" "--max-geom-pairs 12" "--max-geom-pairs 48" "--max-hull-vertices 24"; do
         timeout 150 python3 benchmarks/scene_speed.py --batch 4096 --repeats 10 --skip-control $v --out "$OUT/scene_speed.jsonl"; done ;;
     geometry) timeout ${GEOMETRY_S:-240} python3 benchmarks/geometry_speed.py --batch 4096 --points 2048 --out "$OUT/geometry_speed.jsonl" ;;
     task) timeout ${TASK_S:-330} python3 benchmarks/task_speed.py --config paper --batch ${TASK_BATCHES:-1024 4096 8192} \
