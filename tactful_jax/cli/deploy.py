@@ -33,8 +33,8 @@ def compare(exp, student, params, teacher, tstate, dcfg, seed: int = 7, parts: P
     from tactful_jax.cli.learn import _env
 
     rows = []
+    tag = {"rounds": dcfg.rounds, "eval_envs": dcfg.eval_envs, "eval_steps": dcfg.eval_steps, "seed": seed}
     for randomised in (False, True):
-        tag = {"rounds": dcfg.rounds, "eval_envs": dcfg.eval_envs, "eval_steps": dcfg.eval_steps, "seed": seed}
         part = parts / f"sensor_randomisation_{str(randomised).lower()}.json" if parts is not None else None
         if part is not None and part.is_file():
             kept = json.loads(part.read_text())
@@ -48,14 +48,14 @@ def compare(exp, student, params, teacher, tstate, dcfg, seed: int = 7, parts: P
         res = {who: ds.evaluate(rollout, params, tstate, steps, key, drive_teacher=who == "teacher")
                for who in ("teacher", "student")}  # fmt: skip
         t, s = res["teacher"]["success_rate"], res["student"]["success_rate"]
-        for who, r in res.items():
-            rows.append({"method": who, "sensor_randomisation": randomised, "steps": steps, **r})
-        rows.append({"method": "student", "sensor_randomisation": randomised, "metric": "student_success_ratio",
+        cond = [{"method": who, "sensor_randomisation": randomised, "steps": steps, **r} for who, r in res.items()]
+        cond.append({"method": "student", "sensor_randomisation": randomised, "metric": "student_success_ratio",
                      "value": s / t if t > 0 else None, "teacher_success_rate": t, "steps": steps,
                      "episodes": res["student"]["episodes"]})  # fmt: skip
         if part is not None:
             part.parent.mkdir(parents=True, exist_ok=True)
-            part.write_text(json.dumps({"for": tag, "rows": rows[-3:]}, indent=2))
+            part.write_text(json.dumps({"for": tag, "rows": cond}, indent=2))
+        rows += cond
     return rows
 
 
@@ -87,8 +87,10 @@ def cmd_distill(args) -> int:
             log.flush()
         print(json.dumps(row), flush=True)
 
-    student, params, _ = ds.distill(env, teacher, tstate, dcfg, log=record, run_dir=out)
+    student, params, history = ds.distill(env, teacher, tstate, dcfg, log=record, run_dir=out)
     log.close()
+    # the saved rounds are the record: a call cut off between saving a round and logging it left a gap
+    (out / "distill_metrics.jsonl").write_text("".join(json.dumps(row) + "\n" for row in history))
     ds.export(out / "student", env, student, params, provenance)
     rows = compare(exp, student, params, teacher, tstate, dcfg, parts=out / "distill_eval_parts")
     (out / "distill_eval.json").write_text(json.dumps(rows, indent=2))

@@ -1,6 +1,7 @@
 """Distillation, the NumPy student and the hardware loop against the simulated robot."""
 
 import dataclasses
+import json
 import subprocess
 import sys
 
@@ -225,3 +226,30 @@ def test_dagger_fits_the_teacher_exports_and_resumes_exactly(env, tmp_path):
 def test_bad_distill_configs_are_refused(bad):
     with pytest.raises(ValueError, match=next(iter(bad))):
         ds.DistillConfig(**bad)
+
+
+def test_distill_cli_reuses_kept_evaluations_and_refuses_another_experiment(tmp_path, capsys):
+    from tactful_jax import checkpoints
+    from tactful_jax.cli import deploy
+    from tactful_jax.cli.main import main
+
+    dcfg = ds.DistillConfig(rounds=2, eval_envs=3, eval_steps=5)
+    tag = {"rounds": 2, "eval_envs": 3, "eval_steps": 5, "seed": 7}
+    parts = tmp_path / "parts"
+    parts.mkdir()
+    for r in (False, True):
+        kept = [{"method": "teacher", "sensor_randomisation": r, "success_rate": 0.5 + r}]
+        (parts / f"sensor_randomisation_{str(r).lower()}.json").write_text(json.dumps({"for": tag, "rows": kept}))
+    # Kept rows for this student and evaluation are returned as they are: nothing is evaluated
+    # (no teacher, student or experiment is given, so evaluating would fail).
+    rows = deploy.compare(None, None, None, None, None, dcfg, parts=parts)
+    assert [r["success_rate"] for r in rows] == [0.5, 1.5]
+    with pytest.raises(AttributeError, match="NoneType"):  # another student (3 rounds): the kept rows do not serve
+        deploy.compare(None, None, None, None, None, dataclasses.replace(dcfg, rounds=3), parts=parts)
+
+    run = tmp_path / "run"
+    checkpoints.save(run / "checkpoint", 1, {"params": [{"b": np.zeros(2)}]}, dcfg)
+    (run / "checkpoint" / "manifest.json").write_text(json.dumps({"teacher": "runs/exp/ppo"}))
+    argv = ["distill", "--teacher", "heuristic", "--config", "experiment_smoke", "--out", str(run), "--cache-dir", ""]
+    assert main(argv) == 2
+    assert "holds a distillation from another teacher or experiment ('runs/exp/ppo')" in capsys.readouterr().err
