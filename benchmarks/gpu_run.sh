@@ -21,6 +21,16 @@ for what in "$@"; do
     geometry) timeout ${GEOMETRY_S:-240} python3 benchmarks/geometry_speed.py --batch 4096 --points 2048 --out "$OUT/geometry_speed.jsonl" ;;
     task) timeout ${TASK_S:-330} python3 benchmarks/task_speed.py --config paper --batch ${TASK_BATCHES:-1024 4096 8192} \
         ${TASK_PARTS:+--parts} --set "${TASK_SET:-{\}}" --out "$OUT/task_speed.jsonl" ;;
+    # compiles first, all batches at once (task_compile.py; the parts alone too at the first batch,
+    # to see which compiles slowly), then times them sequentially from the persistent cache
+    task_warm) export JAX_COMPILATION_CACHE_DIR=/tmp/jcache; B=(${TASK_BATCHES:-1024 8192}); L=${COMPILE_S:-300}
+        for b in "${B[@]}"; do timeout $((L + 30)) python3 benchmarks/task_compile.py --config paper --batch $b \
+          --limit $L --parts physics step --out "$OUT/task_compile.jsonl" & done
+        timeout $((L + 30)) python3 benchmarks/task_compile.py --config paper --batch ${B[0]} --limit $L \
+          --parts sense score observe --out "$OUT/task_compile.jsonl" &
+        wait
+        timeout ${TASK_S:-200} python3 benchmarks/task_speed.py --config paper --batch "${B[@]}" \
+          --out "$OUT/task_speed.jsonl"; unset JAX_COMPILATION_CACHE_DIR ;;
     train) timeout 420 python3 benchmarks/train_speed.py --config experiment_paper --updates 3 \
         --out "$OUT/train_speed.jsonl" ;;
     pspeed) timeout ${PSPEED_S:-150} python3 benchmarks/perception_quality.py --weights default --skip quality identification \

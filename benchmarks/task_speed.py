@@ -62,7 +62,9 @@ def main() -> None:
                   gt_points=env.config.gt_points, identify_gt_points=env.config.identify_gt_points,
                   recon_every=env.config.recon_every, per_object=env.config.per_object,
                   identify_per_step=env.config.identify_per_step, chamfer_chunk=env.config.chamfer_chunk,
-                  overrides=overrides, fill=args.fill)  # fmt: skip
+                  overrides=overrides, fill=args.fill,
+                  # with a persistent cache warmed beforehand (task_compile.py), task_compile_s is a load
+                  persistent_cache=bool(jax.config.jax_compilation_cache_dir))  # fmt: skip
     most = min(env.config.point_capacity, env.gt_points.shape[0] * env.gt_points.shape[1])
     if not 0 <= args.fill <= most:
         raise SystemExit(f"--fill must be in [0, {most}] (capacity, surface samples), got {args.fill}")
