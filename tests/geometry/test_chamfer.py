@@ -50,6 +50,41 @@ def test_prefix_count_skips_empty_tiles_batched():
     assert (short[3] >= got[3] - 1e-7).all() and (short[3] > got[3] + 1e-6).any()
 
 
+def _while_loops(jaxpr):
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "while":
+            yield eqn
+        for sub in jax.core.jaxprs_in_params(eqn.params):
+            yield from _while_loops(sub)
+
+
+def test_prefix_loop_stays_scalar_under_nested_vmap():
+    """Under vmap (two levels, as in the task's scoring) the prefix search runs one loop whose trip
+    count is the batch's largest count: its condition is a scalar, its body has no per-scene select
+    or gather (a batched trip count brings both), and the answer still equals cKDTree's."""
+    rng = np.random.default_rng(3)
+    cap, chunk = 200, 32
+    counts = np.array([[3, 70], [0, 150]])
+    q = rng.normal(size=(2, 2, cap, 3)) * 0.05
+    qm = np.arange(cap) < counts[..., None]
+    p = rng.normal(size=(2, 2, 40, 3)) * 0.05
+    fn = jax.vmap(jax.vmap(lambda p, q, m, c: nearest_distance(p, q, m, chunk, q_count=c)))
+    args = (jnp.asarray(p, jnp.float32), jnp.asarray(q, jnp.float32), jnp.asarray(qm), jnp.asarray(counts))
+    loops = list(_while_loops(jax.make_jaxpr(fn)(*args).jaxpr))
+    assert loops, "no while loop: the prefix search is gone"
+    for eqn in loops:
+        assert eqn.params["cond_jaxpr"].out_avals[0].shape == ()
+        body = {e.primitive.name for e in eqn.params["body_jaxpr"].jaxpr.eqns}
+        assert not body & {"select_n", "gather"}, body
+    got = np.asarray(jax.jit(fn)(*args))
+    for i, j in np.ndindex(2, 2):
+        if counts[i, j] == 0:
+            assert np.isinf(got[i, j]).all()
+        else:
+            want = cKDTree(q[i, j, : counts[i, j]]).query(p[i, j])[0]
+            np.testing.assert_allclose(got[i, j], want, rtol=1e-4, atol=2e-6)
+
+
 def test_symmetric_zero_for_identical_and_naive_agrees():
     rng = np.random.default_rng(1)
     p = jnp.asarray(rng.random((200, 3)), jnp.float32)
