@@ -41,10 +41,15 @@ for what in "$@"; do
     profile) for t in physics task; do timeout ${PROFILE_S:-200} python3 benchmarks/step_profile.py --target $t --config paper \
         --batch 4096 --out "$OUT/step_profile.jsonl"; done ;;
     # the run folder and the cache stay on a warm machine: the same call again resumes after the last
-    # round and evaluation kept (tactful distill), so the job may span several calls
-    distill) JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache timeout ${DISTILL_S:-560} python3 benchmarks/distill_quality.py --teacher heuristic --config experiment_paper \
-        --distill-config distill --distill-set "${DISTILL_SET:-}" --run /tmp/distill_run --out "$OUT/distill_quality.jsonl"
-        cp /tmp/distill_run/distill_metrics.jsonl /tmp/distill_run/distill_eval_parts/*.json "$OUT/" 2>/dev/null ;;
+    # round and evaluation kept (tactful distill), so the job may span several calls. Once its rounds
+    # are done, the folder's small part (no round samples) comes back as $OUT/distill_run: put it at
+    # runs/distill_gpu and carry that, and a fresh machine goes on with the evaluations left
+    distill) R=/tmp/distill_run; [ -d $R ] || [ ! -d runs/distill_gpu ] || cp -r runs/distill_gpu $R
+        JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache timeout ${DISTILL_S:-560} python3 benchmarks/distill_quality.py --teacher heuristic --config experiment_paper \
+        --distill-config distill --distill-set "${DISTILL_SET:-}" --run $R --out "$OUT/distill_quality.jsonl"
+        mkdir -p "$OUT/distill_run"; (cd $R && cp -r checkpoint student experiment.json history.json distill_metrics.jsonl \
+          distill_eval_parts distill_eval.json "$OUT/distill_run/" 2>/dev/null)
+        cp $R/distill_metrics.jsonl $R/distill_eval_parts/*.json "$OUT/" 2>/dev/null ;;
     taxel) timeout 80 python3 benchmarks/taxel_speed.py --batch 4096 --out "$OUT/taxel_speed.jsonl" ;;
   esac
 done

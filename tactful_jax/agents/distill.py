@@ -19,7 +19,12 @@ own observation: a trained PPO actor, BC, or the heuristic.
 With a run folder, every round leaves the student (orbax, `checkpoint/` at step = rounds done)
 and its samples (`rounds/<r>.npz`) there, and `distill` on a folder that holds them resumes after
 the last saved round, with the result of a run that never stopped (a GPU call cut off at its
-time limit loses at most one round).
+time limit loses at most one round). `history.json` holds the rounds' log: once every round is
+done, `checkpoint/` and it are all a folder needs to be evaluated and exported (the round samples,
+~0.7 GB a round, only serve further rounds), so a finished run moves between machines small.
+
+Evaluation (`evaluate`) runs whole episodes in jitted `lax.scan` chunks of control steps and keeps
+nothing but the final metrics (the rounds' rollouts bring every step's inputs to the host).
 """
 
 from __future__ import annotations
@@ -27,7 +32,9 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -171,12 +178,21 @@ def hardware_frame(student: Student, state) -> jax.Array:
 # ----------------------------------------------------------------------------- DAgger
 
 
-def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, latency: bool):
-    """A jitted step of the DAgger rollout over `num_envs` scenes (each runs one episode, then holds).
+class Rollout(NamedTuple):
+    """The DAgger rollout over a fixed number of scenes (`make_rollout`)."""
+
+    init: Callable  # (key, teacher_state, beta) -> carry
+    step: Callable  # (params, carry, key) -> (carry, record)
+    advance: Callable  # (params, carry, keys [K, 2]) -> carry after K steps, nothing recorded
+
+
+def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, latency: bool) -> Rollout:
+    """The jitted DAgger rollout over `num_envs` scenes (each runs one episode, then holds).
 
     carry: (env state, teacher state, frames [B, frames + L, D] newest last, delay [B],
-    teacher_drives [B], finished [B]). Returns (carry, record) with what the student saw, the
-    teacher's label and whether the scene was still running.
+    teacher_drives [B], finished [B]). `step` returns (carry, record) with what the student saw,
+    the teacher's label and whether the scene was still running; `advance` runs `step` over a
+    chunk of keys in one `lax.scan` and returns the carry only (evaluation).
     """
     frames, lag = student.config.frames, student.config.max_latency_steps
 
@@ -208,17 +224,20 @@ def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, la
         record = {"x": x, "label": jnp.clip(a_teacher, -1.0, 1.0), "active": ~finished}
         return (nxt, tstate, ring, delay, drive, finished | (nxt.done > 0)), record
 
-    return jax.jit(init), step
+    @jax.jit
+    def advance(params, carry, keys):
+        return jax.lax.scan(lambda c, k: (step(params, c, k)[0], None), carry, keys)[0]
+
+    return Rollout(jax.jit(init), step, advance)
 
 
-def run_round(rollout, params, teacher_state, beta: float, steps: int, key: jax.Array):
+def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, key: jax.Array):
     """(inputs [N, input], labels [N, 12], final metrics {name: [B]}) of one round."""
-    init, step = rollout
     k_init, k_run = jax.random.split(key)
-    carry = init(k_init, teacher_state, beta)
+    carry = rollout.init(k_init, teacher_state, beta)
     xs, ys = [], []
     for k in jax.random.split(k_run, steps):
-        carry, rec = step(params, carry, k)
+        carry, rec = rollout.step(params, carry, k)
         active = np.asarray(rec["active"])
         xs.append(np.asarray(rec["x"])[active])
         ys.append(np.asarray(rec["label"])[active])
@@ -273,11 +292,18 @@ def _resume(run_dir: Path, config: DistillConfig, params):
                          "use another --out or the same config")  # fmt: skip
     if done > config.rounds:
         raise ValueError(f"{run_dir} holds {done} DAgger rounds, more than the {config.rounds} asked for")
+    _, state = checkpoints.restore_latest(run_dir / "checkpoint", {"params": params})
+    log = run_dir / "history.json"
+    if done == config.rounds and log.is_file():  # nothing left to train: the samples are not needed
+        history = json.loads(log.read_text())
+        if len(history) != done:
+            raise ValueError(f"{log} logs {len(history)} rounds, its checkpoint {done}")
+        return done, state["params"], [], [], history
     files = [run_dir / "rounds" / f"{r:03d}.npz" for r in range(done)]
     missing = [f.name for f in files if not f.is_file()]
     if missing:
-        raise ValueError(f"{run_dir} has a checkpoint after round {done} but lacks rounds/{', '.join(missing)}")
-    _, state = checkpoints.restore_latest(run_dir / "checkpoint", {"params": params})
+        why = " (further rounds train on them)" if done < config.rounds else ""
+        raise ValueError(f"{run_dir} has a checkpoint after round {done} but lacks rounds/{', '.join(missing)}{why}")
     xs, ys, history = [], [], []
     for f in files:
         with np.load(f) as z:
@@ -287,13 +313,16 @@ def _resume(run_dir: Path, config: DistillConfig, params):
     return done, state["params"], xs, ys, history
 
 
-def _save_round(run_dir: Path, config: DistillConfig, r: int, params, x, y, row: dict) -> None:
-    """Round r's samples (written whole, then renamed), then the student after it."""
+def _save_round(run_dir: Path, config: DistillConfig, r: int, params, x, y, history: list[dict]) -> None:
+    """Round r's samples (written whole, then renamed), the rounds' log, then the student after it."""
     folder = run_dir / "rounds"
     folder.mkdir(parents=True, exist_ok=True)
     tmp = folder / f"{r:03d}.tmp.npz"
-    np.savez(tmp, x=x, y=y, row=json.dumps(row))
+    np.savez(tmp, x=x, y=y, row=json.dumps(history[-1]))
     tmp.replace(folder / f"{r:03d}.npz")
+    log = run_dir / "history.tmp.json"
+    log.write_text(json.dumps(history, indent=1))
+    log.replace(run_dir / "history.json")
     checkpoints.save(run_dir / "checkpoint", r + 1, {"params": params}, config, max_to_keep=2)
 
 
@@ -310,7 +339,7 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
         run_dir = Path(run_dir)
         start, params, xs, ys, history = _resume(run_dir, config, params)
         if start:
-            log({"resumed_after_round": start - 1, "samples": int(sum(len(a) for a in xs))})
+            log({"resumed_after_round": start - 1, "samples": history[-1]["samples"]})
     rollout = make_rollout(env, student, teacher, config.envs, config.randomize_latency)
     for r in range(config.rounds):
         key, k_roll, k_fit = jax.random.split(key, 3)
@@ -328,15 +357,38 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
                "seconds": time.perf_counter() - t0}  # fmt: skip
         history.append(row)
         if run_dir is not None:
-            _save_round(run_dir, config, r, params, x, y, row)
+            _save_round(run_dir, config, r, params, x, y, history)
         log(row)
     return student, params, history
 
 
-def evaluate(rollout, params, teacher_state, steps: int, key, drive_teacher: bool) -> dict:
+def eval_chunk(steps: int) -> int:
+    """Control steps per `advance` call: the largest divisor of `steps` in 16..64 (one compile),
+    else 64 (a second compile for the rest)."""
+    return next((d for d in range(64, 15, -1) if steps % d == 0), min(64, steps))
+
+
+def run_episodes(rollout: Rollout, params, teacher_state, beta: float, steps: int, key: jax.Array,
+                 chunk: int | None = None) -> dict:  # fmt: skip
+    """Final metrics {name: [B]} of `steps` control steps, as `run_round` with the same key gives,
+    in chunks of `chunk` steps (default `eval_chunk`), stopping after the chunk where every scene
+    has finished (a finished scene holds its state)."""
+    chunk = chunk or eval_chunk(steps)
+    k_init, k_run = jax.random.split(key)
+    carry = rollout.init(k_init, teacher_state, beta)
+    keys = jax.random.split(k_run, steps)
+    for i in range(0, steps, chunk):
+        carry = rollout.advance(params, carry, keys[i : i + chunk])
+        if bool(np.all(np.asarray(carry[5]))):
+            break
+    return {k: np.asarray(v) for k, v in carry[0].metrics.items()}
+
+
+def evaluate(rollout: Rollout, params, teacher_state, steps: int, key, drive_teacher: bool,
+             chunk: int | None = None) -> dict:  # fmt: skip
     """Success and Chamfer of the student (or the teacher) on the episodes of `rollout`
     (`make_rollout`; one compile serves both, on the same scenes for the same key)."""
-    _, _, m = run_round(rollout, params, teacher_state, 1.0 if drive_teacher else 0.0, steps, key)
+    m = run_episodes(rollout, params, teacher_state, 1.0 if drive_teacher else 0.0, steps, key, chunk)
     ch = m["chamfer_m"]
     got = ch >= 0
     return {"success_rate": float(m["success"].mean()), "chamfer_m": float(ch[got].mean()) if got.any() else None,
@@ -388,5 +440,5 @@ def export(path, env: BinSearchEnv, student: Student, params, provenance: dict |
     return np_student.save_artefact(path, config, layers, student.rff_w, student.rff_b)
 
 
-__all__ = ["DistillConfig", "Student", "StudentConfig", "apply", "cloud_features", "distill", "evaluate",
-           "export", "hardware_frame", "init_params", "make_student"]  # fmt: skip
+__all__ = ["DistillConfig", "Rollout", "Student", "StudentConfig", "apply", "cloud_features", "distill", "evaluate",
+           "export", "hardware_frame", "init_params", "make_student", "run_episodes"]  # fmt: skip

@@ -24,38 +24,43 @@ def _distill_config(args):
 
 def compare(exp, student, params, teacher, tstate, dcfg, seed: int = 7, parts: Path | None = None) -> list[dict]:
     """Student vs teacher success and Chamfer, with and without sensor randomisation (same scenes).
-    With `parts`, each condition's rows are kept there and reused by a later call for the same
-    student (rounds) and evaluation (eval_envs, eval_steps), so a cut-off run evaluates only what
-    is missing."""
+    With `parts`, each evaluation's row is kept there as it ends (`sensor_randomisation_<r>_<who>.json`)
+    and reused by a later call for the same evaluation (eval_envs, eval_steps, seed) and,
+    for the student's, the same student (rounds), so a cut-off run evaluates only what is missing."""
     import jax
 
     from tactful_jax.agents import distill as ds
     from tactful_jax.cli.learn import _env
 
     rows = []
-    tag = {"rounds": dcfg.rounds, "eval_envs": dcfg.eval_envs, "eval_steps": dcfg.eval_steps, "seed": seed}
     for randomised in (False, True):
-        part = parts / f"sensor_randomisation_{str(randomised).lower()}.json" if parts is not None else None
-        if part is not None and part.is_file():
-            kept = json.loads(part.read_text())
-            if kept["for"] == tag:
-                rows += kept["rows"]
+        env = rollout = None
+        res = {}
+        for who in ("teacher", "student"):
+            tag = {"eval_envs": dcfg.eval_envs, "eval_steps": dcfg.eval_steps, "seed": seed}
+            if who == "student":  # the teacher's episodes do not depend on the student
+                tag["rounds"] = dcfg.rounds
+            name = f"sensor_randomisation_{str(randomised).lower()}_{who}.json"
+            part = parts / name if parts is not None else None
+            if part is not None and part.is_file() and json.loads(part.read_text())["for"] == tag:
+                res[who] = json.loads(part.read_text())["row"]
                 continue
-        env = _env(exp, {"randomize_sensor": randomised})
-        key = jax.random.PRNGKey(seed)
-        rollout = ds.make_rollout(env, student, teacher, dcfg.eval_envs, randomised and dcfg.randomize_latency)
-        steps = dcfg.eval_steps or env.config.horizon
-        res = {who: ds.evaluate(rollout, params, tstate, steps, key, drive_teacher=who == "teacher")
-               for who in ("teacher", "student")}  # fmt: skip
+            if rollout is None:
+                env = _env(exp, {"randomize_sensor": randomised})
+                latency = randomised and dcfg.randomize_latency
+                rollout = ds.make_rollout(env, student, teacher, dcfg.eval_envs, latency)
+            steps = dcfg.eval_steps or env.config.horizon
+            got = ds.evaluate(rollout, params, tstate, steps, jax.random.PRNGKey(seed), drive_teacher=who == "teacher")
+            row = {"method": who, "sensor_randomisation": randomised, "steps": steps, **got}
+            if part is not None:
+                part.parent.mkdir(parents=True, exist_ok=True)
+                part.write_text(json.dumps({"for": tag, "row": row}, indent=2))
+            res[who] = row
         t, s = res["teacher"]["success_rate"], res["student"]["success_rate"]
-        cond = [{"method": who, "sensor_randomisation": randomised, "steps": steps, **r} for who, r in res.items()]
-        cond.append({"method": "student", "sensor_randomisation": randomised, "metric": "student_success_ratio",
-                     "value": s / t if t > 0 else None, "teacher_success_rate": t, "steps": steps,
+        rows += [res["teacher"], res["student"]]
+        rows.append({"method": "student", "sensor_randomisation": randomised, "metric": "student_success_ratio",
+                     "value": s / t if t > 0 else None, "teacher_success_rate": t, "steps": res["student"]["steps"],
                      "episodes": res["student"]["episodes"]})  # fmt: skip
-        if part is not None:
-            part.parent.mkdir(parents=True, exist_ok=True)
-            part.write_text(json.dumps({"for": tag, "rows": cond}, indent=2))
-        rows += cond
     return rows
 
 

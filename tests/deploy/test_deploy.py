@@ -222,30 +222,81 @@ def test_dagger_fits_the_teacher_exports_and_resumes_exactly(env, tmp_path):
                                atol=2e-5)  # fmt: skip
 
 
+def test_chunked_evaluation_equals_the_stepped_rollout_and_a_finished_run_needs_no_samples(env, student, tmp_path):
+    """`evaluate` runs lax.scan chunks (with a shorter last chunk) and keeps only the final
+    metrics: they equal the per-step rollout's with the same key. A finished run's folder without
+    its round samples still resumes (to evaluate), one with rounds left does not."""
+    hcfg = heuristic.make_heuristic(env)
+    teacher = lambda s, obs, key: heuristic.act(hcfg, s, obs)  # noqa: E731
+    tstate = heuristic.init_state(hcfg)
+    rollout = ds.make_rollout(env, student, teacher, 2, latency=True)
+    params = ds.init_params(student, jax.random.PRNGKey(3))
+    key = jax.random.PRNGKey(5)
+    for beta in (1.0, 0.0):
+        *_, want = ds.run_round(rollout, params, tstate, beta, 12, key)
+        got = ds.run_episodes(rollout, params, tstate, beta, 12, key, chunk=5)
+        assert want.keys() == got.keys()
+        for k in want:
+            np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+    assert ds.eval_chunk(2000) == 50 and ds.eval_chunk(37) == 37 and ds.eval_chunk(1009) == 64
+
+    cfg = dataclasses.replace(ds.DistillConfig(student=SMALL), rounds=1, envs=2, steps=4, epochs=1,
+                              batch_size=4, eval_envs=2)  # fmt: skip
+    _, trained, history = ds.distill(env, teacher, tstate, cfg, lambda r: None, tmp_path)
+    assert json.loads((tmp_path / "history.json").read_text()) == history
+    for f in (tmp_path / "rounds").iterdir():
+        f.unlink()
+    notes = []
+    _, params2, history2 = ds.distill(env, teacher, tstate, cfg, notes.append, tmp_path)
+    assert history2 == history and notes == [{"resumed_after_round": 0, "samples": history[0]["samples"]}]
+    for a, b in zip(jax.tree.leaves(params2), jax.tree.leaves(trained), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match=r"lacks rounds/000.npz \(further rounds train on them\)"):
+        ds.distill(env, teacher, tstate, dataclasses.replace(cfg, rounds=2), lambda r: None, tmp_path)
+
+
 @pytest.mark.parametrize("bad", [{"rounds": 0}, {"eval_steps": 0}, {"beta": 1.5}])
 def test_bad_distill_configs_are_refused(bad):
     with pytest.raises(ValueError, match=next(iter(bad))):
         ds.DistillConfig(**bad)
 
 
-def test_distill_cli_reuses_kept_evaluations_and_refuses_another_experiment(tmp_path, capsys):
+def test_distill_cli_reuses_kept_evaluations_and_refuses_another_experiment(tmp_path, capsys, monkeypatch):
+    from types import SimpleNamespace
+
     from tactful_jax import checkpoints
-    from tactful_jax.cli import deploy
+    from tactful_jax.cli import deploy, learn
     from tactful_jax.cli.main import main
 
     dcfg = ds.DistillConfig(rounds=2, eval_envs=3, eval_steps=5)
-    tag = {"rounds": 2, "eval_envs": 3, "eval_steps": 5, "seed": 7}
     parts = tmp_path / "parts"
-    parts.mkdir()
-    for r in (False, True):
-        kept = [{"method": "teacher", "sensor_randomisation": r, "success_rate": 0.5 + r}]
-        (parts / f"sensor_randomisation_{str(r).lower()}.json").write_text(json.dumps({"for": tag, "rows": kept}))
-    # Kept rows for this student and evaluation are returned as they are: nothing is evaluated
-    # (no teacher, student or experiment is given, so evaluating would fail).
-    rows = deploy.compare(None, None, None, None, None, dcfg, parts=parts)
-    assert [r["success_rate"] for r in rows] == [0.5, 1.5]
-    with pytest.raises(AttributeError, match="NoneType"):  # another student (3 rounds): the kept rows do not serve
+    evaluated = []  # (sensor randomisation, who) of every evaluation actually run
+    with monkeypatch.context() as m:  # undone before the CLI below, which builds a real env
+        m.setattr(learn, "_env", lambda exp, over: SimpleNamespace(config=SimpleNamespace(horizon=9), **over))
+        m.setattr(ds, "make_rollout", lambda env, *a: env.randomize_sensor)
+        m.setattr(ds, "evaluate", lambda rollout, p, ts, steps, key, drive_teacher: evaluated.append(
+            (rollout, "teacher" if drive_teacher else "student")) or {"success_rate": 0.5 if drive_teacher else 0.25,
+                                                                       "chamfer_m": 0.01, "episodes": 3})  # fmt: skip
+        rows = deploy.compare(None, None, None, None, None, dcfg, parts=parts)
+        assert evaluated == [(False, "teacher"), (False, "student"), (True, "teacher"), (True, "student")]
+        names = [f"sensor_randomisation_{r}_{w}.json" for r in ("false", "true") for w in ("student", "teacher")]
+        assert sorted(p.name for p in parts.iterdir()) == names
+        ratio = [r for r in rows if r.get("metric") == "student_success_ratio"]
+        assert [r["value"] for r in ratio] == [0.5, 0.5] and all(r["steps"] == 5 for r in rows)
+        # The same call again: every row is kept, nothing is evaluated, the rows are the same.
+        evaluated.clear()
+        assert deploy.compare(None, None, None, None, None, dcfg, parts=parts) == rows and evaluated == []
+        # Another student (3 rounds): only the student is evaluated again; another evaluation
+        # (eval_envs) evaluates both; a cut-off call keeps what ended before it.
         deploy.compare(None, None, None, None, None, dataclasses.replace(dcfg, rounds=3), parts=parts)
+        assert evaluated == [(False, "student"), (True, "student")]
+        evaluated.clear()
+        deploy.compare(None, None, None, None, None, dataclasses.replace(dcfg, eval_envs=4), parts=tmp_path / "p4")
+        assert len(evaluated) == 4
+        evaluated.clear()
+        (parts / "sensor_randomisation_true_teacher.json").unlink()
+        deploy.compare(None, None, None, None, None, dataclasses.replace(dcfg, rounds=3), parts=parts)
+        assert evaluated == [(True, "teacher")]
 
     run = tmp_path / "run"
     checkpoints.save(run / "checkpoint", 1, {"params": [{"b": np.zeros(2)}]}, dcfg)
