@@ -23,8 +23,9 @@ time limit loses at most one round). `history.json` holds the rounds' log: once 
 done, `checkpoint/` and it are all a folder needs to be evaluated and exported (the round samples,
 ~0.7 GB a round, only serve further rounds), so a finished run moves between machines small.
 
-Evaluation (`evaluate`) runs whole episodes in jitted `lax.scan` chunks of control steps and keeps
-nothing but the final metrics (the rounds' rollouts bring every step's inputs to the host).
+Evaluation (`evaluate`) keeps nothing but the final metrics: the rounds' rollouts bring every
+step's inputs to the host (~3.5 MB a step for 256 scenes, 3.5 GB for 128 scenes x 2000 steps),
+an evaluation only whether every episode has ended.
 """
 
 from __future__ import annotations
@@ -183,7 +184,6 @@ class Rollout(NamedTuple):
 
     init: Callable  # (key, teacher_state, beta) -> carry
     step: Callable  # (params, carry, key) -> (carry, record)
-    advance: Callable  # (params, carry, keys [K, 2]) -> carry after K steps, nothing recorded
 
 
 def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, latency: bool) -> Rollout:
@@ -191,8 +191,7 @@ def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, la
 
     carry: (env state, teacher state, frames [B, frames + L, D] newest last, delay [B],
     teacher_drives [B], finished [B]). `step` returns (carry, record) with what the student saw,
-    the teacher's label and whether the scene was still running; `advance` runs `step` over a
-    chunk of keys in one `lax.scan` and returns the carry only (evaluation).
+    the teacher's label and whether the scene was still running.
     """
     frames, lag = student.config.frames, student.config.max_latency_steps
 
@@ -224,11 +223,7 @@ def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, la
         record = {"x": x, "label": jnp.clip(a_teacher, -1.0, 1.0), "active": ~finished}
         return (nxt, tstate, ring, delay, drive, finished | (nxt.done > 0)), record
 
-    @jax.jit
-    def advance(params, carry, keys):
-        return jax.lax.scan(lambda c, k: (step(params, c, k)[0], None), carry, keys)[0]
-
-    return Rollout(jax.jit(init), step, advance)
+    return Rollout(jax.jit(init), step)
 
 
 def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, key: jax.Array):
@@ -362,33 +357,26 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
     return student, params, history
 
 
-def eval_chunk(steps: int) -> int:
-    """Control steps per `advance` call: the largest divisor of `steps` in 16..64 (one compile),
-    else 64 (a second compile for the rest)."""
-    return next((d for d in range(64, 15, -1) if steps % d == 0), min(64, steps))
-
-
 def run_episodes(rollout: Rollout, params, teacher_state, beta: float, steps: int, key: jax.Array,
-                 chunk: int | None = None) -> dict:  # fmt: skip
+                 check_every: int = 1) -> dict:  # fmt: skip
     """Final metrics {name: [B]} of `steps` control steps, as `run_round` with the same key gives,
-    in chunks of `chunk` steps (default `eval_chunk`), stopping after the chunk where every scene
-    has finished (a finished scene holds its state)."""
-    chunk = chunk or eval_chunk(steps)
+    without bringing anything else to the host; it stops at the first multiple of `check_every`
+    steps where every scene has finished (a finished scene holds its state). Checking less often
+    queues steps without waiting: on the CPU (smoke, 16 scenes) every 50 steps was slower, not
+    faster (47-50 vs 38-45 ms a step); not measured on a GPU."""
     k_init, k_run = jax.random.split(key)
     carry = rollout.init(k_init, teacher_state, beta)
-    keys = jax.random.split(k_run, steps)
-    for i in range(0, steps, chunk):
-        carry = rollout.advance(params, carry, keys[i : i + chunk])
-        if bool(np.all(np.asarray(carry[5]))):
+    for i, k in enumerate(jax.random.split(k_run, steps)):
+        carry, _ = rollout.step(params, carry, k)
+        if (i + 1) % check_every == 0 and bool(np.all(np.asarray(carry[5]))):
             break
     return {k: np.asarray(v) for k, v in carry[0].metrics.items()}
 
 
-def evaluate(rollout: Rollout, params, teacher_state, steps: int, key, drive_teacher: bool,
-             chunk: int | None = None) -> dict:  # fmt: skip
+def evaluate(rollout: Rollout, params, teacher_state, steps: int, key, drive_teacher: bool) -> dict:
     """Success and Chamfer of the student (or the teacher) on the episodes of `rollout`
     (`make_rollout`; one compile serves both, on the same scenes for the same key)."""
-    m = run_episodes(rollout, params, teacher_state, 1.0 if drive_teacher else 0.0, steps, key, chunk)
+    m = run_episodes(rollout, params, teacher_state, 1.0 if drive_teacher else 0.0, steps, key)
     ch = m["chamfer_m"]
     got = ch >= 0
     return {"success_rate": float(m["success"].mean()), "chamfer_m": float(ch[got].mean()) if got.any() else None,

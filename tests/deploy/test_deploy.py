@@ -222,9 +222,9 @@ def test_dagger_fits_the_teacher_exports_and_resumes_exactly(env, tmp_path):
                                atol=2e-5)  # fmt: skip
 
 
-def test_chunked_evaluation_equals_the_stepped_rollout_and_a_finished_run_needs_no_samples(env, student, tmp_path):
-    """`evaluate` runs lax.scan chunks (with a shorter last chunk) and keeps only the final
-    metrics: they equal the per-step rollout's with the same key. A finished run's folder without
+def test_evaluation_equals_the_recording_rollout_and_a_finished_run_needs_no_samples(env, student, tmp_path):
+    """`evaluate` keeps only the final metrics, looking for the episodes' end every few steps:
+    they equal the recording rollout's with the same key. A finished run's folder without
     its round samples still resumes (to evaluate), one with rounds left does not."""
     hcfg = heuristic.make_heuristic(env)
     teacher = lambda s, obs, key: heuristic.act(hcfg, s, obs)  # noqa: E731
@@ -234,11 +234,10 @@ def test_chunked_evaluation_equals_the_stepped_rollout_and_a_finished_run_needs_
     key = jax.random.PRNGKey(5)
     for beta in (1.0, 0.0):
         *_, want = ds.run_round(rollout, params, tstate, beta, 12, key)
-        got = ds.run_episodes(rollout, params, tstate, beta, 12, key, chunk=5)
+        got = ds.run_episodes(rollout, params, tstate, beta, 12, key, check_every=5)
         assert want.keys() == got.keys()
         for k in want:
             np.testing.assert_array_equal(got[k], want[k], err_msg=k)
-    assert ds.eval_chunk(2000) == 50 and ds.eval_chunk(37) == 37 and ds.eval_chunk(1009) == 64
 
     cfg = dataclasses.replace(ds.DistillConfig(student=SMALL), rounds=1, envs=2, steps=4, epochs=1,
                               batch_size=4, eval_envs=2)  # fmt: skip
