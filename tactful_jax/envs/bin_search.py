@@ -121,8 +121,8 @@ class TaskConfig:
     pairs in one fused reduction (no loops; memory O(N M) on the CPU); "auto": 512 on accelerators,
     256 on the CPU (the backend at env construction). Not None on the GPU: inside the task step
     XLA's compile of the fused reductions did not finish in 180 s at 4096 scenes (H200, jax 0.11),
-    the tiled scoring compiles in 7 s (`benchmarks/task_compile.py`); task step / physics alone
-    was 1.50 with tiles of 256 and 1.45 with 512 there."""
+    the tiled scoring compiles in 5-7 s (`benchmarks/task_compile.py`); task step / physics alone
+    is 1.14 with tiles of 512 there (1024-8192 scenes, 512 stored points)."""
     recon_every: int = 1
     """Recompute the reconstruction's Chamfer every n steps (kept in between). Under `vmap` the
     `lax.cond` becomes a select and both branches run, so this saves time only unbatched."""
