@@ -291,9 +291,9 @@ def _resume(run_dir: Path, config: DistillConfig, params):
     log = run_dir / "history.json"
     if done == config.rounds and log.is_file():  # nothing left to train: the samples are not needed
         history = json.loads(log.read_text())
-        if len(history) != done:
+        if len(history) < done:  # more is a round logged, then cut off before its student was saved
             raise ValueError(f"{log} logs {len(history)} rounds, its checkpoint {done}")
-        return done, state["params"], [], [], history
+        return done, state["params"], [], [], history[:done]
     files = [run_dir / "rounds" / f"{r:03d}.npz" for r in range(done)]
     missing = [f.name for f in files if not f.is_file()]
     if missing:
