@@ -250,6 +250,9 @@ def test_evaluation_equals_the_recording_rollout_and_a_finished_run_needs_no_sam
     assert history2 == history and notes == [{"resumed_after_round": 0, "samples": history[0]["samples"]}]
     for a, b in zip(jax.tree.leaves(params2), jax.tree.leaves(trained), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # A round logged but cut off before its student was saved: the log's first rounds serve.
+    (tmp_path / "history.json").write_text(json.dumps(history + [dict(history[0], round=1)]))
+    assert ds.distill(env, teacher, tstate, cfg, lambda r: None, tmp_path)[2] == history
     with pytest.raises(ValueError, match=r"lacks rounds/000.npz \(further rounds train on them\)"):
         ds.distill(env, teacher, tstate, dataclasses.replace(cfg, rounds=2), lambda r: None, tmp_path)
 
