@@ -50,6 +50,14 @@ for what in "$@"; do
         mkdir -p "$OUT/distill_run"; (cd $R && cp -r checkpoint student experiment.json history.json distill_metrics.jsonl \
           distill_eval_parts distill_eval.json "$OUT/distill_run/" 2>/dev/null)
         cp $R/distill_metrics.jsonl $R/distill_eval_parts/*.json "$OUT/" 2>/dev/null ;;
+    # MuJoCo Warp's physics step next to MJX-JAX's, same machine (parts: benchmarks/gpu_warp_parts.sh)
+    warp) cat /tmp/warp/part-00 .warp/b/part-01 > /tmp/warp.tar.xz || exit 1
+        [ "$(sha256sum /tmp/warp.tar.xz | cut -d' ' -f1)" = "$(cat .warp/b/sha256)" ] || { echo "warp parts differ" >&2; exit 1; }
+        xz -dc /tmp/warp.tar.xz | tar -C /tmp/site -xf - || exit 1
+        timeout ${WARP_S:-360} python3 benchmarks/scene_speed.py --batch ${WARP_BATCHES:-4096} --repeats 10 --impl warp \
+          --out "$OUT/scene_speed.jsonl"
+        timeout 150 python3 benchmarks/scene_speed.py --batch ${WARP_BATCHES:-4096} --repeats 10 --skip-control \
+          --out "$OUT/scene_speed.jsonl" ;;
     taxel) timeout 80 python3 benchmarks/taxel_speed.py --batch 4096 --out "$OUT/taxel_speed.jsonl" ;;
   esac
 done

@@ -6,8 +6,13 @@ With --stages, physics_stage_ms (`stage`: collision, make_constraint, solve, and
 each jitted alone and batched on the same states (after 20 control steps pressing down), to show
 where a physics step's time goes.
 
+With --impl warp, the physics step alone under MJX's Warp implementation (MuJoCo Warp; needs
+warp-lang and mujoco-warp, which the project does not install: `benchmarks/gpu_warp_parts.sh`),
+from the same reset states (`impl: "warp"` on its rows; the task still steps MJX-JAX).
+
   python benchmarks/scene_speed.py --batch 16                 # CPU target: batch 16
   python benchmarks/scene_speed.py --batch 1024 4096 8192     # GPU
+  python benchmarks/scene_speed.py --batch 4096 --impl warp   # GPU, MuJoCo Warp
 """
 
 from __future__ import annotations
@@ -39,7 +44,10 @@ def main() -> None:
     ap.add_argument("--max-hull-vertices", type=int, default=None, help="cap object collision hulls (SceneConfig)")
     ap.add_argument("--skip-control", action="store_true", help="time the physics step only")
     ap.add_argument("--stages", action="store_true", help="also time collision, constraints and solver alone")
+    ap.add_argument("--impl", choices=("jax", "warp"), default="jax", help="MJX implementation of the physics step")
     args = ap.parse_args()
+    if args.impl == "warp" and args.stages:
+        raise SystemExit("--stages times MJX-JAX's stages; not with --impl warp")
     overrides = {
         k: v
         for k, v in dict(
@@ -63,6 +71,9 @@ def main() -> None:
     control = jax.jit(jax.vmap(lambda s, a: sim.step(scene, s, a)))
     for b in args.batch:
         states = reset(jax.random.split(jax.random.PRNGKey(0), b))
+        if args.impl == "warp":
+            warp_physics(scene, states.data, b, args, common)
+            continue
         compile_s, step_s, _ = timed(physics, states.data, repeats=args.repeats)
         if on_cpu:
             emit("scene_speed", "cpu_batched_compile_s", round(compile_s, 2), "s", args.out, batch=b, **common)
@@ -82,6 +93,28 @@ def main() -> None:
         if not on_cpu:
             emit("scene_speed", "gpu_memory_gb", round(peak_memory_gb() or float("nan"), 3), "GiB", args.out,
                  batch=b, **common)  # fmt: skip
+
+
+def warp_physics(scene, data, b: int, args, common) -> None:
+    """physics_steps_per_s of mjx.step under the Warp implementation, from the reset states `data`
+    (MJX-JAX, batched): their qpos, qvel, ctrl and mocap poses copied into Warp data with room for
+    `max_contact_points` contacts a scene (4 constraint rows each, pyramidal cone) plus 64 rows."""
+    m = scene.mj_model
+    model = mjx.put_model(m, impl="warp")
+    k = scene.config.max_contact_points
+    blank = mjx.make_data(m, impl="warp", naconmax=b * k, njmax=4 * k + 64)
+    fields = ("qpos", "qvel", "ctrl", "mocap_pos", "mocap_quat")
+    wdata = jax.jit(jax.vmap(lambda *x: blank.replace(**dict(zip(fields, x, strict=True)))))(
+        *(getattr(data, f) for f in fields)
+    )
+    physics = jax.jit(jax.vmap(lambda d: mjx.step(model, d)))
+    compile_s, step_s, out = timed(physics, wdata, repeats=args.repeats)
+    assert bool(jnp.isfinite(out.qpos).all()), "non-finite state"
+    emit("scene_speed", "physics_steps_per_s", round(b / step_s), "steps/s", args.out, batch=b, method="mjx.step",
+         impl="warp", first_call_s=round(compile_s, 2), naconmax=b * k, njmax=4 * k + 64, **common)  # fmt: skip
+    if jax.devices()[0].platform != "cpu":
+        emit("scene_speed", "gpu_memory_gb", round(peak_memory_gb() or float("nan"), 3), "GiB", args.out, batch=b,
+             impl="warp", **common)  # fmt: skip
 
 
 def stage_ms(scene, states, b, args, common) -> None:
