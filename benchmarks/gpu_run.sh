@@ -48,8 +48,7 @@ for what in "$@"; do
         JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache timeout ${DISTILL_S:-560} python3 benchmarks/distill_quality.py --teacher heuristic --config experiment_paper \
         --distill-config distill --distill-set "${DISTILL_SET:-}" --run $R --out "$OUT/distill_quality.jsonl"
         mkdir -p "$OUT/distill_run"; (cd $R && cp -r checkpoint student experiment.json history.json distill_metrics.jsonl \
-          distill_eval_parts distill_eval.json "$OUT/distill_run/" 2>/dev/null)
-        cp $R/distill_metrics.jsonl $R/distill_eval_parts/*.json "$OUT/" 2>/dev/null ;;
+          distill_eval_parts distill_eval.json "$OUT/distill_run/" 2>/dev/null) ;;
     # MuJoCo Warp's physics step next to MJX-JAX's, same machine (parts: benchmarks/gpu_warp_parts.sh)
     warp) cat /tmp/warp/part-00 .warp/b/part-01 > /tmp/warp.tar.xz || exit 1
         [ "$(sha256sum /tmp/warp.tar.xz | cut -d' ' -f1)" = "$(cat .warp/b/sha256)" ] || { echo "warp parts differ" >&2; exit 1; }

@@ -226,19 +226,23 @@ def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, la
     return Rollout(jax.jit(init), step)
 
 
-def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, key: jax.Array):
-    """(inputs [N, input], labels [N, 12], final metrics {name: [B]}) of one round."""
+def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, key: jax.Array,
+              record: bool = True):  # fmt: skip
+    """(inputs [N, input], labels [N, 12], final metrics {name: [B]}) of one round. With
+    record=False (evaluation) inputs and labels are None and stay on the device."""
     k_init, k_run = jax.random.split(key)
     carry = rollout.init(k_init, teacher_state, beta)
     xs, ys = [], []
     for k in jax.random.split(k_run, steps):
         carry, rec = rollout.step(params, carry, k)
-        active = np.asarray(rec["active"])
-        xs.append(np.asarray(rec["x"])[active])
-        ys.append(np.asarray(rec["label"])[active])
+        if record:
+            active = np.asarray(rec["active"])
+            xs.append(np.asarray(rec["x"])[active])
+            ys.append(np.asarray(rec["label"])[active])
         if bool(np.all(np.asarray(carry[5]))):
             break
-    return np.concatenate(xs), np.concatenate(ys), {k: np.asarray(v) for k, v in carry[0].metrics.items()}
+    metrics = {k: np.asarray(v) for k, v in carry[0].metrics.items()}
+    return (np.concatenate(xs), np.concatenate(ys), metrics) if record else (None, None, metrics)
 
 
 def fit(params, x: np.ndarray, y: np.ndarray, config: DistillConfig, key: jax.Array):
@@ -357,26 +361,10 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
     return student, params, history
 
 
-def run_episodes(rollout: Rollout, params, teacher_state, beta: float, steps: int, key: jax.Array,
-                 check_every: int = 1) -> dict:  # fmt: skip
-    """Final metrics {name: [B]} of `steps` control steps, as `run_round` with the same key gives,
-    without bringing anything else to the host; it stops at the first multiple of `check_every`
-    steps where every scene has finished (a finished scene holds its state). Checking less often
-    queues steps without waiting: on the CPU (smoke, 16 scenes) every 50 steps was slower, not
-    faster (47-50 vs 38-45 ms a step); not measured on a GPU."""
-    k_init, k_run = jax.random.split(key)
-    carry = rollout.init(k_init, teacher_state, beta)
-    for i, k in enumerate(jax.random.split(k_run, steps)):
-        carry, _ = rollout.step(params, carry, k)
-        if (i + 1) % check_every == 0 and bool(np.all(np.asarray(carry[5]))):
-            break
-    return {k: np.asarray(v) for k, v in carry[0].metrics.items()}
-
-
 def evaluate(rollout: Rollout, params, teacher_state, steps: int, key, drive_teacher: bool) -> dict:
     """Success and Chamfer of the student (or the teacher) on the episodes of `rollout`
     (`make_rollout`; one compile serves both, on the same scenes for the same key)."""
-    m = run_episodes(rollout, params, teacher_state, 1.0 if drive_teacher else 0.0, steps, key)
+    _, _, m = run_round(rollout, params, teacher_state, 1.0 if drive_teacher else 0.0, steps, key, record=False)
     ch = m["chamfer_m"]
     got = ch >= 0
     return {"success_rate": float(m["success"].mean()), "chamfer_m": float(ch[got].mean()) if got.any() else None,
@@ -429,4 +417,4 @@ def export(path, env: BinSearchEnv, student: Student, params, provenance: dict |
 
 
 __all__ = ["DistillConfig", "Rollout", "Student", "StudentConfig", "apply", "cloud_features", "distill", "evaluate",
-           "export", "hardware_frame", "init_params", "make_student", "run_episodes"]  # fmt: skip
+           "export", "hardware_frame", "init_params", "make_student", "run_round"]  # fmt: skip

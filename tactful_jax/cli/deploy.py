@@ -42,8 +42,9 @@ def compare(exp, student, params, teacher, tstate, dcfg, seed: int = 7, parts: P
                 tag["rounds"] = dcfg.rounds
             name = f"sensor_randomisation_{str(randomised).lower()}_{who}.json"
             part = parts / name if parts is not None else None
-            if part is not None and part.is_file() and json.loads(part.read_text())["for"] == tag:
-                res[who] = json.loads(part.read_text())["row"]
+            kept = json.loads(part.read_text()) if part is not None and part.is_file() else None
+            if kept is not None and kept["for"] == tag:
+                res[who] = kept["row"]
                 continue
             if rollout is None:
                 env = _env(exp, {"randomize_sensor": randomised})

@@ -223,8 +223,8 @@ def test_dagger_fits_the_teacher_exports_and_resumes_exactly(env, tmp_path):
 
 
 def test_evaluation_equals_the_recording_rollout_and_a_finished_run_needs_no_samples(env, student, tmp_path):
-    """`evaluate` keeps only the final metrics, looking for the episodes' end every few steps:
-    they equal the recording rollout's with the same key. A finished run's folder without
+    """Evaluation's rollout (record=False) brings back only the final metrics: they equal the
+    recording rollout's with the same key. A finished run's folder without
     its round samples still resumes (to evaluate), one with rounds left does not."""
     hcfg = heuristic.make_heuristic(env)
     teacher = lambda s, obs, key: heuristic.act(hcfg, s, obs)  # noqa: E731
@@ -234,7 +234,7 @@ def test_evaluation_equals_the_recording_rollout_and_a_finished_run_needs_no_sam
     key = jax.random.PRNGKey(5)
     for beta in (1.0, 0.0):
         *_, want = ds.run_round(rollout, params, tstate, beta, 12, key)
-        got = ds.run_episodes(rollout, params, tstate, beta, 12, key, check_every=5)
+        _, _, got = ds.run_round(rollout, params, tstate, beta, 12, key, record=False)
         assert want.keys() == got.keys()
         for k in want:
             np.testing.assert_array_equal(got[k], want[k], err_msg=k)
@@ -276,9 +276,12 @@ def test_distill_cli_reuses_kept_evaluations_and_refuses_another_experiment(tmp_
     with monkeypatch.context() as m:  # undone before the CLI below, which builds a real env
         m.setattr(learn, "_env", lambda exp, over: SimpleNamespace(config=SimpleNamespace(horizon=9), **over))
         m.setattr(ds, "make_rollout", lambda env, *a: env.randomize_sensor)
-        m.setattr(ds, "evaluate", lambda rollout, p, ts, steps, key, drive_teacher: evaluated.append(
-            (rollout, "teacher" if drive_teacher else "student")) or {"success_rate": 0.5 if drive_teacher else 0.25,
-                                                                       "chamfer_m": 0.01, "episodes": 3})  # fmt: skip
+
+        def evaluate(rollout, params, tstate, steps, key, drive_teacher):  # rollout: the randomisation
+            evaluated.append((rollout, "teacher" if drive_teacher else "student"))
+            return {"success_rate": 0.5 if drive_teacher else 0.25, "chamfer_m": 0.01, "episodes": 3}
+
+        m.setattr(ds, "evaluate", evaluate)
         rows = deploy.compare(None, None, None, None, None, dcfg, parts=parts)
         assert evaluated == [(False, "teacher"), (False, "student"), (True, "teacher"), (True, "student")]
         names = [f"sensor_randomisation_{r}_{w}.json" for r in ("false", "true") for w in ("student", "teacher")]
