@@ -50,8 +50,8 @@ for what in "$@"; do
         mkdir -p "$OUT/distill_run"; (cd $R && cp -r checkpoint student experiment.json history.json distill_metrics.jsonl \
           distill_eval_parts distill_eval.json "$OUT/distill_run/" 2>/dev/null) ;;
     # MuJoCo Warp's physics step next to MJX-JAX's, same machine (parts: benchmarks/gpu_warp_parts.sh)
-    warp) cat /tmp/warp/part-00 .warp/b/part-01 > /tmp/warp.tar.xz || exit 1
-        [ "$(sha256sum /tmp/warp.tar.xz | cut -d' ' -f1)" = "$(cat .warp/b/sha256)" ] || { echo "warp parts differ" >&2; exit 1; }
+    warp) cat /tmp/warp/part-00 /tmp/warp/part-01 /tmp/warp/part-02 > /tmp/warp.tar.xz || exit 1
+        [ "$(sha256sum /tmp/warp.tar.xz | cut -d' ' -f1)" = "$(cat .warp/sha256)" ] || { echo "warp parts differ" >&2; exit 1; }
         xz -dc /tmp/warp.tar.xz | tar -C /tmp/site -xf - || exit 1
         timeout ${WARP_S:-360} python3 benchmarks/scene_speed.py --batch ${WARP_BATCHES:-4096} --repeats 10 --impl warp \
           --out "$OUT/scene_speed.jsonl"

@@ -1,11 +1,12 @@
 #!/usr/bin/env bash
-# MuJoCo Warp for the device, in two carry-sized parts: warp-lang's wheel is 150 MB (warp.so alone
-# 288 MB), over the 64 MiB one device call carries. Writes .warp/a/part-00 and .warp/b/part-01, an
-# xz tarball of warp-lang (less warp-clang.so, its CPU compiler, which warp loads only if present,
-# and its examples) and mujoco-warp, split in two. On the device (see `gpu_run.sh warp`):
-#   call 1, carry [".warp/a"]:          mkdir -p /tmp/warp && cp .warp/a/part-00 /tmp/warp/
-#   call 2, carry [".warp/b", ".whl"]:  TACTFUL_COMMIT=<sha> bash benchmarks/gpu_run.sh warp
-# on the same warm machine (call 2 within its idle time), as /tmp/warp does not outlive it.
+# MuJoCo Warp for the device, in carry-sized parts: warp-lang's wheel is 150 MB (warp.so alone
+# 288 MB), and one device call carries 64 MiB with the tracked tree (~34 MiB) in it. Writes an xz
+# tarball of warp-lang (less warp-clang.so, its CPU compiler, which warp loads only if present,
+# and its examples) and mujoco-warp, split in three: .warp/p0/part-00, .warp/p1/part-01,
+# .warp/p2/part-02 (~27 MB each), and .warp/sha256. On the device, one warm machine, each call
+# within the last one's idle time (/tmp/warp does not outlive the machine):
+#   calls 1-3, carry [".warp/pN"]:        mkdir -p /tmp/warp && cp .warp/pN/part-* /tmp/warp/
+#   call 4, carry [".whl", ".warp/sha256"]: TACTFUL_COMMIT=<sha> bash benchmarks/gpu_run.sh warp
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-.venv/bin/python}
@@ -15,9 +16,9 @@ t=$(mktemp -d)
 "$PY" -m pip install -q --no-deps --no-compile --target "$t/site" "$t"/*.whl
 rm -rf "$t/site/warp/bin/warp-clang.so" "$t/site/warp/examples" "$t/site/bin"
 tar -C "$t/site" -cf - . | xz -9 -T2 > "$t/warp.tar.xz"
-split -n 2 -d "$t/warp.tar.xz" "$t/part-"
-rm -rf .warp && mkdir -p .warp/a .warp/b
-mv "$t/part-00" .warp/a/ && mv "$t/part-01" .warp/b/
-sha256sum "$t/warp.tar.xz" | cut -d' ' -f1 > .warp/b/sha256
+split -n 3 -d "$t/warp.tar.xz" "$t/part-"
+rm -rf .warp && mkdir -p .warp/p0 .warp/p1 .warp/p2
+for i in 0 1 2; do mv "$t/part-0$i" .warp/p$i/; done
+sha256sum "$t/warp.tar.xz" | cut -d' ' -f1 > .warp/sha256
 rm -rf "$t"
-du -b .warp/a/part-00 .warp/b/part-01
+du -b .warp/p*/part-*
