@@ -112,6 +112,14 @@ def warp_physics(scene, data, b: int, args, common) -> None:
     assert bool(jnp.isfinite(out.qpos).all()), "non-finite state"
     emit("scene_speed", "physics_steps_per_s", round(b / step_s), "steps/s", args.out, batch=b, method="mjx.step",
          impl="warp", first_call_s=round(compile_s, 2), naconmax=b * k, njmax=4 * k + 64, **common)  # fmt: skip
+    # one control step's substeps in one jitted loop: the loop's buffers stay put between steps
+    n = scene.config.substeps
+    loop = jax.jit(jax.vmap(lambda d: jax.lax.fori_loop(0, n, lambda _, x: mjx.step(model, x), d)))
+    compile_s, loop_s, out = timed(loop, wdata, repeats=args.repeats)
+    assert bool(jnp.isfinite(out.qpos).all()), "non-finite state"
+    emit("scene_speed", "physics_steps_per_s", round(b * n / loop_s), "steps/s", args.out, batch=b,
+         method=f"mjx.step x{n} fori_loop", impl="warp", first_call_s=round(compile_s, 2), naconmax=b * k,
+         njmax=4 * k + 64, **common)  # fmt: skip
     if jax.devices()[0].platform != "cpu":
         emit("scene_speed", "gpu_memory_gb", round(peak_memory_gb() or float("nan"), 3), "GiB", args.out, batch=b,
              impl="warp", **common)  # fmt: skip
