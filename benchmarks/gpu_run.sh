@@ -42,13 +42,14 @@ for what in "$@"; do
         --batch 4096 --out "$OUT/step_profile.jsonl"; done ;;
     # the run folder and the cache stay on a warm machine: the same call again resumes after the last
     # round and evaluation kept (tactful distill), so the job may span several calls. Once its rounds
-    # are done, the folder's small part (no round samples) comes back as $OUT/distill_run: put it at
-    # runs/distill_gpu and carry that, and a fresh machine goes on with the evaluations left
-    distill) R=/tmp/distill_run; [ -d $R ] || [ ! -d runs/distill_gpu ] || cp -r runs/distill_gpu $R
+    # are done, the folder's small part (no round samples) comes back as $OUT/distill_run.tar (one
+    # file: a call returns at most 8, two folders deep): put it at runs/distill_gpu.tar and carry
+    # that, and a fresh machine goes on with the evaluations left
+    distill) R=/tmp/distill_run; [ -d $R ] || [ ! -f runs/distill_gpu.tar ] || { mkdir -p $R && tar -C $R -xf runs/distill_gpu.tar; }
         JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache timeout ${DISTILL_S:-560} python3 benchmarks/distill_quality.py --teacher heuristic --config experiment_paper \
         --distill-config distill --distill-set "${DISTILL_SET:-}" --run $R --out "$OUT/distill_quality.jsonl"
-        mkdir -p "$OUT/distill_run"; (cd $R && cp -r checkpoint student experiment.json history.json distill_metrics.jsonl \
-          distill_eval_parts distill_eval.json "$OUT/distill_run/" 2>/dev/null) ;;
+        (cd $R && tar -cf "$OUT/distill_run.tar" $(ls -d checkpoint student experiment.json history.json \
+          distill_metrics.jsonl distill_eval_parts distill_eval.json 2>/dev/null)) ;;
     # MuJoCo Warp's physics step next to MJX-JAX's, same machine (parts: benchmarks/gpu_warp_parts.sh)
     warp) cat /tmp/warp/part-00 /tmp/warp/part-01 /tmp/warp/part-02 > /tmp/warp.tar.xz || exit 1
         [ "$(sha256sum /tmp/warp.tar.xz | cut -d' ' -f1)" = "$(cat .warp/sha256)" ] || { echo "warp parts differ" >&2; exit 1; }
