@@ -233,16 +233,29 @@ def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, 
     k_init, k_run = jax.random.split(key)
     carry = rollout.init(k_init, teacher_state, beta)
     xs, ys = [], []
-    for k in jax.random.split(k_run, steps):
+    for i, k in enumerate(jax.random.split(k_run, steps)):
         carry, rec = rollout.step(params, carry, k)
         if record:
             active = np.asarray(rec["active"])
             xs.append(np.asarray(rec["x"])[active])
             ys.append(np.asarray(rec["label"])[active])
+            _check_finite(xs[-1], ys[-1], i)
         if bool(np.all(np.asarray(carry[5]))):
             break
     metrics = {k: np.asarray(v) for k, v in carry[0].metrics.items()}
     return (np.concatenate(xs), np.concatenate(ys), metrics) if record else (None, None, metrics)
+
+
+def _check_finite(x: np.ndarray, y: np.ndarray, step: int) -> None:
+    """A non-finite sample would make every later student NaN: refuse it, naming where it is."""
+    bad_x, bad_y = ~np.isfinite(x), ~np.isfinite(y)
+    if bad_x.any() or bad_y.any():
+        cols = np.nonzero(bad_x.any(0))[0]
+        raise FloatingPointError(
+            f"non-finite DAgger sample at rollout step {step}: {int(bad_x.any(1).sum())} of {len(x)} inputs "
+            f"(columns {cols[:12].tolist()}{' ...' if len(cols) > 12 else ''} of {x.shape[1]}), "
+            f"{int(bad_y.any(1).sum())} teacher labels"
+        )
 
 
 def fit(params, x: np.ndarray, y: np.ndarray, config: DistillConfig, key: jax.Array):
@@ -265,6 +278,8 @@ def fit(params, x: np.ndarray, y: np.ndarray, config: DistillConfig, key: jax.Ar
             idx = perm[i * bs : (i + 1) * bs]
             params, opt_state, loss = update(params, opt_state, jnp.asarray(x[idx]), jnp.asarray(y[idx]))
             losses.append(float(loss))
+            if not np.isfinite(losses[-1]):
+                raise FloatingPointError(f"student fit diverged: loss {losses[-1]} at batch {i} of {n // bs}")
     return params, float(np.mean(losses))
 
 

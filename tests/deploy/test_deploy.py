@@ -309,3 +309,22 @@ def test_distill_cli_reuses_kept_evaluations_and_refuses_another_experiment(tmp_
     argv = ["distill", "--teacher", "heuristic", "--config", "experiment_smoke", "--out", str(run), "--cache-dir", ""]
     assert main(argv) == 2
     assert "holds a distillation from another teacher or experiment ('runs/exp/ppo')" in capsys.readouterr().err
+
+
+def test_non_finite_samples_and_a_diverging_fit_are_refused(student):
+    """A NaN input or label, or a fit whose loss stops being finite, would make every later
+    student NaN (a GPU run trained five rounds on NaN): each is an error naming where it is."""
+    x = np.zeros((5, student.input_size), np.float32)
+    y = np.zeros((5, 12), np.float32)
+    ds._check_finite(x, y, 0)  # finite: accepted
+    x[3, 7] = np.nan
+    with pytest.raises(FloatingPointError, match=r"step 4: 1 of 5 inputs \(columns \[7\]"):
+        ds._check_finite(x, y, 4)
+    y[1, 0] = np.inf
+    with pytest.raises(FloatingPointError, match="1 teacher labels"):
+        ds._check_finite(np.zeros_like(x), y, 2)
+    cfg = dataclasses.replace(ds.DistillConfig(student=SMALL), epochs=1, batch_size=4)
+    params = ds.init_params(student, jax.random.PRNGKey(0))
+    huge = np.full((8, student.input_size), 3e38, np.float32)  # finite, but the first layer overflows
+    with pytest.raises(FloatingPointError, match="fit diverged: loss nan at batch 0 of 2"):
+        ds.fit(params, huge, np.zeros((8, 12), np.float32), cfg, jax.random.PRNGKey(1))
