@@ -184,6 +184,7 @@ class Rollout(NamedTuple):
 
     init: Callable  # (key, teacher_state, beta) -> carry
     step: Callable  # (params, carry, key) -> (carry, record)
+    frame_size: int  # an input is `frames` frames of this size, oldest first
 
 
 def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, latency: bool) -> Rollout:
@@ -223,7 +224,7 @@ def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, la
         record = {"x": x, "label": jnp.clip(a_teacher, -1.0, 1.0), "active": ~finished}
         return (nxt, tstate, ring, delay, drive, finished | (nxt.done > 0)), record
 
-    return Rollout(jax.jit(init), step)
+    return Rollout(jax.jit(init), step, student.frame_size)
 
 
 def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, key: jax.Array,
@@ -239,22 +240,25 @@ def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, 
             active = np.asarray(rec["active"])
             xs.append(np.asarray(rec["x"])[active])
             ys.append(np.asarray(rec["label"])[active])
-            _check_finite(xs[-1], ys[-1], i)
+            _check_finite(xs[-1], ys[-1], i, rollout.frame_size)
         if bool(np.all(np.asarray(carry[5]))):
             break
     metrics = {k: np.asarray(v) for k, v in carry[0].metrics.items()}
     return (np.concatenate(xs), np.concatenate(ys), metrics) if record else (None, None, metrics)
 
 
-def _check_finite(x: np.ndarray, y: np.ndarray, step: int) -> None:
-    """A non-finite sample would make every later student NaN: refuse it, naming where it is."""
+def _check_finite(x: np.ndarray, y: np.ndarray, step: int, frame_size: int) -> None:
+    """A non-finite sample would make every later student NaN: refuse it, naming where it is
+    (which parts of a frame: proprioception, taxels, cloud features; which action components)."""
     bad_x, bad_y = ~np.isfinite(x), ~np.isfinite(y)
     if bad_x.any() or bad_y.any():
-        cols = np.nonzero(bad_x.any(0))[0]
+        offset = np.nonzero(bad_x.any(0))[0] % frame_size
+        parts = sorted({"proprio" if o < np_student.PROPRIO_SIZE else "taxels" if o < HARDWARE_OBS else "cloud"
+                        for o in offset.tolist()})  # fmt: skip
         raise FloatingPointError(
             f"non-finite DAgger sample at rollout step {step}: {int(bad_x.any(1).sum())} of {len(x)} inputs "
-            f"(columns {cols[:12].tolist()}{' ...' if len(cols) > 12 else ''} of {x.shape[1]}), "
-            f"{int(bad_y.any(1).sum())} teacher labels"
+            f"(frame columns {np.unique(offset)[:12].tolist()}: {', '.join(parts) or 'none'}), "
+            f"{int(bad_y.any(1).sum())} teacher labels (components {np.nonzero(bad_y.any(0))[0].tolist()})"
         )
 
 

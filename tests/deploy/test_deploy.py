@@ -316,13 +316,15 @@ def test_non_finite_samples_and_a_diverging_fit_are_refused(student):
     student NaN (a GPU run trained five rounds on NaN): each is an error naming where it is."""
     x = np.zeros((5, student.input_size), np.float32)
     y = np.zeros((5, 12), np.float32)
-    ds._check_finite(x, y, 0)  # finite: accepted
-    x[3, 7] = np.nan
-    with pytest.raises(FloatingPointError, match=r"step 4: 1 of 5 inputs \(columns \[7\]"):
-        ds._check_finite(x, y, 4)
-    y[1, 0] = np.inf
-    with pytest.raises(FloatingPointError, match="1 teacher labels"):
-        ds._check_finite(np.zeros_like(x), y, 2)
+    fs = student.frame_size
+    ds._check_finite(x, y, 0, fs)  # finite: accepted
+    x[3, 7] = x[1, fs + 7] = x[1, fs + ds.HARDWARE_OBS] = np.nan  # proprio in two frames, a cloud feature
+    want = r"step 4: 2 of 5 inputs \(frame columns \[7, 1083\]: cloud, proprio\)"
+    with pytest.raises(FloatingPointError, match=want):
+        ds._check_finite(x, y, 4, fs)
+    y[1, 10] = np.inf
+    with pytest.raises(FloatingPointError, match=r"none\), 1 teacher labels \(components \[10\]\)"):
+        ds._check_finite(np.zeros_like(x), y, 2, fs)
     cfg = dataclasses.replace(ds.DistillConfig(student=SMALL), epochs=1, batch_size=4)
     params = ds.init_params(student, jax.random.PRNGKey(0))
     huge = np.full((8, student.input_size), 3e38, np.float32)  # finite, but the first layer overflows
