@@ -240,25 +240,30 @@ def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, 
             active = np.asarray(rec["active"])
             xs.append(np.asarray(rec["x"])[active])
             ys.append(np.asarray(rec["label"])[active])
-            _check_finite(xs[-1], ys[-1], i, rollout.frame_size)
+            _check_finite(xs[-1], ys[-1], i, rollout.frame_size, np.nonzero(active)[0], np.asarray(carry[4])[active])
         if bool(np.all(np.asarray(carry[5]))):
             break
     metrics = {k: np.asarray(v) for k, v in carry[0].metrics.items()}
     return (np.concatenate(xs), np.concatenate(ys), metrics) if record else (None, None, metrics)
 
 
-def _check_finite(x: np.ndarray, y: np.ndarray, step: int, frame_size: int) -> None:
+def _check_finite(x: np.ndarray, y: np.ndarray, step: int, frame_size: int, scenes=None, teacher_drives=None) -> None:
     """A non-finite sample would make every later student NaN: refuse it, naming where it is
-    (which parts of a frame: proprioception, taxels, cloud features; which action components)."""
+    (which parts of a frame: proprioception, taxels, cloud features; which action components;
+    with `scenes` and `teacher_drives` for the rows, which scenes and who drove them)."""
     bad_x, bad_y = ~np.isfinite(x), ~np.isfinite(y)
     if bad_x.any() or bad_y.any():
+        rows = bad_x.any(1) | bad_y.any(1)
+        where = "" if scenes is None else (
+            f"; scenes {scenes[rows][:12].tolist()}, {int(np.sum(teacher_drives[rows]))} of them driven by the teacher"
+        )  # fmt: skip
         offset = np.nonzero(bad_x.any(0))[0] % frame_size
         parts = sorted({"proprio" if o < np_student.PROPRIO_SIZE else "taxels" if o < HARDWARE_OBS else "cloud"
                         for o in offset.tolist()})  # fmt: skip
         raise FloatingPointError(
             f"non-finite DAgger sample at rollout step {step}: {int(bad_x.any(1).sum())} of {len(x)} inputs "
             f"(frame columns {np.unique(offset)[:12].tolist()}: {', '.join(parts) or 'none'}), "
-            f"{int(bad_y.any(1).sum())} teacher labels (components {np.nonzero(bad_y.any(0))[0].tolist()})"
+            f"{int(bad_y.any(1).sum())} teacher labels (components {np.nonzero(bad_y.any(0))[0].tolist()}){where}"
         )
 
 
