@@ -240,18 +240,26 @@ def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, 
             active = np.asarray(rec["active"])
             xs.append(np.asarray(rec["x"])[active])
             ys.append(np.asarray(rec["label"])[active])
-            _check_finite(xs[-1], ys[-1], i, rollout.frame_size, np.nonzero(active)[0], np.asarray(carry[4])[active])
+            _check_samples(xs[-1], ys[-1], i, rollout.frame_size, np.nonzero(active)[0], np.asarray(carry[4])[active])
         if bool(np.all(np.asarray(carry[5]))):
             break
     metrics = {k: np.asarray(v) for k, v in carry[0].metrics.items()}
     return (np.concatenate(xs), np.concatenate(ys), metrics) if record else (None, None, metrics)
 
 
-def _check_finite(x: np.ndarray, y: np.ndarray, step: int, frame_size: int, scenes=None, teacher_drives=None) -> None:
-    """A non-finite sample would make every later student NaN: refuse it, naming where it is
-    (which parts of a frame: proprioception, taxels, cloud features; which action components;
-    with `scenes` and `teacher_drives` for the rows, which scenes and who drove them)."""
-    bad_x, bad_y = ~np.isfinite(x), ~np.isfinite(y)
+INPUT_BOUND = 1e3
+"""The student's inputs are normalised to about [-1, 1] (recorded rounds: at most 1.0); one beyond
+this comes from a broken state. A huge finite input is as bad as a NaN: the hidden layers overflow
+to inf and the gradients to NaN while the tanh output, and so the loss, stays finite."""
+
+
+def _check_samples(x: np.ndarray, y: np.ndarray, step: int, frame_size: int, scenes=None, teacher_drives=None) -> None:
+    """A non-finite or out-of-range sample would make every later student NaN: refuse it, naming
+    where it is (which parts of a frame: proprioception, taxels, cloud features; which action
+    components; with `scenes` and `teacher_drives` for the rows, which scenes and who drove them)."""
+    with np.errstate(invalid="ignore"):
+        bad_x = ~(np.abs(x) <= INPUT_BOUND)
+    bad_y = ~np.isfinite(y)
     if bad_x.any() or bad_y.any():
         rows = bad_x.any(1) | bad_y.any(1)
         where = "" if scenes is None else (
@@ -261,7 +269,8 @@ def _check_finite(x: np.ndarray, y: np.ndarray, step: int, frame_size: int, scen
         parts = sorted({"proprio" if o < np_student.PROPRIO_SIZE else "taxels" if o < HARDWARE_OBS else "cloud"
                         for o in offset.tolist()})  # fmt: skip
         raise FloatingPointError(
-            f"non-finite DAgger sample at rollout step {step}: {int(bad_x.any(1).sum())} of {len(x)} inputs "
+            f"non-finite or out-of-range (|x| > {INPUT_BOUND:g}) DAgger sample at rollout step {step}: "
+            f"{int(bad_x.any(1).sum())} of {len(x)} inputs "
             f"(frame columns {np.unique(offset)[:12].tolist()}: {', '.join(parts) or 'none'}), "
             f"{int(bad_y.any(1).sum())} teacher labels (components {np.nonzero(bad_y.any(0))[0].tolist()}){where}"
         )
@@ -289,6 +298,8 @@ def fit(params, x: np.ndarray, y: np.ndarray, config: DistillConfig, key: jax.Ar
             losses.append(float(loss))
             if not np.isfinite(losses[-1]):
                 raise FloatingPointError(f"student fit diverged: loss {losses[-1]} at batch {i} of {n // bs}")
+    if not all(bool(jnp.all(jnp.isfinite(p))) for p in jax.tree.leaves(params)):  # the last update is not in `losses`
+        raise FloatingPointError("student fit diverged: its last update left non-finite parameters")
     return params, float(np.mean(losses))
 
 

@@ -312,21 +312,33 @@ def test_distill_cli_reuses_kept_evaluations_and_refuses_another_experiment(tmp_
 
 
 def test_non_finite_samples_and_a_diverging_fit_are_refused(student):
-    """A NaN input or label, or a fit whose loss stops being finite, would make every later
-    student NaN (a GPU run trained five rounds on NaN): each is an error naming where it is."""
+    """A NaN or huge input, a NaN label, or a fit whose loss stops being finite would make every
+    later student NaN (a GPU run trained five rounds on NaN): each is an error naming where it is."""
     x = np.zeros((5, student.input_size), np.float32)
     y = np.zeros((5, 12), np.float32)
     fs = student.frame_size
-    ds._check_finite(x, y, 0, fs)  # finite: accepted
+    ds._check_samples(x, y, 0, fs)  # finite: accepted
     x[3, 7] = x[1, fs + 7] = x[1, fs + ds.HARDWARE_OBS] = np.nan  # proprio in two frames, a cloud feature
-    want = r"step 4: 2 of 5 inputs \(frame columns \[7, 1083\]: cloud, proprio\)"
+    want = (
+        r"\(\|x\| > 1000\) DAgger sample at rollout step 4: 2 of 5 inputs \(frame columns \[7, 1083\]: cloud, proprio\)"
+    )
     with pytest.raises(FloatingPointError, match=want):
-        ds._check_finite(x, y, 4, fs)
+        ds._check_samples(x, y, 4, fs)
+    x[:] = 0.0
+    x[2, 5] = 2e3  # finite but far outside the normalised range: refused too
+    with pytest.raises(FloatingPointError, match=r"1 of 5 inputs \(frame columns \[5\]: proprio\)"):
+        ds._check_samples(x, y, 4, fs)
     y[1, 10] = np.inf
     with pytest.raises(FloatingPointError, match=r"none\), 1 teacher labels \(components \[10\]\); scenes \[6\], 0 of"):
-        ds._check_finite(np.zeros_like(x), y, 2, fs, np.array([0, 6, 7, 8, 9]), np.array([1, 0, 1, 1, 1], bool))
+        ds._check_samples(np.zeros_like(x), y, 2, fs, np.array([0, 6, 7, 8, 9]), np.array([1, 0, 1, 1, 1], bool))
     cfg = dataclasses.replace(ds.DistillConfig(student=SMALL), epochs=1, batch_size=4)
     params = ds.init_params(student, jax.random.PRNGKey(0))
     huge = np.full((8, student.input_size), 3e38, np.float32)  # finite, but the first layer overflows
     with pytest.raises(FloatingPointError, match="fit diverged: loss nan at batch 0 of 2"):
         ds.fit(params, huge, np.zeros((8, 12), np.float32), cfg, jax.random.PRNGKey(1))
+    # Positive weights: the hidden layer overflows to +inf, the tanh output saturates at 1, so the
+    # one batch's loss is a finite 1.0 while its gradient (inf x 0) is NaN: only the parameters show it.
+    pos = [{"w": jnp.full_like(p["w"], 1e-3), "b": jnp.zeros_like(p["b"])} for p in params]
+    assert ds.imitation_loss(pos, huge[:4], np.zeros((4, 12), np.float32)) == 1.0
+    with pytest.raises(FloatingPointError, match="last update left non-finite parameters"):
+        ds.fit(pos, huge[:4], np.zeros((4, 12), np.float32), cfg, jax.random.PRNGKey(1))
