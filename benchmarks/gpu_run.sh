@@ -54,7 +54,7 @@ for what in "$@"; do
     warp) cat /tmp/warp/part-00 /tmp/warp/part-01 /tmp/warp/part-02 > /tmp/warp.tar.xz || exit 1
         [ "$(sha256sum /tmp/warp.tar.xz | cut -d' ' -f1)" = "$(cat .warp/sha256)" ] || { echo "warp parts differ" >&2; exit 1; }
         xz -dc /tmp/warp.tar.xz | tar -C /tmp/site -xf - || exit 1
-        timeout ${WARP_S:-360} python3 benchmarks/scene_speed.py --batch ${WARP_BATCHES:-4096} --repeats 10 --impl warp \
+        timeout ${WARP_S:-360} python3 benchmarks/scene_speed.py --batch ${WARP_BATCHES:-4096} --repeats 30 --impl warp \
           --out "$OUT/scene_speed.jsonl"
         timeout 150 python3 benchmarks/scene_speed.py --batch ${WARP_BATCHES:-4096} --repeats 10 --skip-control \
           --out "$OUT/scene_speed.jsonl" ;;
