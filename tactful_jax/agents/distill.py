@@ -233,6 +233,7 @@ def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, 
     record=False (evaluation) inputs and labels are None and stay on the device."""
     k_init, k_run = jax.random.split(key)
     carry = rollout.init(k_init, teacher_state, beta)
+    drive = np.asarray(carry[4]) if record else None  # who drives each scene: fixed for the round
     xs, ys = [], []
     for i, k in enumerate(jax.random.split(k_run, steps)):
         carry, rec = rollout.step(params, carry, k)
@@ -240,7 +241,7 @@ def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, 
             active = np.asarray(rec["active"])
             xs.append(np.asarray(rec["x"])[active])
             ys.append(np.asarray(rec["label"])[active])
-            _check_samples(xs[-1], ys[-1], i, rollout.frame_size, np.nonzero(active)[0], np.asarray(carry[4])[active])
+            _check_samples(xs[-1], ys[-1], i, rollout.frame_size, active, drive)
         if bool(np.all(np.asarray(carry[5]))):
             break
     metrics = {k: np.asarray(v) for k, v in carry[0].metrics.items()}
@@ -253,17 +254,18 @@ this comes from a broken state. A huge finite input is as bad as a NaN: the hidd
 to inf and the gradients to NaN while the tanh output, and so the loss, stays finite."""
 
 
-def _check_samples(x: np.ndarray, y: np.ndarray, step: int, frame_size: int, scenes=None, teacher_drives=None) -> None:
+def _check_samples(x: np.ndarray, y: np.ndarray, step: int, frame_size: int, active=None, drive=None) -> None:
     """A non-finite or out-of-range sample would make every later student NaN: refuse it, naming
     where it is (which parts of a frame: proprioception, taxels, cloud features; which action
-    components; with `scenes` and `teacher_drives` for the rows, which scenes and who drove them)."""
+    components; with the rows' scene mask `active` [B] and `drive` [B], which scenes and who drove them)."""
     with np.errstate(invalid="ignore"):
         bad_x = ~(np.abs(x) <= INPUT_BOUND)
     bad_y = ~np.isfinite(y)
     if bad_x.any() or bad_y.any():
         rows = bad_x.any(1) | bad_y.any(1)
-        where = "" if scenes is None else (
-            f"; scenes {scenes[rows][:12].tolist()}, {int(np.sum(teacher_drives[rows]))} of them driven by the teacher"
+        where = "" if active is None else (
+            f"; scenes {np.nonzero(active)[0][rows][:12].tolist()}, "
+            f"{int(np.sum(drive[active][rows]))} of them driven by the teacher"
         )  # fmt: skip
         offset = np.nonzero(bad_x.any(0))[0] % frame_size
         parts = sorted({"proprio" if o < np_student.PROPRIO_SIZE else "taxels" if o < HARDWARE_OBS else "cloud"

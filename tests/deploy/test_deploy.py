@@ -330,7 +330,8 @@ def test_non_finite_samples_and_a_diverging_fit_are_refused(student):
         ds._check_samples(x, y, 4, fs)
     y[1, 10] = np.inf
     with pytest.raises(FloatingPointError, match=r"none\), 1 teacher labels \(components \[10\]\); scenes \[6\], 0 of"):
-        ds._check_samples(np.zeros_like(x), y, 2, fs, np.array([0, 6, 7, 8, 9]), np.array([1, 0, 1, 1, 1], bool))
+        active = np.isin(np.arange(10), [0, 6, 7, 8, 9])  # the 5 rows are scenes 0, 6, 7, 8, 9
+        ds._check_samples(np.zeros_like(x), y, 2, fs, active, np.arange(10) != 6)
     cfg = dataclasses.replace(ds.DistillConfig(student=SMALL), epochs=1, batch_size=4)
     params = ds.init_params(student, jax.random.PRNGKey(0))
     huge = np.full((8, student.input_size), 3e38, np.float32)  # finite, but the first layer overflows
