@@ -39,14 +39,26 @@ def quat_to_mat(q: jax.Array) -> jax.Array:
 
 
 def mat_to_quat(r: jax.Array) -> jax.Array:
-    """[..., 3, 3] rotation matrix -> [..., 4] unit quaternion with w >= 0 (branch-free)."""
+    """[..., 3, 3] rotation matrix -> [..., 4] unit quaternion with w >= 0 (Shepperd's method).
+
+    Each of the four candidates divides by its own largest component; the one whose component is
+    largest (trace, m00, m11 or m22 biggest) is taken, so near 180 degrees, where w -> 0, the result
+    stays exact (taking each component's sign from the off-diagonals, as a branch-free formula
+    does, gave NaN or flipped signs there: the hand pointing down is such a rotation)."""
     m00, m11, m22 = r[..., 0, 0], r[..., 1, 1], r[..., 2, 2]
-    w = 0.5 * jnp.sqrt(jnp.maximum(1 + m00 + m11 + m22, 0.0))
-    x = 0.5 * jnp.sqrt(jnp.maximum(1 + m00 - m11 - m22, 0.0)) * jnp.sign(r[..., 2, 1] - r[..., 1, 2])
-    y = 0.5 * jnp.sqrt(jnp.maximum(1 - m00 + m11 - m22, 0.0)) * jnp.sign(r[..., 0, 2] - r[..., 2, 0])
-    z = 0.5 * jnp.sqrt(jnp.maximum(1 - m00 - m11 + m22, 0.0)) * jnp.sign(r[..., 1, 0] - r[..., 0, 1])
-    q = jnp.stack([w, x, y, z], -1)
-    return q / jnp.linalg.norm(q, axis=-1, keepdims=True)
+    d21, d02, d10 = r[..., 2, 1] - r[..., 1, 2], r[..., 0, 2] - r[..., 2, 0], r[..., 1, 0] - r[..., 0, 1]
+    s21, s02, s10 = r[..., 2, 1] + r[..., 1, 2], r[..., 0, 2] + r[..., 2, 0], r[..., 1, 0] + r[..., 0, 1]
+    t = jnp.stack([1 + m00 + m11 + m22, 1 + m00 - m11 - m22, 1 - m00 + m11 - m22, 1 - m00 - m11 + m22], -1)
+    cands = jnp.stack([
+        jnp.stack([t[..., 0], d21, d02, d10], -1),
+        jnp.stack([d21, t[..., 1], s10, s02], -1),
+        jnp.stack([d02, s10, t[..., 2], s21], -1),
+        jnp.stack([d10, s02, s21, t[..., 3]], -1),
+    ], -2)  # fmt: skip  # [..., 4 candidates, 4]; candidate i is 4 q_i q
+    best = jnp.argmax(t, axis=-1)
+    q = jnp.take_along_axis(cands, best[..., None, None], axis=-2)[..., 0, :]
+    q = q / jnp.linalg.norm(q, axis=-1, keepdims=True)
+    return jnp.where(q[..., :1] < 0, -q, q)
 
 
 def quat_rotate(q: jax.Array, v: jax.Array) -> jax.Array:
