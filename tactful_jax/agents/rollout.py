@@ -17,6 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
+from tactful_jax import sim
 from tactful_jax.envs.bin_search import OBS_SIZE
 
 
@@ -81,8 +82,9 @@ def broadcast_batch(tree, num_envs: int):
 
 
 def hold_finished(finished: jax.Array, new, old):
-    """`old` for the scenes whose episode has finished ([B] bool), `new` for the others."""
-    return jax.tree.map(lambda a, b: jnp.where(finished.reshape(-1, *([1] * (a.ndim - 1))), b, a), new, old)
+    """`old` for the scenes whose episode has finished ([B] bool), `new` for the others (per scene:
+    under MuJoCo Warp the batch's contact buffer is not a per-scene leaf, `sim.where`)."""
+    return jax.vmap(sim.where)(finished, new, old)
 
 
 def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.Array, record: bool = False,

@@ -369,7 +369,7 @@ class BinSearchEnv(Env):
         unstable = ~jnp.all(jnp.isfinite(s.data.qpos)) | (jnp.max(jnp.abs(s.data.qvel)) > cfg.unstable_qvel)
         # An unstable scene must not poison observations or the batch: keep the last good state;
         # the episode ends and the auto-reset wrapper starts a fresh one.
-        s = jax.tree.map(lambda new, old: jnp.where(unstable, old, new), s, ts.sim)
+        s = sim.where(unstable, s, ts.sim)
         ts = ts.replace(sim=s, step=ts.step + 1)
         ts, new_points, new_voxels, counts, link_force = self._sense_and_accumulate(ts)
         with jax.named_scope("reconstruction"):

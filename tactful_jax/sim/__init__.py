@@ -6,8 +6,10 @@ from tactful_jax.sim.scene import (
     SceneConfig,
     SimState,
     apply_action,
+    contact_overflow,
     ee_center,
     hand_joint_angles,
+    make_data,
     make_scene,
     object_poses,
     object_positions,
@@ -15,6 +17,7 @@ from tactful_jax.sim.scene import (
     physics_steps,
     reset,
     step,
+    where,
 )
 
 __all__ = [
@@ -23,8 +26,10 @@ __all__ = [
     "SceneConfig",
     "SimState",
     "apply_action",
+    "contact_overflow",
     "ee_center",
     "hand_joint_angles",
+    "make_data",
     "make_scene",
     "object_poses",
     "object_positions",
@@ -32,4 +37,5 @@ __all__ = [
     "physics_steps",
     "reset",
     "step",
+    "where",
 ]

@@ -54,7 +54,11 @@ def fingertip_press(scene: Scene, depths_m, n_steps: int = 200):
         for _ in range(n_steps):
             mujoco.mj_step(m, dc)
         c_datas.append(dc)
-    d0 = mjx.put_data(m, d)
+    if scene.warp_blank is None:
+        d0 = mjx.put_data(m, d)
+    else:  # Warp data comes from the scene's blank (its contact buffer is the batch's)
+        fields = ("qpos", "qvel", "ctrl", "mocap_pos", "mocap_quat")
+        d0 = scene.warp_blank.replace(**{f: jnp.asarray(getattr(d, f), jnp.float32) for f in fields})
     mid = scene.mocap_id
     batch = jax.vmap(lambda z: d0.replace(mocap_pos=d0.mocap_pos.at[mid, 2].add(-z)))(jnp.asarray(depths_m))
     return c_datas, batch, n_steps

@@ -103,6 +103,13 @@ class SceneConfig:
     sensing and scoring use the objects' full surfaces and SDF grids. Measured on the CPU
     (`step_profile.py`, 8 scenes) it did not pay: convex collision took 15 % longer (8.9-9.7 vs
     7.6-8.4 ms); on a GPU it is `gpu_run.sh variants`."""
+    impl: str = "jax"
+    """MJX implementation of the physics: "jax" (MJX-JAX) or "warp" (MuJoCo Warp through MJX: needs
+    the `warp-lang` package; ~4x MJX-JAX's physics steps/s on a GPU, `benchmarks/scene_speed.py`)."""
+    warp_scenes: int = 0
+    """Under Warp: the most scenes stepped together (one `vmap` batch). Warp keeps the contacts of
+    all of them in one buffer of warp_scenes x max_contact_points; a batch that needs more drops
+    contacts (`contact_overflow` tells)."""
 
     def __post_init__(self):
         object.__setattr__(self, "objects", check_object_names(self.objects))
@@ -111,6 +118,11 @@ class SceneConfig:
         ratio = self.control_dt_s / self.timestep_s
         if abs(ratio - round(ratio)) > 1e-6:
             raise ValueError(f"control_dt_s ({self.control_dt_s}) must be a multiple of timestep_s ({self.timestep_s})")
+        if self.impl not in ("jax", "warp"):
+            raise ValueError(f"unknown MJX impl {self.impl!r}: 'jax' or 'warp'")
+        if self.impl == "warp" and self.warp_scenes < 1:
+            raise ValueError("impl='warp' needs warp_scenes >= 1: the scenes stepped together (they share one "
+                             "contact buffer of warp_scenes x max_contact_points)")  # fmt: skip
         if self.max_hull_vertices is not None and self.max_hull_vertices < 4:
             raise ValueError(f"max_hull_vertices must be None or >= 4 (a hull in 3-D), got {self.max_hull_vertices}")
 
@@ -146,6 +158,8 @@ class Scene:
     ee_site_id: int
     placement_cells: np.ndarray  # [n_cells, 2] cell centres (m)
     placement_slack_m: np.ndarray  # [2] half-size of a placement cell (m)
+    warp_blank: mjx.Data | None = None
+    """Under Warp: one scene's fresh data, its contact buffer sized for `warp_scenes` (`make_data`)."""
 
     @property
     def num_objects(self) -> int:
@@ -268,10 +282,16 @@ def make_scene(config: SceneConfig = SceneConfig()) -> Scene:
     body_ids = np.array([m.body(n).id for n in body_names])
     qpos_adr = np.array([m.jnt_qposadr[m.body_jntadr[b]] for b in body_ids])
     act_ids = [m.actuator(a).id for a in hand_lib.HAND_ACTUATORS]
+    warp_blank = None
+    if config.impl == "warp":
+        _check_warp()
+        k = config.max_contact_points
+        warp_blank = mjx.make_data(m, impl="warp", naconmax=config.warp_scenes * k, njmax=WARP_ROWS_PER_CONTACT * k + 64)
     return Scene(
         config=config,
         mj_model=m,
-        mjx_model=mjx.put_model(m),
+        mjx_model=mjx.put_model(m, impl=config.impl),
+        warp_blank=warp_blank,
         object_body_ids=body_ids,
         object_qpos_adr=qpos_adr,
         object_footprint_m=footprints,
@@ -284,6 +304,42 @@ def make_scene(config: SceneConfig = SceneConfig()) -> Scene:
         placement_cells=cells,
         placement_slack_m=slack,
     )
+
+
+WARP_ROWS_PER_CONTACT = 4
+"""Constraint rows of one condim-3 contact (pyramidal cone): Warp's per-scene `njmax` is this times
+max_contact_points plus 64 (the hand's weld and joint limits)."""
+
+
+def _check_warp() -> None:
+    try:
+        import warp  # noqa: F401
+    except ImportError as e:
+        raise ImportError("SceneConfig(impl='warp') needs MuJoCo Warp's runtime: pip install warp-lang "
+                          "(tactful_jax's `warp` extra)") from e  # fmt: skip
+
+
+def make_data(scene: Scene) -> mjx.Data:
+    """Fresh MJX data for one scene (under Warp, a copy of `scene.warp_blank`: its contact buffer
+    is the batch's, shared by every scene that is `vmap`ped with it)."""
+    return mjx.make_data(scene.mjx_model) if scene.warp_blank is None else scene.warp_blank
+
+
+def where(cond: jax.Array, new, old):
+    """`old` where `cond` (a scalar: call it per scene, e.g. inside `vmap`), else `new`, for any
+    pytree holding MJX data (SimState, env states). Warp's contact buffer is not per scene: it
+    stays `new`'s (`mjx.Data.where`), so a held scene's contacts are not its own until it steps."""
+    is_data = lambda x: isinstance(x, mjx.Data)  # noqa: E731
+    pick = lambda a, b: a.where(cond, b) if is_data(a) else jnp.where(cond, b, a)  # noqa: E731
+    return jax.tree.map(pick, new, old, is_leaf=is_data)
+
+
+def contact_overflow(scene: Scene, data: mjx.Data) -> jax.Array:
+    """Whether the step's contacts filled Warp's shared buffer (some were dropped); False under MJX-JAX."""
+    if scene.warp_blank is None:
+        return jnp.zeros((), bool)
+    i = data._impl
+    return jnp.reshape(i.nacon, ())[()] >= i.naconmax
 
 
 # ----------------------------------------------------------------------------- reset
@@ -340,7 +396,7 @@ def reset(scene: Scene, key: jax.Array) -> SimState:
         qpos = qpos.at[adr : adr + 3].set(obj_pos[i]).at[adr + 3 : adr + 7].set(obj_quat[i])
     a = scene.hand_qpos_adr
     qpos = qpos.at[a : a + 3].set(flange_pos).at[a + 3 : a + 7].set(flange_quat)
-    data = mjx.make_data(m).replace(
+    data = make_data(scene).replace(
         qpos=qpos,
         mocap_pos=jnp.zeros((m.nmocap, 3)).at[scene.mocap_id].set(flange_pos),
         mocap_quat=jnp.zeros((m.nmocap, 4)).at[scene.mocap_id].set(flange_quat),

@@ -23,6 +23,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 from flax import struct
 from jax.scipy.ndimage import map_coordinates
@@ -192,6 +193,8 @@ def link_normal_forces(model: TaxelModel, data: mjx.Data) -> jax.Array:
 
     Pyramidal cones (our scenes): a condim-3 contact's normal force is the sum of its 4 edge forces.
     """
+    if data.impl == mjx.Impl.WARP:
+        return _warp_link_normal_forces(model, data)
     c = data._impl.contact
     adr = np.asarray(c.efc_address)
     dim = np.asarray(c.dim)
@@ -199,13 +202,31 @@ def link_normal_forces(model: TaxelModel, data: mjx.Data) -> jax.Array:
         raise ValueError("taxel forces expect condim-3 contacts (pyramidal cone)")
     rows = adr[:, None] + np.arange(4)[None]
     normal = jnp.sum(data._impl.efc_force[np.maximum(rows, 0)], axis=1) * (adr >= 0)
+    return _per_link(model, c.geom, normal)
+
+
+def _per_link(model: TaxelModel, geom: jax.Array, force: jax.Array) -> jax.Array:
+    """[L] sum of `force` [N] over the hand links of each contact's geoms `geom` [N, 2] (a contact
+    loads the hand link on either side)."""
     geom_link = jnp.asarray(model.geom_hand_link)
     n_links = len(model.hand_body_ids)
     total = jnp.zeros(n_links + 1)
-    for side in (0, 1):  # a contact loads the hand link on either side
-        link = geom_link[c.geom[:, side]]
-        total = total.at[jnp.where(link >= 0, link, n_links)].add(normal)
+    for side in (0, 1):
+        link = geom_link[geom[:, side]]
+        total = total.at[jnp.where(link >= 0, link, n_links)].add(force)
     return total[:n_links]
+
+
+def _warp_link_normal_forces(model: TaxelModel, data: mjx.Data) -> jax.Array:
+    """`link_normal_forces` of one scene under MuJoCo Warp. Its contacts live in a buffer shared by
+    the batch (seen whole inside `vmap`); the scene's own constraint rows (`efc`, the first `nefc`)
+    name the contact each pyramid edge belongs to (`efc.id`), so each row's force goes to the hand
+    links of that contact's geoms."""
+    i = data._impl
+    rows = jnp.arange(i.efc__force.shape[-1])
+    mine = (rows < jnp.reshape(i.nefc, ())) & (i.efc__type == int(mujoco.mjtConstraint.mjCNSTR_CONTACT_PYRAMIDAL))
+    geom = i.contact__geom[jnp.where(mine, i.efc__id, 0)]  # [njmax, 2]
+    return _per_link(model, geom, jnp.where(mine, i.efc__force, 0.0))
 
 
 def sense(model: TaxelModel, data: mjx.Data, obj_pos: jax.Array, obj_quat: jax.Array) -> TaxelReading:

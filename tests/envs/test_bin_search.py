@@ -343,3 +343,38 @@ def test_per_object_scoring_reconstructs_each_object_from_its_own_points(env, fn
     assert not bool(per._confidently_wrong(t, chamfer_of(**{f"o{d}": thr / 2}),
                                             chamfer_of(**{f"o{d}": thr / 2 + margin / 2})))  # fmt: skip
     assert not bool(per._confidently_wrong(t, chamfer_of(**{f"o{t}": thr / 2}), chamfer_of(**{f"o{t}": thr})))
+
+
+@pytest.mark.slow
+def test_the_env_steps_mujoco_warp_like_mjx_jax(env, fns):
+    """The same task with `scene.impl = "warp"`: the same reset, the scripted press succeeds, an
+    unstable scene is held (Warp's contact buffer is shared by the batch: `sim.where`)."""
+    pytest.importorskip("warp", reason="impl='warp' needs warp-lang (the dev extra installs it)")
+    scene = dataclasses.replace(env.config.scene, impl="warp", warp_scenes=B)
+    wenv = BinSearchEnv(dataclasses.replace(env.config, scene=scene))
+    reset, step = jax.jit(jax.vmap(wenv.reset)), jax.jit(jax.vmap(wenv.step))
+    keys = jax.random.split(jax.random.PRNGKey(2), B)
+    s = reset(keys)
+    np.testing.assert_allclose(np.asarray(s.obs["state"]), np.asarray(fns[0](keys).obs["state"]), atol=1e-5)
+    phase, succeeded, first_touch = jnp.zeros(B, jnp.int32), np.zeros(B, bool), np.full(B, -1)
+    for t in range(38):
+        a = _press_actions(wenv, s.pipeline_state, phase)
+        f = np.asarray(s.pipeline_state.history[:, -1, 21 : 21 + 1062])
+        touching = f.max(axis=1) > 0.05
+        first_touch = np.where((first_touch < 0) & touching, t, first_touch)
+        a = a.at[:, 2].set(jnp.where(jnp.asarray(touching), 1.0, a[:, 2]))
+        phase = phase + jnp.asarray(touching, jnp.int32)
+        s = step(s, a)
+        succeeded |= np.asarray(s.metrics["success"]) > 0
+        if succeeded.all():
+            break
+    assert (first_touch >= 0).all() and np.asarray(s.metrics["points"]).min() > 0
+    assert succeeded.all() and not np.asarray(s.metrics["failure_safety"]).any()
+    # instability: scene 0 blows up and keeps its last good state, scene 1 steps on
+    ts = s.pipeline_state
+    qvel = ts.sim.data.qvel.at[0, -1].set(1e5)
+    bad = s.replace(pipeline_state=ts.replace(sim=ts.sim.replace(data=ts.sim.data.replace(qvel=qvel))))
+    nxt = step(bad, jnp.zeros((B, 12)))
+    assert np.asarray(nxt.metrics["unstable"]).tolist() == [1.0, 0.0]
+    np.testing.assert_array_equal(np.asarray(nxt.pipeline_state.sim.data.qpos[0]), np.asarray(ts.sim.data.qpos[0]))
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree.leaves(nxt.obs))
