@@ -6,9 +6,10 @@ With --stages, physics_stage_ms (`stage`: collision, make_constraint, solve, and
 each jitted alone and batched on the same states (after 20 control steps pressing down), to show
 where a physics step's time goes.
 
-With --impl warp, the physics step alone under MJX's Warp implementation (MuJoCo Warp; needs
-warp-lang and mujoco-warp, which the project does not install: `benchmarks/gpu_warp_parts.sh`),
-from the same reset states (`impl: "warp"` on its rows; the task still steps MJX-JAX).
+With --impl warp, the scene under MuJoCo Warp (`SceneConfig(impl="warp")`, its contact buffer
+sized for each batch; needs warp-lang, the `warp` extra; the GPU machine gets it as
+`benchmarks/gpu_warp_parts.sh` says), from the same reset states: mjx.step, a control step's
+substeps in one jitted loop and the control step with IK (`impl: "warp"` on its rows).
 
   python benchmarks/scene_speed.py --batch 16                 # CPU target: batch 16
   python benchmarks/scene_speed.py --batch 1024 4096 8192     # GPU
@@ -59,70 +60,47 @@ def main() -> None:
         ).items()
         if v is not None
     }
-    scene = sim.make_scene(sim.SceneConfig(**overrides))
     on_cpu = jax.devices()[0].platform == "cpu"
     flags = os.environ.get("XLA_FLAGS", "")
-    c = scene.config
-    common = dict(objects=list(c.objects), substeps=c.substeps, xla_flags=flags, solver_iterations=c.solver_iterations,
-                  ls_iterations=c.ls_iterations, max_contact_points=c.max_contact_points,
-                  max_geom_pairs=c.max_geom_pairs, max_hull_vertices=c.max_hull_vertices)  # fmt: skip
-    reset = jax.jit(jax.vmap(lambda k: sim.reset(scene, k)))
-    physics = jax.jit(jax.vmap(lambda d: mjx.step(scene.mjx_model, d)))
-    control = jax.jit(jax.vmap(lambda s, a: sim.step(scene, s, a)))
     for b in args.batch:
-        states = reset(jax.random.split(jax.random.PRNGKey(0), b))
-        if args.impl == "warp":
-            warp_physics(scene, states.data, b, args, common)
-            continue
-        compile_s, step_s, _ = timed(physics, states.data, repeats=args.repeats)
+        # under Warp the scene's contact buffer is sized for its batch: one scene (and compile) per batch
+        warp = dict(impl="warp", warp_scenes=b) if args.impl == "warp" else {}
+        scene = sim.make_scene(sim.SceneConfig(**overrides, **warp))
+        c = scene.config
+        common = dict(objects=list(c.objects), substeps=c.substeps, xla_flags=flags, impl=c.impl,
+                      solver_iterations=c.solver_iterations, ls_iterations=c.ls_iterations,
+                      max_contact_points=c.max_contact_points, max_geom_pairs=c.max_geom_pairs,
+                      max_hull_vertices=c.max_hull_vertices)  # fmt: skip
+        if warp:
+            common["naconmax"] = b * c.max_contact_points
+        states = jax.jit(jax.vmap(lambda k, sc=scene: sim.reset(sc, k)))(jax.random.split(jax.random.PRNGKey(0), b))
+        physics = jax.jit(jax.vmap(lambda d, sc=scene: mjx.step(sc.mjx_model, d)))
+        compile_s, step_s, out = timed(physics, states.data, repeats=args.repeats)
+        assert bool(jnp.isfinite(out.qpos).all()), "non-finite state"
         if on_cpu:
             emit("scene_speed", "cpu_batched_compile_s", round(compile_s, 2), "s", args.out, batch=b, **common)
             emit("scene_speed", "cpu_step_ms", round(step_s * 1e3, 3), "ms", args.out, batch=b, **common)
         emit("scene_speed", "physics_steps_per_s", round(b / step_s), "steps/s", args.out, batch=b,
-             method="mjx.step", **common)  # fmt: skip
+             method="mjx.step", first_call_s=round(compile_s, 2), **common)  # fmt: skip
         if args.stages:
             stage_ms(scene, states, b, args, common)
-        if args.skip_control:
-            continue
-        action = jnp.zeros((b, 12)).at[:, 2].set(-0.3).at[:, 6:].set(0.2)
-        _, ctrl_s, out = timed(control, states, action, repeats=max(2, args.repeats // 3))
-        assert bool(jnp.isfinite(out.data.qpos).all()), "non-finite state"
-        emit("scene_speed", "control_steps_per_s", round(b / ctrl_s), "steps/s", args.out, batch=b, **common)
-        emit("scene_speed", "physics_steps_per_s", round(b * scene.config.substeps / ctrl_s), "steps/s", args.out,
-             batch=b, method="control_step", **common)  # fmt: skip
+        if warp:  # a control step's substeps in one jitted loop (no IK): the loop's buffers stay put
+            loop = jax.jit(jax.vmap(lambda d, sc=scene: sim.physics_steps(sc, d)))
+            compile_s, loop_s, out = timed(loop, states.data, repeats=args.repeats)
+            assert bool(jnp.isfinite(out.qpos).all()), "non-finite state"
+            emit("scene_speed", "physics_steps_per_s", round(b * c.substeps / loop_s), "steps/s", args.out, batch=b,
+                 method=f"mjx.step x{c.substeps} fori_loop", first_call_s=round(compile_s, 2), **common)  # fmt: skip
+        if not args.skip_control:
+            control = jax.jit(jax.vmap(lambda s, a, sc=scene: sim.step(sc, s, a)))
+            action = jnp.zeros((b, 12)).at[:, 2].set(-0.3).at[:, 6:].set(0.2)
+            _, ctrl_s, out = timed(control, states, action, repeats=max(2, args.repeats // 3))
+            assert bool(jnp.isfinite(out.data.qpos).all()), "non-finite state"
+            emit("scene_speed", "control_steps_per_s", round(b / ctrl_s), "steps/s", args.out, batch=b, **common)
+            emit("scene_speed", "physics_steps_per_s", round(b * c.substeps / ctrl_s), "steps/s", args.out,
+                 batch=b, method="control_step", **common)  # fmt: skip
         if not on_cpu:
             emit("scene_speed", "gpu_memory_gb", round(peak_memory_gb() or float("nan"), 3), "GiB", args.out,
                  batch=b, **common)  # fmt: skip
-
-
-def warp_physics(scene, data, b: int, args, common) -> None:
-    """physics_steps_per_s of mjx.step under the Warp implementation, from the reset states `data`
-    (MJX-JAX, batched): their qpos, qvel, ctrl and mocap poses copied into Warp data with room for
-    `max_contact_points` contacts a scene (4 constraint rows each, pyramidal cone) plus 64 rows."""
-    m = scene.mj_model
-    model = mjx.put_model(m, impl="warp")
-    k = scene.config.max_contact_points
-    blank = mjx.make_data(m, impl="warp", naconmax=b * k, njmax=4 * k + 64)
-    fields = ("qpos", "qvel", "ctrl", "mocap_pos", "mocap_quat")
-    wdata = jax.jit(jax.vmap(lambda *x: blank.replace(**dict(zip(fields, x, strict=True)))))(
-        *(getattr(data, f) for f in fields)
-    )
-    physics = jax.jit(jax.vmap(lambda d: mjx.step(model, d)))
-    compile_s, step_s, out = timed(physics, wdata, repeats=args.repeats)
-    assert bool(jnp.isfinite(out.qpos).all()), "non-finite state"
-    emit("scene_speed", "physics_steps_per_s", round(b / step_s), "steps/s", args.out, batch=b, method="mjx.step",
-         impl="warp", first_call_s=round(compile_s, 2), naconmax=b * k, njmax=4 * k + 64, **common)  # fmt: skip
-    # one control step's substeps in one jitted loop: the loop's buffers stay put between steps
-    n = scene.config.substeps
-    loop = jax.jit(jax.vmap(lambda d: jax.lax.fori_loop(0, n, lambda _, x: mjx.step(model, x), d)))
-    compile_s, loop_s, out = timed(loop, wdata, repeats=args.repeats)
-    assert bool(jnp.isfinite(out.qpos).all()), "non-finite state"
-    emit("scene_speed", "physics_steps_per_s", round(b * n / loop_s), "steps/s", args.out, batch=b,
-         method=f"mjx.step x{n} fori_loop", impl="warp", first_call_s=round(compile_s, 2), naconmax=b * k,
-         njmax=4 * k + 64, **common)  # fmt: skip
-    if jax.devices()[0].platform != "cpu":
-        emit("scene_speed", "gpu_memory_gb", round(peak_memory_gb() or float("nan"), 3), "GiB", args.out, batch=b,
-             impl="warp", **common)  # fmt: skip
 
 
 def stage_ms(scene, states, b, args, common) -> None:

@@ -286,7 +286,8 @@ def make_scene(config: SceneConfig = SceneConfig()) -> Scene:
     if config.impl == "warp":
         _check_warp()
         k = config.max_contact_points
-        warp_blank = mjx.make_data(m, impl="warp", naconmax=config.warp_scenes * k, njmax=WARP_ROWS_PER_CONTACT * k + 64)
+        njmax = WARP_ROWS_PER_CONTACT * k + 64
+        warp_blank = mjx.make_data(m, impl="warp", naconmax=config.warp_scenes * k, njmax=njmax)
     return Scene(
         config=config,
         mj_model=m,
