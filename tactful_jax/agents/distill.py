@@ -80,6 +80,9 @@ class DistillConfig:
     envs: int = 16
     steps: int = 40
     """Control steps per episode and round."""
+    record_every: int = 1
+    """Keep every n-th step's sample: rounds can cover whole episodes (the heuristic teacher's
+    successes mostly come after step 200 of 2000) at the host memory of steps / n steps."""
     beta: float = 1.0
     """Probability that the teacher drives a scene in round 0 (then x beta_decay per round)."""
     beta_decay: float = 0.5
@@ -93,9 +96,10 @@ class DistillConfig:
     seed: int = 0
 
     def __post_init__(self):
-        if min(self.rounds, self.envs, self.steps, self.epochs, self.batch_size, self.eval_envs) < 1:
+        if min(self.rounds, self.envs, self.steps, self.record_every, self.epochs, self.batch_size, self.eval_envs) < 1:
             raise ValueError(
-                f"bad distill config: rounds, envs, steps, epochs, batch_size, eval_envs must be >= 1: {self}"
+                "bad distill config: rounds, envs, steps, record_every, epochs, batch_size, eval_envs must be >= 1: "
+                f"{self}"
             )
         if self.eval_steps is not None and self.eval_steps < 1:
             raise ValueError(f"bad distill config: eval_steps must be >= 1 or None (the horizon): {self.eval_steps}")
@@ -228,16 +232,17 @@ def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, la
 
 
 def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, key: jax.Array,
-              record: bool = True):  # fmt: skip
-    """(inputs [N, input], labels [N, 12], final metrics {name: [B]}) of one round. With
-    record=False (evaluation) inputs and labels are None and stay on the device."""
+              record: bool = True, record_every: int = 1):  # fmt: skip
+    """(inputs [N, input], labels [N, 12], final metrics {name: [B]}) of one round, the samples of
+    steps 0, record_every, 2 record_every, ... (the others stay on the device). With record=False
+    (evaluation) inputs and labels are None."""
     k_init, k_run = jax.random.split(key)
     carry = rollout.init(k_init, teacher_state, beta)
     drive = np.asarray(carry[4]) if record else None  # who drives each scene: fixed for the round
     xs, ys = [], []
     for i, k in enumerate(jax.random.split(k_run, steps)):
         carry, rec = rollout.step(params, carry, k)
-        if record:
+        if record and i % record_every == 0:
             active = np.asarray(rec["active"])
             xs.append(np.asarray(rec["x"])[active])
             ys.append(np.asarray(rec["label"])[active])
@@ -383,7 +388,8 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
             continue
         t0 = time.perf_counter()
         beta = config.beta * config.beta_decay**r
-        x, y, m = run_round(rollout, params, teacher_state, beta, config.steps, k_roll)
+        x, y, m = run_round(rollout, params, teacher_state, beta, config.steps, k_roll,
+                            record_every=config.record_every)  # fmt: skip
         loss_before = imitation_loss(params, x, y)  # on the states this student (mix) visited
         xs.append(x)
         ys.append(y)

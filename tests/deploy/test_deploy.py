@@ -233,11 +233,17 @@ def test_evaluation_equals_the_recording_rollout_and_a_finished_run_needs_no_sam
     params = ds.init_params(student, jax.random.PRNGKey(3))
     key = jax.random.PRNGKey(5)
     for beta in (1.0, 0.0):
-        *_, want = ds.run_round(rollout, params, tstate, beta, 12, key)
+        x_all, y_all, want = ds.run_round(rollout, params, tstate, beta, 12, key)
         _, _, got = ds.run_round(rollout, params, tstate, beta, 12, key, record=False)
-        assert want.keys() == got.keys()
+        x3, y3, got3 = ds.run_round(rollout, params, tstate, beta, 12, key, record_every=3)
+        assert want.keys() == got.keys() == got3.keys()
         for k in want:
             np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+            np.testing.assert_array_equal(got3[k], want[k], err_msg=k)
+        # every 3rd step's samples, steps 0, 3, 6, 9 (no episode ends in 12 steps: 2 rows a step)
+        assert len(x_all) == 24
+        np.testing.assert_array_equal(x3, x_all.reshape(12, 2, -1)[::3].reshape(8, -1))
+        np.testing.assert_array_equal(y3, y_all.reshape(12, 2, -1)[::3].reshape(8, -1))
 
     cfg = dataclasses.replace(ds.DistillConfig(student=SMALL), rounds=1, envs=2, steps=4, epochs=1,
                               batch_size=4, eval_envs=2)  # fmt: skip
@@ -257,7 +263,7 @@ def test_evaluation_equals_the_recording_rollout_and_a_finished_run_needs_no_sam
         ds.distill(env, teacher, tstate, dataclasses.replace(cfg, rounds=2), lambda r: None, tmp_path)
 
 
-@pytest.mark.parametrize("bad", [{"rounds": 0}, {"eval_steps": 0}, {"beta": 1.5}])
+@pytest.mark.parametrize("bad", [{"rounds": 0}, {"eval_steps": 0}, {"beta": 1.5}, {"record_every": 0}])
 def test_bad_distill_configs_are_refused(bad):
     with pytest.raises(ValueError, match=next(iter(bad))):
         ds.DistillConfig(**bad)
