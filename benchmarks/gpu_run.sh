@@ -51,12 +51,14 @@ for what in "$@"; do
         (cd $R && tar -cf "$OUT/distill_run.tar" $(ls -d checkpoint student experiment.json history.json \
           distill_metrics.jsonl distill_eval_parts distill_eval.json 2>/dev/null)) ;;
     # the scene under MuJoCo Warp (SceneConfig(impl="warp"); parts: benchmarks/gpu_warp_parts.sh), with
-    # WARP_JAX=1 MJX-JAX's physics step too, same machine
+    # WARP_TASK=1 the task step under Warp too, with WARP_JAX=1 MJX-JAX's physics step, same machine
     warp) cat /tmp/warp/part-00 /tmp/warp/part-01 /tmp/warp/part-02 > /tmp/warp.tar.xz || exit 1
         [ "$(sha256sum /tmp/warp.tar.xz | cut -d' ' -f1)" = "$(cat .warp/sha256)" ] || { echo "warp parts differ" >&2; exit 1; }
         xz -dc /tmp/warp.tar.xz | tar -C /tmp/site -xf - || exit 1
         timeout ${WARP_S:-360} python3 benchmarks/scene_speed.py --batch ${WARP_BATCHES:-4096} --repeats 30 --impl warp \
           --out "$OUT/scene_speed.jsonl"
+        [ -z "${WARP_TASK:-}" ] || timeout ${WARP_TASK_S:-240} python3 benchmarks/task_speed.py --config paper \
+          --batch ${WARP_BATCHES:-4096} --impl warp --out "$OUT/task_speed.jsonl"
         [ -z "${WARP_JAX:-}" ] || timeout 150 python3 benchmarks/scene_speed.py --batch ${WARP_BATCHES:-4096} --repeats 10 \
           --skip-control --out "$OUT/scene_speed.jsonl" ;;
     taxel) timeout 80 python3 benchmarks/taxel_speed.py --batch 4096 --out "$OUT/taxel_speed.jsonl" ;;
