@@ -632,6 +632,7 @@ class BinSearchEnv(Env):
             "failure_safety": f32(safety),
             "timeout": f32(timeout),
             "unstable": f32(unstable),
+            "contact_overflow": f32(sim.contact_overflow(self.scene, ts.sim.data)),  # Warp: the batch's buffer full
             "chamfer_m": f32(jnp.where(jnp.isfinite(ts.chamfer_m), ts.chamfer_m, -1.0)),
             "init_distance_m": f32(ts.stats.init_distance_m),
             "target": f32(ts.target),

@@ -370,6 +370,7 @@ def test_the_env_steps_mujoco_warp_like_mjx_jax(env, fns):
             break
     assert (first_touch >= 0).all() and np.asarray(s.metrics["points"]).min() > 0
     assert succeeded.all() and not np.asarray(s.metrics["failure_safety"]).any()
+    assert not np.asarray(s.metrics["contact_overflow"]).any()
     # instability: scene 0 blows up and keeps its last good state, scene 1 steps on
     ts = s.pipeline_state
     qvel = ts.sim.data.qvel.at[0, -1].set(1e5)

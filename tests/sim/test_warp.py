@@ -52,6 +52,14 @@ def test_warp_fingertip_press_forces_match_mujoco_c():
     assert not np.asarray(jax.vmap(lambda d: sim.contact_overflow(scene, d))(out)).any()
 
 
+def test_a_batch_beyond_warp_scenes_is_told_it_lost_contacts():
+    # room for 1 scene x 4 contacts; three presses make 5 contacts each (4 cube corners, 1 fingertip)
+    scene = sim.make_scene(sim.SceneConfig(objects=("cube",), impl="warp", warp_scenes=1, max_contact_points=4))
+    _, batch, _ = press.fingertip_press(scene, PRESS_DEPTHS_M, n_steps=1)
+    out = jax.jit(jax.vmap(lambda d: sim.physics_steps(scene, d, 2)))(batch)
+    assert np.asarray(jax.vmap(lambda d: sim.contact_overflow(scene, d))(out)).all()
+
+
 def test_warp_matches_mujoco_c_on_a_scripted_motion(warp_scene, warp_fns):
     """As the MJX-JAX test: lowering, turning and closing the hand over 30 control steps."""
     reset, step = warp_fns
