@@ -42,7 +42,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 
-from tactful_jax import checkpoints
+from tactful_jax import checkpoints, sim
 from tactful_jax.agents.rollout import broadcast_batch, hold_finished
 from tactful_jax.deploy import student as np_student
 from tactful_jax.envs.bin_search import BinSearchEnv
@@ -198,6 +198,7 @@ def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, la
     teacher_drives [B], finished [B]). `step` returns (carry, record) with what the student saw,
     the teacher's label and whether the scene was still running.
     """
+    sim.check_batch(env.scene, num_envs)
     frames, lag = student.config.frames, student.config.max_latency_steps
 
     def init(key, teacher_state, beta):

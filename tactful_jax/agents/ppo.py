@@ -23,6 +23,7 @@ from brax.envs.wrappers import training as brax_training
 from brax.training.acme import running_statistics, specs
 from flax import struct
 
+from tactful_jax import sim
 from tactful_jax.agents import losses
 from tactful_jax.networks import PolicyConfig, PolicyNetworks, make_policy_networks
 
@@ -128,6 +129,7 @@ def make_ppo(
     """PPO for a Brax env whose obs is {"state", "privileged_state"} in the history layout.
     `init_params` (e.g. {"actor": BC actor}) and `init_normalizer_state` (BC's) warm-start it.
     `mesh` (`agents.sharding.data_mesh()`): shard the scenes over its devices (data parallel)."""
+    sim.check_batch(getattr(env, "scene", None), config.num_envs)
     target_names = tuple(getattr(env, "target_names", ()))
     networks = make_policy_networks(
         config.policy, history, obs_size, env.action_size,

@@ -91,6 +91,7 @@ def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.
                  mesh=None):  # fmt: skip
     """(EpisodeResults, Demos | None). `policy_state` is one scene's (broadcast to the batch).
     `mesh` (`agents.sharding.data_mesh()`): split the scenes over its devices."""
+    sim.check_batch(getattr(env, "scene", None), num_envs)
     k_reset, k_run = jax.random.split(key)
     reset = jax.jit(jax.vmap(env.reset))
     state = reset(jax.random.split(k_reset, num_envs))

@@ -335,6 +335,15 @@ def where(cond: jax.Array, new, old):
     return jax.tree.map(pick, new, old, is_leaf=is_data)
 
 
+def check_batch(scene: Scene | None, num_scenes: int) -> None:
+    """Refuse to step more scenes together than a Warp scene's contact buffer was made for (it
+    would drop contacts); anything goes under MJX-JAX (or without a scene, e.g. a toy env)."""
+    if scene is not None and scene.warp_blank is not None and num_scenes > scene.config.warp_scenes:
+        raise ValueError(f"{num_scenes} scenes stepped together under MuJoCo Warp, but SceneConfig.warp_scenes is "
+                         f"{scene.config.warp_scenes} (its contact buffer would drop contacts): set warp_scenes >= "
+                         f"{num_scenes}")  # fmt: skip
+
+
 def contact_overflow(scene: Scene, data: mjx.Data) -> jax.Array:
     """Whether the step's contacts filled Warp's shared buffer (some were dropped); False under MJX-JAX."""
     if scene.warp_blank is None:

@@ -99,5 +99,8 @@ def test_holding_finished_warp_scenes_keeps_their_state_and_the_shared_buffer(wa
     np.testing.assert_array_equal(np.asarray(held.data._impl.contact__geom), np.asarray(new.data._impl.contact__geom))
     with pytest.raises(ValueError, match="warp_scenes"):
         sim.SceneConfig(impl="warp")
+    with pytest.raises(ValueError, match=f"3 scenes stepped together under MuJoCo Warp.*warp_scenes is {BATCH}"):
+        sim.check_batch(warp_scene, 3)
+    sim.check_batch(warp_scene, BATCH)
     with pytest.raises(ValueError, match="unknown MJX impl"):
         sim.SceneConfig(impl="cuda")
