@@ -26,20 +26,25 @@ def main() -> None:
     ap.add_argument("--config", default="experiment_smoke")
     ap.add_argument("--distill-config", default="distill_smoke")
     ap.add_argument("--distill-set", default="")
+    ap.add_argument("--set", default="", help="JSON overrides of the experiment config (e.g. its task)")
     ap.add_argument("--run", default="", help="keep the distill run here (default: a temporary folder)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
+    from tactful_jax.cli.config import load_config
     from tactful_jax.cli.main import main as tactful
 
     run = args.run or tempfile.mkdtemp(prefix="distill_")
     cmd = ["distill", "--teacher", args.teacher, "--config", args.config, "--distill-config", args.distill_config,
            "--out", run] + (["--distill-set", args.distill_set] if args.distill_set else [])  # fmt: skip
+    cmd += ["--set", args.set] if args.set else []
     if tactful(cmd) != 0:
         raise SystemExit("distill failed")
     rows = json.load(open(os.path.join(run, "distill_eval.json")))
     log = [json.loads(x) for x in open(os.path.join(run, "distill_metrics.jsonl"))]
+    task = json.load(open(os.path.join(run, "experiment.json")))["task"]
     fields = dict(teacher=args.teacher, config=args.config, distill_config=args.distill_config,
-                  distill_set=json.loads(args.distill_set or "{}"), rounds=len(log),
+                  distill_set=json.loads(args.distill_set or "{}"), experiment_set=json.loads(args.set or "{}"),
+                  task=task, impl=load_config(task).scene.impl, rounds=len(log),
                   samples=log[-1]["samples"])  # fmt: skip
     for r in rows:
         sr = r["sensor_randomisation"]

@@ -7,6 +7,13 @@ export PYTHONPATH=/tmp/site:$PWD PYTHONUNBUFFERED=1 MUJOCO_GL=disable
 OUT=${OUT:-/tmp/out}
 nvidia-smi --query-gpu=name,memory.total --format=csv,noheader
 python3 -c "import jax, mujoco; print('jax', jax.__version__, 'mujoco', mujoco.__version__, jax.devices())"
+# MuJoCo Warp's parts (benchmarks/gpu_warp_parts.sh, copied to /tmp/warp by earlier calls) into /tmp/site
+install_warp() {
+  python3 -c "import warp" 2>/dev/null && return 0
+  cat /tmp/warp/part-00 /tmp/warp/part-01 /tmp/warp/part-02 > /tmp/warp.tar.xz || return 1
+  [ "$(sha256sum /tmp/warp.tar.xz | cut -d' ' -f1)" = "$(cat .warp/sha256)" ] || { echo "warp parts differ" >&2; return 1; }
+  xz -dc /tmp/warp.tar.xz | tar -C /tmp/site -xf -
+}
 [ $# -gt 0 ] || set -- scene depth taxel task scene_more geometry
 for what in "$@"; do
   case $what in
@@ -45,16 +52,18 @@ for what in "$@"; do
     # are done, the folder's small part (no round samples) comes back as $OUT/distill_run.tar (one
     # file: a call returns at most 8, two folders deep): put it at runs/distill_gpu.tar and carry
     # that, and a fresh machine goes on with the evaluations left
+    # DISTILL_WARP=1: the task under MuJoCo Warp (after `warp`'s parts are in /tmp/warp, see below)
     distill) R=/tmp/distill_run; [ -d $R ] || [ ! -f runs/distill_gpu.tar ] || { mkdir -p $R && tar -C $R -xf runs/distill_gpu.tar; }
+        SET=""; if [ -n "${DISTILL_WARP:-}" ]; then install_warp || exit 1
+          python3 -c "import json; c = json.load(open('configs/paper.json')); c['scene']['impl'] = 'warp'; c['scene']['warp_scenes'] = 256; json.dump(c, open('/tmp/paper_warp.json', 'w'))"
+          SET='{"task": "/tmp/paper_warp.json"}'; fi
         JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache timeout ${DISTILL_S:-560} python3 benchmarks/distill_quality.py --teacher heuristic --config experiment_paper \
-        --distill-config distill --distill-set "${DISTILL_SET:-}" --run $R --out "$OUT/distill_quality.jsonl"
+        --distill-config distill --distill-set "${DISTILL_SET:-}" --set "$SET" --run $R --out "$OUT/distill_quality.jsonl"
         (cd $R && tar -cf "$OUT/distill_run.tar" $(ls -d checkpoint student experiment.json history.json \
           distill_metrics.jsonl distill_eval_parts distill_eval.json 2>/dev/null)) ;;
     # the scene under MuJoCo Warp (SceneConfig(impl="warp"); parts: benchmarks/gpu_warp_parts.sh), with
     # WARP_TASK=1 the task step under Warp too, with WARP_JAX=1 MJX-JAX's physics step, same machine
-    warp) cat /tmp/warp/part-00 /tmp/warp/part-01 /tmp/warp/part-02 > /tmp/warp.tar.xz || exit 1
-        [ "$(sha256sum /tmp/warp.tar.xz | cut -d' ' -f1)" = "$(cat .warp/sha256)" ] || { echo "warp parts differ" >&2; exit 1; }
-        xz -dc /tmp/warp.tar.xz | tar -C /tmp/site -xf - || exit 1
+    warp) install_warp || exit 1
         timeout ${WARP_S:-360} python3 benchmarks/scene_speed.py --batch ${WARP_BATCHES:-4096} --repeats 30 --impl warp \
           --out "$OUT/scene_speed.jsonl"
         [ -z "${WARP_TASK:-}" ] || timeout ${WARP_TASK_S:-240} python3 benchmarks/task_speed.py --config paper \
