@@ -288,10 +288,13 @@ def make_scene(config: SceneConfig = SceneConfig()) -> Scene:
         k = config.max_contact_points
         njmax = WARP_ROWS_PER_CONTACT * k + 64
         warp_blank = mjx.make_data(m, impl="warp", naconmax=config.warp_scenes * k, njmax=njmax)
+    mjx_model = mjx.put_model(m, impl=config.impl)
+    if warp_blank is not None:
+        mjx_model = _quiet_iteration_limits(mjx_model)
     return Scene(
         config=config,
         mj_model=m,
-        mjx_model=mjx.put_model(m, impl=config.impl),
+        mjx_model=mjx_model,
         warp_blank=warp_blank,
         object_body_ids=body_ids,
         object_qpos_adr=qpos_adr,
@@ -318,6 +321,17 @@ def _check_warp() -> None:
     except ImportError as e:
         raise ImportError("SceneConfig(impl='warp') needs MuJoCo Warp's runtime: pip install warp-lang "
                           "(tactful_jax's `warp` extra)") from e  # fmt: skip
+
+
+def _quiet_iteration_limits(model: mjx.Model) -> mjx.Model:
+    """Warp prints from its kernels, per scene and step, when the solver or its line search uses
+    all its iterations (4 and 6 here, as under MJX-JAX, which stops there silently): that would
+    flood a run's log. Its overflow warnings (contacts, constraint rows) stay on."""
+    from mujoco.mjx.third_party.mujoco_warp._src.types import OverflowType
+
+    opt = model.opt
+    quiet = int(opt._impl.warn_overflow) & ~int(OverflowType.ITERATIONS | OverflowType.LS_ITERATIONS)
+    return model.replace(opt=opt.replace(_impl=opt._impl.replace(warn_overflow=quiet)))
 
 
 def make_data(scene: Scene) -> mjx.Data:
