@@ -363,7 +363,7 @@ def contact_overflow(scene: Scene, data: mjx.Data) -> jax.Array:
     if scene.warp_blank is None:
         return jnp.zeros((), bool)
     i = data._impl
-    return jnp.reshape(i.nacon, ())[()] >= i.naconmax
+    return jnp.reshape(i.nacon, ()) >= i.naconmax
 
 
 # ----------------------------------------------------------------------------- reset
