@@ -13,6 +13,17 @@ install_warp() {
   cat /tmp/warp/part-00 /tmp/warp/part-01 /tmp/warp/part-02 > /tmp/warp.tar.xz || return 1
   [ "$(sha256sum /tmp/warp.tar.xz | cut -d' ' -f1)" = "$(cat .warp/sha256)" ] || { echo "warp parts differ" >&2; return 1; }
   xz -dc /tmp/warp.tar.xz | tar -C /tmp/site -xf -
+  # Warp's compiled kernels from an earlier machine (WARP_CACHE_OUT=1 below), if carried: skips the
+  # ~4 min NVRTC compile of a fresh machine's first Warp step
+  if ls /tmp/warp/warp_cache-* >/dev/null 2>&1; then
+    mkdir -p ~/.cache && cat /tmp/warp/warp_cache-* | xz -dc | tar -C ~/.cache -xf - || return 1
+  fi
+}
+# the kernel cache back to this machine, in files of at most 15 MiB: carry them (as .warp/kc/) to a
+# later machine's first calls like the parts (cp .warp/kc/warp_cache-* /tmp/warp/)
+save_warp_cache() {
+  tar -C ~/.cache -cf - warp | xz -6 -T16 > /tmp/warp_cache.tar.xz && split -b 15M -d /tmp/warp_cache.tar.xz "$OUT/warp_cache-"
+  du -b "$OUT"/warp_cache-*
 }
 [ $# -gt 0 ] || set -- scene depth taxel task scene_more geometry
 for what in "$@"; do
@@ -63,11 +74,16 @@ for what in "$@"; do
           distill_metrics.jsonl distill_eval_parts distill_eval.json 2>/dev/null)) ;;
     # the scene under MuJoCo Warp (SceneConfig(impl="warp"); parts: benchmarks/gpu_warp_parts.sh), with
     # WARP_TASK=1 the task step under Warp too, with WARP_JAX=1 MJX-JAX's physics step, same machine
+    # WARP_GRAPH="warp jax ...": the CUDA graph modes to time (SceneConfig.warp_graph_mode; the task
+    # gets the first); WARP_CACHE_OUT=1: return the kernel cache (save_warp_cache)
     warp) install_warp || exit 1
-        timeout ${WARP_S:-360} python3 benchmarks/scene_speed.py --batch ${WARP_BATCHES:-4096} --repeats 30 --impl warp \
-          --out "$OUT/scene_speed.jsonl"
+        G=(${WARP_GRAPH:-}); SET='{}'
+        [ -z "${G[0]:-}" ] || SET="{\"scene\": {\"impl\": \"warp\", \"warp_scenes\": 1, \"warp_graph_mode\": \"${G[0]}\"}}"
+        timeout ${WARP_S:-360} python3 benchmarks/scene_speed.py --batch ${WARP_BATCHES:-4096} --repeats ${WARP_REPEATS:-30} \
+          --impl warp ${WARP_GRAPH:+--warp-graph-mode ${G[@]}} --out "$OUT/scene_speed.jsonl"
+        [ -z "${WARP_CACHE_OUT:-}" ] || save_warp_cache
         [ -z "${WARP_TASK:-}" ] || timeout ${WARP_TASK_S:-240} python3 benchmarks/task_speed.py --config paper \
-          --batch ${WARP_BATCHES:-4096} --impl warp --out "$OUT/task_speed.jsonl"
+          --batch ${WARP_TASK_BATCHES:-${WARP_BATCHES:-4096}} --impl warp --set "$SET" --out "$OUT/task_speed.jsonl"
         [ -z "${WARP_JAX:-}" ] || timeout 150 python3 benchmarks/scene_speed.py --batch ${WARP_BATCHES:-4096} --repeats 10 \
           --skip-control --out "$OUT/scene_speed.jsonl" ;;
     taxel) timeout 80 python3 benchmarks/taxel_speed.py --batch 4096 --out "$OUT/taxel_speed.jsonl" ;;

@@ -9,7 +9,11 @@ where a physics step's time goes.
 With --impl warp, the scene under MuJoCo Warp (`SceneConfig(impl="warp")`, its contact buffer
 sized for each batch; needs warp-lang, the `warp` extra; the GPU machine gets it as
 `benchmarks/gpu_warp_parts.sh` says), from the same reset states: mjx.step, a control step's
-substeps in one jitted loop and the control step with IK (`impl: "warp"` on its rows).
+substeps in one jitted loop and the control step with IK (`impl: "warp"` on its rows);
+--warp-graph-mode times each CUDA graph mode (`SceneConfig.warp_graph_mode`).
+
+After each control step, control_part_ms (`part: apply_action`): the control step's own work
+(clipping, differential IK, mocap and hand targets) jitted alone, next to the whole step's time.
 
   python benchmarks/scene_speed.py --batch 16                 # CPU target: batch 16
   python benchmarks/scene_speed.py --batch 1024 4096 8192     # GPU
@@ -19,6 +23,7 @@ substeps in one jitted loop and the control step with IK (`impl: "warp"` on its 
 from __future__ import annotations
 
 import argparse
+import itertools
 import os
 import sys
 
@@ -46,6 +51,13 @@ def main() -> None:
     ap.add_argument("--skip-control", action="store_true", help="time the physics step only")
     ap.add_argument("--stages", action="store_true", help="also time collision, constraints and solver alone")
     ap.add_argument("--impl", choices=("jax", "warp"), default="jax", help="MJX implementation of the physics step")
+    ap.add_argument(
+        "--warp-graph-mode",
+        nargs="+",
+        default=[None],
+        choices=sim.scene.WARP_GRAPH_MODES,
+        help="under Warp: CUDA graph modes to time, each at every batch (SceneConfig.warp_graph_mode)",
+    )
     args = ap.parse_args()
     if args.impl == "warp" and args.stages:
         raise SystemExit("--stages times MJX-JAX's stages; not with --impl warp")
@@ -62,9 +74,11 @@ def main() -> None:
     }
     on_cpu = jax.devices()[0].platform == "cpu"
     flags = os.environ.get("XLA_FLAGS", "")
-    for b in args.batch:
+    if args.impl != "warp" and args.warp_graph_mode != [None]:
+        raise SystemExit("--warp-graph-mode needs --impl warp")
+    for b, mode in itertools.product(args.batch, args.warp_graph_mode):
         # under Warp the scene's contact buffer is sized for its batch: one scene (and compile) per batch
-        warp = dict(impl="warp", warp_scenes=b) if args.impl == "warp" else {}
+        warp = dict(impl="warp", warp_scenes=b, warp_graph_mode=mode) if args.impl == "warp" else {}
         scene = sim.make_scene(sim.SceneConfig(**overrides, **warp))
         c = scene.config
         common = dict(objects=list(c.objects), substeps=c.substeps, xla_flags=flags, impl=c.impl,
@@ -72,7 +86,7 @@ def main() -> None:
                       max_contact_points=c.max_contact_points, max_geom_pairs=c.max_geom_pairs,
                       max_hull_vertices=c.max_hull_vertices)  # fmt: skip
         if warp:
-            common["naconmax"] = b * c.max_contact_points
+            common.update(naconmax=b * c.max_contact_points, warp_graph_mode=mode or "default")
         states = jax.jit(jax.vmap(lambda k, sc=scene: sim.reset(sc, k)))(jax.random.split(jax.random.PRNGKey(0), b))
         physics = jax.jit(jax.vmap(lambda d, sc=scene: mjx.step(sc.mjx_model, d)))
         compile_s, step_s, out = timed(physics, states.data, repeats=args.repeats)
@@ -98,6 +112,11 @@ def main() -> None:
             emit("scene_speed", "control_steps_per_s", round(b / ctrl_s), "steps/s", args.out, batch=b, **common)
             emit("scene_speed", "physics_steps_per_s", round(b * c.substeps / ctrl_s), "steps/s", args.out,
                  batch=b, method="control_step", **common)  # fmt: skip
+            # the control step's own part: clipping, differential IK, new mocap and hand targets
+            ik = jax.jit(jax.vmap(lambda s, a, sc=scene: sim.apply_action(sc, s, a)))
+            _, ik_s, _ = timed(ik, states, action, repeats=args.repeats)
+            emit("scene_speed", "control_part_ms", round(ik_s * 1e3, 3), "ms", args.out, batch=b,
+                 part="apply_action", control_ms=round(ctrl_s * 1e3, 3), **common)  # fmt: skip
         if not on_cpu:
             emit("scene_speed", "gpu_memory_gb", round(peak_memory_gb() or float("nan"), 3), "GiB", args.out,
                  batch=b, **common)  # fmt: skip

@@ -68,7 +68,8 @@ def run_batch(env, b: int, args, overrides: dict) -> None:
     reset = jax.jit(jax.vmap(env.reset))
     task_step = jax.jit(jax.vmap(env.step))
     physics_step = jax.jit(jax.vmap(lambda s, a: sim.step(env.scene, s, a)))
-    fields = dict(impl=env.config.scene.impl, config=args.config, history=env.config.history,
+    fields = dict(impl=env.config.scene.impl, warp_graph_mode=env.config.scene.warp_graph_mode,
+                  config=args.config, history=env.config.history,
                   point_capacity=env.config.point_capacity,
                   gt_points=env.config.gt_points, identify_gt_points=env.config.identify_gt_points,
                   recon_every=env.config.recon_every, per_object=env.config.per_object,

@@ -65,6 +65,9 @@ class BinSpec:
         )
 
 
+WARP_GRAPH_MODES = ("warp", "warp_staged", "warp_staged_ex", "jax", "none")
+
+
 @dataclasses.dataclass(frozen=True)
 class SceneConfig:
     """Static scene configuration (shapes and model: changing it recompiles)."""
@@ -110,6 +113,13 @@ class SceneConfig:
     """Under Warp: the most scenes stepped together (one `vmap` batch). Warp keeps the contacts of
     all of them in one buffer of warp_scenes x max_contact_points; a batch that needs more drops
     contacts (`contact_overflow` tells)."""
+    warp_graph_mode: str | None = None
+    """Under Warp: who captures the CUDA graph of each physics step (`warp.JaxCallableGraphMode`):
+    "warp" (Warp captures it and replays it while the buffers' addresses match), "warp_staged" /
+    "warp_staged_ex" (Warp's graph reads and writes staging buffers, copied inside / outside the
+    graph, so it replays at any address), "jax" (XLA takes the step into its own graphs), "none"
+    (no graph: each kernel launched). None: MJX's default ("warp" on a GPU, "jax" on the CPU).
+    Changes speed only, not results."""
 
     def __post_init__(self):
         object.__setattr__(self, "objects", check_object_names(self.objects))
@@ -123,6 +133,10 @@ class SceneConfig:
         if self.impl == "warp" and self.warp_scenes < 1:
             raise ValueError("impl='warp' needs warp_scenes >= 1: the scenes stepped together (they share one "
                              "contact buffer of warp_scenes x max_contact_points)")  # fmt: skip
+        if self.warp_graph_mode is not None and self.warp_graph_mode not in WARP_GRAPH_MODES:
+            raise ValueError(f"unknown warp_graph_mode {self.warp_graph_mode!r}: one of {WARP_GRAPH_MODES} or None")
+        if self.warp_graph_mode is not None and self.impl != "warp":
+            raise ValueError("warp_graph_mode applies to impl='warp' only")
         if self.max_hull_vertices is not None and self.max_hull_vertices < 4:
             raise ValueError(f"max_hull_vertices must be None or >= 4 (a hull in 3-D), got {self.max_hull_vertices}")
 
@@ -288,7 +302,13 @@ def make_scene(config: SceneConfig = SceneConfig()) -> Scene:
         k = config.max_contact_points
         njmax = WARP_ROWS_PER_CONTACT * k + 64
         warp_blank = mjx.make_data(m, impl="warp", naconmax=config.warp_scenes * k, njmax=njmax)
-    mjx_model = mjx.put_model(m, impl=config.impl)
+    if config.warp_graph_mode is None:
+        mjx_model = mjx.put_model(m, impl=config.impl)
+    else:
+        from mujoco.mjx.warp import types as mjxw_types
+
+        mode = getattr(mjxw_types.GraphMode, config.warp_graph_mode.upper())
+        mjx_model = mjx.put_model(m, impl=config.impl, graph_mode=mode)
     if warp_blank is not None:
         mjx_model = _quiet_iteration_limits(mjx_model)
     return Scene(

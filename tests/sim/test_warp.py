@@ -104,3 +104,20 @@ def test_holding_finished_warp_scenes_keeps_their_state_and_the_shared_buffer(wa
     sim.check_batch(warp_scene, BATCH)
     with pytest.raises(ValueError, match="unknown MJX impl"):
         sim.SceneConfig(impl="cuda")
+    with pytest.raises(ValueError, match="unknown warp_graph_mode 'cuda'"):
+        sim.SceneConfig(impl="warp", warp_scenes=1, warp_graph_mode="cuda")
+    with pytest.raises(ValueError, match="impl='warp' only"):
+        sim.SceneConfig(warp_graph_mode="none")
+
+
+def test_warp_graph_mode_reaches_the_model_and_leaves_results_alone(warp_scene, warp_fns):
+    reset, step = warp_fns
+    scene = sim.make_scene(dataclasses.replace(warp_scene.config, warp_graph_mode="none"))
+    assert int(scene.mjx_model.opt._impl.graph_mode) == 0 and int(warp_scene.mjx_model.opt._impl.graph_mode) != 0
+    step_none = jax.jit(jax.vmap(lambda s, a: sim.step(scene, s, a)))
+    s = reset(jax.random.split(jax.random.PRNGKey(2), BATCH))
+    a = jnp.zeros((BATCH, 12)).at[:, 2].set(-1.0).at[:, 6:].set(0.5)
+    x, y = s, s
+    for _ in range(3):
+        x, y = step(x, a), step_none(y, a)
+    np.testing.assert_allclose(np.asarray(y.data.qpos), np.asarray(x.data.qpos), atol=1e-6)
