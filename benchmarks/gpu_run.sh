@@ -86,6 +86,7 @@ for what in "$@"; do
           --batch ${WARP_TASK_BATCHES:-${WARP_BATCHES:-4096}} --impl warp --set "$SET" --out "$OUT/task_speed.jsonl"
         [ -z "${WARP_JAX:-}" ] || timeout 150 python3 benchmarks/scene_speed.py --batch ${WARP_BATCHES:-4096} --repeats 10 \
           --skip-control --out "$OUT/scene_speed.jsonl" ;;
+    ik) timeout ${IK_S:-200} python3 benchmarks/ik_speed.py --batch 1024 4096 8192 --out "$OUT/ik_speed.jsonl" ;;
     taxel) timeout 80 python3 benchmarks/taxel_speed.py --batch 4096 --out "$OUT/taxel_speed.jsonl" ;;
   esac
 done

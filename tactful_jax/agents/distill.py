@@ -58,6 +58,12 @@ HARDWARE_OBS = np_student.PROPRIO_SIZE + np_student.NUM_TAXELS
 class StudentConfig:
     frames: int = 3
     """Hardware frames the student sees (oldest first)."""
+    frame_offsets: tuple[int, ...] | None = None
+    """How many control steps back each of those frames is, oldest first, strictly decreasing to 0
+    (the newest frame): e.g. (40, 10, 2, 1, 0) shows the student where the hand was and what it
+    touched 0.5 and 2 s ago, a view of its own past that the last few frames lack (the heuristic
+    teacher acts on memory: its sweep row, how long it has explored a contact). None: the last
+    `frames` frames (frames - 1, ..., 0). Given, `frames` must equal its length."""
     hidden: tuple[int, ...] = (256, 256)
     cloud_features: int = 32
     """F: random Fourier features of the cloud (mean- and max-pooled: 2F values, plus 7)."""
@@ -71,6 +77,18 @@ class StudentConfig:
             raise ValueError(f"bad student config: frames, cloud_features and hidden sizes must be >= 1: {self}")
         if self.max_latency_steps < 0:
             raise ValueError(f"max_latency_steps must be >= 0, got {self.max_latency_steps}")
+        if self.frame_offsets is not None:
+            offsets = tuple(int(o) for o in self.frame_offsets)
+            object.__setattr__(self, "frame_offsets", offsets)
+            if len(offsets) != self.frames:
+                raise ValueError(f"frame_offsets {list(offsets)} give {len(offsets)} frames, frames is {self.frames}")
+            if offsets[-1] != 0 or any(a <= b for a, b in zip(offsets[:-1], offsets[1:], strict=True)):
+                raise ValueError(f"frame_offsets must decrease strictly to 0 (oldest first, newest 0): {list(offsets)}")
+
+    @property
+    def offsets(self) -> tuple[int, ...]:
+        """Steps back of the frames the student sees, oldest first."""
+        return np_student.frame_offsets(self.frames, self.frame_offsets)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -194,26 +212,27 @@ class Rollout(NamedTuple):
 def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, latency: bool) -> Rollout:
     """The jitted DAgger rollout over `num_envs` scenes (each runs one episode, then holds).
 
-    carry: (env state, teacher state, frames [B, frames + L, D] newest last, delay [B],
+    carry: (env state, teacher state, frames [B, max offset + 1 + L, D] newest last, delay [B],
     teacher_drives [B], finished [B]). `step` returns (carry, record) with what the student saw,
     the teacher's label and whether the scene was still running.
     """
     sim.check_batch(env.scene, num_envs)
-    frames, lag = student.config.frames, student.config.max_latency_steps
+    lag = student.config.max_latency_steps
+    offsets = np.asarray(student.config.offsets)
+    ring_len = int(offsets[0]) + 1 + lag
 
     def init(key, teacher_state, beta):
         k_reset, k_delay, k_drive = jax.random.split(key, 3)
         state = jax.vmap(env.reset)(jax.random.split(k_reset, num_envs))
         f0 = jax.vmap(lambda s: hardware_frame(student, s))(state)
-        ring = jnp.repeat(f0[:, None], frames + lag, axis=1)
+        ring = jnp.repeat(f0[:, None], ring_len, axis=1)
         delay = jax.random.randint(k_delay, (num_envs,), 0, lag + 1) if latency else jnp.zeros(num_envs, jnp.int32)
         drive = jax.random.uniform(k_drive, (num_envs,)) < beta
         tstate = broadcast_batch(teacher_state, num_envs)
         return state, tstate, ring, delay, drive, jnp.zeros(num_envs, bool)
 
-    def window(ring, delay):
-        start = ring.shape[0] - frames - delay
-        return jax.lax.dynamic_slice_in_dim(ring, start, frames, 0).reshape(-1)
+    def window(ring, delay):  # the frames `offsets` steps before the newest one the student has (delay late)
+        return ring[ring_len - 1 - delay - offsets].reshape(-1)
 
     @jax.jit
     def step(params, carry, key):
@@ -434,6 +453,7 @@ def export(path, env: BinSearchEnv, student: Student, params, provenance: dict |
     full_scale = float(tx.nominal_sensor_params().full_scale_n)
     config = {
         "frames": student.config.frames,
+        "frame_offsets": list(student.config.offsets),
         "workspace_lower": [float(v) for v in student.workspace_lower],
         "workspace_upper": [float(v) for v in student.workspace_upper],
         "hand_ranges": [list(map(float, r)) for r in hand_lib.ACTUATOR_RANGES],

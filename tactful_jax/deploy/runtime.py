@@ -82,7 +82,7 @@ class ControlLoop:
         self.period_s = 1.0 / rate_hz
         self.clock = clock or WallClock()
         self.cloud = student.new_cloud()
-        self.window: np.ndarray | None = None
+        self.history = student.new_history()
         self.report = LoopReport()
         r = np.asarray(student.config["hand_target_ranges"], np.float64)
         self.hand_lower, self.hand_upper = r[:, 0], r[:, 1]
@@ -132,11 +132,7 @@ class ControlLoop:
         counts = np.asarray(frame.counts, np.float32)
         self.report.new_points += self.cloud.update(counts, self.kinematics.taxel_positions(arm, hand))
         f = self.student.frame(arm.tcp_pos, arm.flange_quat, arm.joints, hand.joints, counts, self.cloud)
-        if self.window is None:
-            self.window = np.repeat(f[None], self.student.frames, axis=0)
-        else:
-            self.window = np.concatenate([self.window[1:], f[None]])
-        a = self.student.act(self.window)
+        a = self.student.act(self.history.push(f))
         scale = self.student.config["action_scale"]
         translation, rotation = a[:3] * scale[0], a[3:6] * scale[1]
         self.check_command(arm, translation, rotation)

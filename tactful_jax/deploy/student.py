@@ -17,7 +17,8 @@ Student input. One *frame* (`frame_size` values) is what the hardware gives at a
 
 The first 1083 values are exactly the first 1083 of the teacher's observation o_t. The network
 sees the last `frames` frames, oldest first (at the start of an episode the first frame fills
-the missing ones), through an MLP with ReLU hidden layers and a tanh output: the 12 actions in
+the missing ones), or with `frame_offsets` the frames that many ticks back (oldest first, the
+newest 0; `FrameHistory` keeps them), through an MLP with ReLU hidden layers and a tanh output: the 12 actions in
 [-1, 1] (delta end-effector pose, delta hand targets; scaled by `action_scale`).
 
 Artefact (a folder): `student.json` (format, layer sizes, feature constants, workspace, bin,
@@ -134,6 +135,28 @@ class TactileCloud:
 # ----------------------------------------------------------------------------- the network
 
 
+def frame_offsets(frames: int, offsets=None) -> tuple[int, ...]:
+    """Ticks back of the frames a student sees, oldest first: `offsets`, or the last `frames`."""
+    return tuple(range(frames - 1, -1, -1)) if offsets is None else tuple(int(o) for o in offsets)
+
+
+class FrameHistory:
+    """The frames a student needs: the newest `max(offsets) + 1`; `window()` picks its input.
+    Before there are enough, the first frame stands in for the missing older ones (as in training)."""
+
+    def __init__(self, offsets: tuple[int, ...]):
+        self.offsets = np.asarray(offsets)
+        self.frames: np.ndarray | None = None
+
+    def push(self, frame: np.ndarray) -> np.ndarray:
+        """Add the newest frame; returns the window [len(offsets), frame_size]."""
+        if self.frames is None:
+            self.frames = np.repeat(np.asarray(frame, np.float32)[None], int(self.offsets[0]) + 1, axis=0)
+        else:
+            self.frames = np.concatenate([self.frames[1:], np.asarray(frame, np.float32)[None]])
+        return self.frames[len(self.frames) - 1 - self.offsets]
+
+
 def mlp_forward(layers: list[tuple[np.ndarray, np.ndarray]], x: np.ndarray) -> np.ndarray:
     """ReLU hidden layers, tanh output; `x` [..., in]."""
     h = np.asarray(x, np.float32)
@@ -159,6 +182,14 @@ class NumpyStudent:
     @property
     def frame_size(self) -> int:
         return PROPRIO_SIZE + NUM_TAXELS + 2 * self.rff_w.shape[1] + 7
+
+    @property
+    def offsets(self) -> tuple[int, ...]:
+        """Ticks back of the frames in `act`'s window, oldest first."""
+        return frame_offsets(self.frames, self.config.get("frame_offsets"))
+
+    def new_history(self) -> FrameHistory:
+        return FrameHistory(self.offsets)
 
     def act(self, window: np.ndarray) -> np.ndarray:
         window = np.asarray(window, np.float32)
@@ -222,6 +253,11 @@ def load_artefact(path) -> NumpyStudent:
             raise ArtefactError(f"{weights}: missing arrays {absent}")
         layers = [(z[f"w{i}"], z[f"b{i}"]) for i in range(config["layers"])]
         student = NumpyStudent(config, layers, z["rff_w"], z["rff_b"])
+    offsets = config.get("frame_offsets")
+    if offsets is not None and (len(offsets) != student.frames or list(offsets) != sorted(set(offsets), reverse=True)
+                                or offsets[-1] != 0):  # fmt: skip
+        raise ArtefactError(f"{meta}: frame_offsets {offsets} must be {student.frames} ticks back, strictly "
+                            "decreasing to 0")  # fmt: skip
     if len(config["taxel_order"]) != NUM_TAXELS:
         raise ArtefactError(f"{meta}: taxel_order has {len(config['taxel_order'])} entries, expected {NUM_TAXELS}")
     if layers[0][0].shape[0] != student.frames * student.frame_size:

@@ -263,6 +263,41 @@ def test_evaluation_equals_the_recording_rollout_and_a_finished_run_needs_no_sam
         ds.distill(env, teacher, tstate, dataclasses.replace(cfg, rounds=2), lambda r: None, tmp_path)
 
 
+def test_frame_offsets_show_the_same_past_in_training_and_on_the_robot(env, tmp_path):
+    """A student that sees frames 3 and 1 steps back besides the newest: the DAgger rollout's
+    inputs equal what `FrameHistory` builds on the robot from the same frames (the first frame
+    standing in for the ones before it), and the artefact keeps the offsets."""
+    cfg = dataclasses.replace(SMALL, frames=3, frame_offsets=[3, 1, 0])
+    assert cfg.frame_offsets == (3, 1, 0) and SMALL.offsets == (1, 0)
+    student = ds.make_student(env, cfg)
+    hcfg = heuristic.make_heuristic(env)
+    teacher = lambda s, obs, key: heuristic.act(hcfg, s, obs)  # noqa: E731
+    rollout = ds.make_rollout(env, student, teacher, 2, latency=False)
+    steps, fs = 6, student.frame_size
+    x, _, _ = ds.run_round(rollout, ds.init_params(student, jax.random.PRNGKey(0)), heuristic.init_state(hcfg), 1.0,
+                           steps, jax.random.PRNGKey(4))  # fmt: skip
+    x = x.reshape(steps, 2, 3, fs)
+    newest = x[:, :, -1]  # the frame of step i's state, i = 0 (reset) .. steps - 1
+    assert not np.array_equal(newest[0], newest[-1])
+    for b in range(2):
+        history = nps.FrameHistory((3, 1, 0))
+        for i in range(steps):
+            window = history.push(newest[i, b])
+            np.testing.assert_array_equal(window, x[i, b])
+            np.testing.assert_array_equal(window, newest[[max(i - 3, 0), max(i - 1, 0), i], b])
+    ds.export(tmp_path, env, student, ds.init_params(student, jax.random.PRNGKey(0)))
+    loaded = nps.load_artefact(tmp_path)
+    assert loaded.offsets == (3, 1, 0) and loaded.new_history().offsets.tolist() == [3, 1, 0]
+    meta = json.loads((tmp_path / "student.json").read_text())
+    (tmp_path / "student.json").write_text(json.dumps(dict(meta, frame_offsets=[1, 3, 0])))
+    with pytest.raises(nps.ArtefactError, match="frame_offsets"):
+        nps.load_artefact(tmp_path)
+    with pytest.raises(ValueError, match="give 2 frames, frames is 3"):
+        ds.StudentConfig(frames=3, frame_offsets=(1, 0))
+    with pytest.raises(ValueError, match="decrease strictly to 0"):
+        ds.StudentConfig(frames=2, frame_offsets=(2, 1))
+
+
 @pytest.mark.parametrize("bad", [{"rounds": 0}, {"eval_steps": 0}, {"beta": 1.5}, {"record_every": 0}])
 def test_bad_distill_configs_are_refused(bad):
     with pytest.raises(ValueError, match=next(iter(bad))):
