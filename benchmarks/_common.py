@@ -36,11 +36,13 @@ def emit(benchmark: str, metric: str, value: float, unit: str, out=None, **field
     return row
 
 
-def timed(fn, *args, repeats: int = 10):
-    """(compile+first-call seconds, median seconds per call after it, last output)."""
+def timed(fn, *args, repeats: int = 10, warmup: int = 0):
+    """(compile+first-call seconds, median seconds per call after it and `warmup` untimed calls, last output)."""
     t0 = time.perf_counter()
     out = jax.block_until_ready(fn(*args))
     first = time.perf_counter() - t0
+    for _ in range(warmup):
+        out = jax.block_until_ready(fn(*args))
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()

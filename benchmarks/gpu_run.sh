@@ -80,7 +80,7 @@ for what in "$@"; do
         G=(${WARP_GRAPH:-}); SET='{}'
         [ -z "${G[0]:-}" ] || SET="{\"scene\": {\"impl\": \"warp\", \"warp_scenes\": 1, \"warp_graph_mode\": \"${G[0]}\"}}"
         timeout ${WARP_S:-360} python3 benchmarks/scene_speed.py --batch ${WARP_BATCHES:-4096} --repeats ${WARP_REPEATS:-30} \
-          --impl warp ${WARP_GRAPH:+--warp-graph-mode ${G[@]}} --out "$OUT/scene_speed.jsonl"
+          --warmup ${WARP_WARMUP:-10} --impl warp ${WARP_GRAPH:+--warp-graph-mode ${G[@]}} --out "$OUT/scene_speed.jsonl"
         [ -z "${WARP_CACHE_OUT:-}" ] || save_warp_cache
         [ -z "${WARP_TASK:-}" ] || timeout ${WARP_TASK_S:-240} python3 benchmarks/task_speed.py --config paper \
           --batch ${WARP_TASK_BATCHES:-${WARP_BATCHES:-4096}} --impl warp --set "$SET" --out "$OUT/task_speed.jsonl"

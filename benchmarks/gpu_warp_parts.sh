@@ -7,6 +7,11 @@
 # within the last one's idle time (/tmp/warp does not outlive the machine):
 #   calls 1-3, carry [".warp/pN"]:        mkdir -p /tmp/warp && cp .warp/pN/part-* /tmp/warp/
 #   call 4, carry [".whl", ".warp/sha256"]: TACTFUL_COMMIT=<sha> bash benchmarks/gpu_run.sh warp
+# A fresh machine's first Warp step compiles its kernels (~4 min). With WARP_CACHE_OUT=1 the warp
+# job returns the compiled kernels as warp_cache-00, -01, ... (<= 15 MiB each): keep them in
+# .warp/kc/ here (like .warp/, ignored: it lasts this checkout), and later machines get them like the parts, before call 4
+# (carry [".warp/kc"]: mkdir -p /tmp/warp && cp .warp/kc/warp_cache-* /tmp/warp/); install_warp
+# unpacks them into ~/.cache/warp.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-.venv/bin/python}
@@ -17,7 +22,7 @@ t=$(mktemp -d)
 rm -rf "$t/site/warp/bin/warp-clang.so" "$t/site/warp/examples" "$t/site/bin"
 tar -C "$t/site" -cf - . | xz -9 -T2 > "$t/warp.tar.xz"
 split -n 3 -d "$t/warp.tar.xz" "$t/part-"
-rm -rf .warp && mkdir -p .warp/p0 .warp/p1 .warp/p2
+rm -rf .warp/p0 .warp/p1 .warp/p2 .warp/sha256 && mkdir -p .warp/p0 .warp/p1 .warp/p2  # .warp/kc stays
 for i in 0 1 2; do mv "$t/part-0$i" .warp/p$i/; done
 sha256sum "$t/warp.tar.xz" | cut -d' ' -f1 > .warp/sha256
 rm -rf "$t"

@@ -52,6 +52,12 @@ def main() -> None:
     ap.add_argument("--stages", action="store_true", help="also time collision, constraints and solver alone")
     ap.add_argument("--impl", choices=("jax", "warp"), default="jax", help="MJX implementation of the physics step")
     ap.add_argument(
+        "--warmup",
+        type=int,
+        default=0,
+        help="untimed calls after the first, before timing (Warp's first calls at a batch are slow)",
+    )
+    ap.add_argument(
         "--warp-graph-mode",
         nargs="+",
         default=[None],
@@ -86,10 +92,10 @@ def main() -> None:
                       max_contact_points=c.max_contact_points, max_geom_pairs=c.max_geom_pairs,
                       max_hull_vertices=c.max_hull_vertices)  # fmt: skip
         if warp:
-            common.update(naconmax=b * c.max_contact_points, warp_graph_mode=mode or "default")
+            common.update(naconmax=b * c.max_contact_points, warp_graph_mode=mode or "default", warmup=args.warmup)
         states = jax.jit(jax.vmap(lambda k, sc=scene: sim.reset(sc, k)))(jax.random.split(jax.random.PRNGKey(0), b))
         physics = jax.jit(jax.vmap(lambda d, sc=scene: mjx.step(sc.mjx_model, d)))
-        compile_s, step_s, out = timed(physics, states.data, repeats=args.repeats)
+        compile_s, step_s, out = timed(physics, states.data, repeats=args.repeats, warmup=args.warmup)
         assert bool(jnp.isfinite(out.qpos).all()), "non-finite state"
         if on_cpu:
             emit("scene_speed", "cpu_batched_compile_s", round(compile_s, 2), "s", args.out, batch=b, **common)
@@ -100,21 +106,21 @@ def main() -> None:
             stage_ms(scene, states, b, args, common)
         if warp:  # a control step's substeps in one jitted loop (no IK): the loop's buffers stay put
             loop = jax.jit(jax.vmap(lambda d, sc=scene: sim.physics_steps(sc, d)))
-            compile_s, loop_s, out = timed(loop, states.data, repeats=args.repeats)
+            compile_s, loop_s, out = timed(loop, states.data, repeats=args.repeats, warmup=args.warmup)
             assert bool(jnp.isfinite(out.qpos).all()), "non-finite state"
             emit("scene_speed", "physics_steps_per_s", round(b * c.substeps / loop_s), "steps/s", args.out, batch=b,
                  method=f"mjx.step x{c.substeps} fori_loop", first_call_s=round(compile_s, 2), **common)  # fmt: skip
         if not args.skip_control:
             control = jax.jit(jax.vmap(lambda s, a, sc=scene: sim.step(sc, s, a)))
             action = jnp.zeros((b, 12)).at[:, 2].set(-0.3).at[:, 6:].set(0.2)
-            _, ctrl_s, out = timed(control, states, action, repeats=max(2, args.repeats // 3))
+            _, ctrl_s, out = timed(control, states, action, repeats=max(2, args.repeats // 3), warmup=args.warmup)
             assert bool(jnp.isfinite(out.data.qpos).all()), "non-finite state"
             emit("scene_speed", "control_steps_per_s", round(b / ctrl_s), "steps/s", args.out, batch=b, **common)
             emit("scene_speed", "physics_steps_per_s", round(b * c.substeps / ctrl_s), "steps/s", args.out,
                  batch=b, method="control_step", **common)  # fmt: skip
             # the control step's own part: clipping, differential IK, new mocap and hand targets
             ik = jax.jit(jax.vmap(lambda s, a, sc=scene: sim.apply_action(sc, s, a)))
-            _, ik_s, _ = timed(ik, states, action, repeats=args.repeats)
+            _, ik_s, _ = timed(ik, states, action, repeats=args.repeats, warmup=args.warmup)
             emit("scene_speed", "control_part_ms", round(ik_s * 1e3, 3), "ms", args.out, batch=b,
                  part="apply_action", control_ms=round(ctrl_s * 1e3, 3), **common)  # fmt: skip
         if not on_cpu:

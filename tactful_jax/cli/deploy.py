@@ -152,7 +152,10 @@ def cmd_run(args) -> int:
         if not np.allclose(student.config[name], getattr(env, name), atol=1e-6):
             raise ValueError(f"the student was exported for another workspace ({name} {student.config[name]} "
                              f"vs the task's {getattr(env, name).tolist()})")  # fmt: skip
-    robot = SimRobot(env, jax.random.PRNGKey(args.seed), period_s=1.0 / args.rate)
+    if not np.isclose(student.config["control_dt_s"], task.scene.control_dt_s):
+        raise ValueError(f"the student acts every {student.config['control_dt_s']} s, the task's control step is "
+                         f"{task.scene.control_dt_s} s")  # fmt: skip
+    robot = SimRobot(env, jax.random.PRNGKey(args.seed))
     loop = rt.ControlLoop(student, robot.arm, robot.hand, robot.tactile, robot.kinematics, rate_hz=args.rate,
                           clock=robot.clock)  # fmt: skip
     stopped = None
@@ -194,7 +197,12 @@ def add_parsers(sub, cache_arg) -> None:
     r.add_argument("--config", default="smoke", help="task config of the simulated robot")
     r.add_argument("--set", default="", help="JSON overrides of the task config")
     r.add_argument("--ticks", type=int, default=0, help="ticks at most (default: the task's horizon)")
-    r.add_argument("--rate", type=float, default=50.0, help="loop rate in Hz (default 50, the taxel frame rate)")
+    r.add_argument(
+        "--rate",
+        type=float,
+        default=None,
+        help="loop rate in Hz (default: the student's control rate; another is refused)",
+    )
     r.add_argument("--seed", type=int, default=0)
     r.add_argument("--out", default="", help="folder for run_report.json")
     cache_arg(r)

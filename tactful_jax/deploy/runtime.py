@@ -1,4 +1,9 @@
-"""The hardware loop: read, check, act at a fixed rate (50 Hz taxel frames), stop on anything wrong.
+"""The hardware loop: read, check, act at a fixed rate, stop on anything wrong.
+
+The rate is the student's control rate (`control_dt_s` in its artefact: 20 Hz for the paper's
+task): its actions are per-step changes of pose and hand targets and its frame offsets count
+steps, so at another rate it would move at another speed and see another past; the loop refuses
+one. The taxel array streams faster (50 Hz); each tick reads its newest frame.
 
 Each tick: read the arm, the hand and the taxel frame; refuse stale or malformed readings
 (`SensorError`) and excessive contact force (`SafetyError`); grow the student's tactile cloud;
@@ -73,10 +78,16 @@ class LoopReport:
 
 class ControlLoop:
     def __init__(self, student: NumpyStudent, arm: Arm, hand: Hand, tactile: TactileArray,
-                 kinematics: TaxelKinematics, limits: SafetyLimits | None = None, rate_hz: float = 50.0,
+                 kinematics: TaxelKinematics, limits: SafetyLimits | None = None, rate_hz: float | None = None,
                  clock: Clock | None = None):  # fmt: skip
+        trained_hz = 1.0 / float(student.config["control_dt_s"])
+        rate_hz = trained_hz if rate_hz is None else rate_hz
         if rate_hz <= 0:
             raise ValueError(f"rate_hz must be > 0, got {rate_hz}")
+        if abs(rate_hz - trained_hz) > 1e-6 * trained_hz:
+            dt = student.config["control_dt_s"]
+            raise ValueError(f"the student acts every {dt} s ({trained_hz:g} Hz, as trained): at {rate_hz:g} Hz its "
+                             "per-step actions would move the robot at another speed")  # fmt: skip
         self.student, self.arm, self.hand, self.tactile, self.kinematics = student, arm, hand, tactile, kinematics
         self.limits = limits or SafetyLimits.from_student(student)
         self.period_s = 1.0 / rate_hz

@@ -25,8 +25,9 @@ from tactful_jax.sim import ur10e
 
 
 class SimRobot:
-    def __init__(self, env: BinSearchEnv, key: jax.Array, period_s: float = 0.02):
-        self.env, self.period_s = env, period_s
+    def __init__(self, env: BinSearchEnv, key: jax.Array, period_s: float | None = None):
+        """`period_s`: simulated seconds per tick (default: the env's control period; one control step a tick)."""
+        self.env, self.period_s = env, env.config.scene.control_dt_s if period_s is None else period_s
         self._reset = jax.jit(env.reset)
         self._step = jax.jit(env.step)
         self._readings = jax.jit(self._readings_fn)

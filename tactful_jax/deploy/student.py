@@ -17,9 +17,10 @@ Student input. One *frame* (`frame_size` values) is what the hardware gives at a
 
 The first 1083 values are exactly the first 1083 of the teacher's observation o_t. The network
 sees the last `frames` frames, oldest first (at the start of an episode the first frame fills
-the missing ones), or with `frame_offsets` the frames that many ticks back (oldest first, the
-newest 0; `FrameHistory` keeps them), through an MLP with ReLU hidden layers and a tanh output: the 12 actions in
-[-1, 1] (delta end-effector pose, delta hand targets; scaled by `action_scale`).
+the missing ones), or with `frame_offsets` the frames that many ticks (control steps) back,
+oldest first, the newest 0 (`FrameHistory` keeps them), through an MLP with ReLU hidden layers
+and a tanh output: the 12 actions in [-1, 1] (delta end-effector pose, delta hand targets;
+scaled by `action_scale`).
 
 Artefact (a folder): `student.json` (format, layer sizes, feature constants, workspace, bin,
 action scales, hand ranges, the vendor taxel order) and `student.npz` (weights).
@@ -141,8 +142,9 @@ def frame_offsets(frames: int, offsets=None) -> tuple[int, ...]:
 
 
 class FrameHistory:
-    """The frames a student needs: the newest `max(offsets) + 1`; `window()` picks its input.
-    Before there are enough, the first frame stands in for the missing older ones (as in training)."""
+    """The frames a student needs, the newest `max(offsets) + 1`; `push` adds one and returns the
+    student's input. Before there are enough, the first frame stands in for the missing older ones
+    (as in training)."""
 
     def __init__(self, offsets: tuple[int, ...]):
         self.offsets = np.asarray(offsets)
@@ -228,7 +230,7 @@ def save_artefact(path, config: dict, layers, rff_w, rff_b) -> Path:
 
 
 REQUIRED = ("frames", "workspace_lower", "workspace_upper", "hand_ranges", "hand_target_ranges", "action_scale",
-            "cloud_capacity", "novelty_m", "threshold_counts", "bin", "bin_margin_m", "taxel_order",
+            "control_dt_s", "cloud_capacity", "novelty_m", "threshold_counts", "bin", "bin_margin_m", "taxel_order",
             "layers")  # fmt: skip
 
 

@@ -128,7 +128,7 @@ def test_frames_from_the_sim_robot_equal_the_env_observation(env, student, robot
     robot, loop, s = _loop(env, robot_and_loop)
     for _ in range(3):
         loop.tick()
-        robot.clock.sleep_until(robot.time + 0.02)
+        robot.clock.sleep_until(robot.time + loop.period_s)
     arm, hand = robot.arm.read(), robot.hand.read()
     f = s.frame(arm.tcp_pos, arm.flange_quat, arm.joints, hand.joints, robot.tactile.read().counts, loop.cloud)
     want = np.asarray(robot.state.pipeline_state.history[-1, : ds.HARDWARE_OBS])
@@ -160,7 +160,8 @@ def test_stale_and_malformed_frames_stop_the_robot(env, robot_and_loop):
     loop.tactile = _Frozen(robot.tactile)
     with pytest.raises(SensorError, match="stale taxel frame"):
         loop.run(max_ticks=20)
-    assert robot.stopped and loop.report.ticks == 3 and "stale" in loop.report.stopped  # 0.06 s > 0.05 s
+    # 20 Hz ticks: the frame of t = 0 is 0.05 s old at the second tick (allowed), 0.10 s at the third
+    assert robot.stopped and loop.report.ticks == 2 and "stale" in loop.report.stopped
     for counts, message in ((np.zeros(1061), "shape"), (np.full(1062, 5000.0), "outside 0..4095"),
                             (np.full(1062, np.nan), "outside 0..4095"), (np.full(1062, -1.0), "outside")):  # fmt: skip
         robot, loop, _ = _loop(env, robot_and_loop)
@@ -192,6 +193,16 @@ def test_commands_outside_the_safety_box_are_refused(env, student, robot_and_loo
         loop.run(max_ticks=200)
     assert robot.stopped and robot.arm.read().tcp_pos[2] <= hi[2]
     assert robot.metrics["failure_safety"] == 0.0  # the env never saw the tool leave the workspace
+
+
+def test_the_loop_acts_at_the_students_control_rate_and_refuses_another(env, robot_and_loop):
+    robot, loop, s = _loop(env, robot_and_loop)
+    assert s.config["control_dt_s"] == env.config.scene.control_dt_s == 0.05
+    assert loop.period_s == pytest.approx(0.05) and robot.period_s == 0.05
+    loop.run(max_ticks=3)
+    assert robot.time == pytest.approx(0.15)  # 3 ticks, each one control step of simulated time
+    with pytest.raises(ValueError, match=r"acts every 0.05 s \(20 Hz, as trained\): at 50 Hz"):
+        rt.ControlLoop(s, robot.arm, robot.hand, robot.tactile, robot.kinematics, rate_hz=50.0, clock=robot.clock)
 
 
 def test_dagger_fits_the_teacher_exports_and_resumes_exactly(env, tmp_path):
