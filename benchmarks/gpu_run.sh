@@ -63,13 +63,16 @@ for what in "$@"; do
     # are done, the folder's small part (no round samples) comes back as $OUT/distill_run.tar (one
     # file: a call returns at most 8, two folders deep): put it at runs/distill_gpu.tar and carry
     # that, and a fresh machine goes on with the evaluations left
-    # DISTILL_WARP=1: the task under MuJoCo Warp (after `warp`'s parts are in /tmp/warp, see below)
-    distill) R=/tmp/distill_run; [ -d $R ] || [ ! -f runs/distill_gpu.tar ] || { mkdir -p $R && tar -C $R -xf runs/distill_gpu.tar; }
+    # DISTILL_WARP=1: the task under MuJoCo Warp (after `warp`'s parts are in /tmp/warp, see below);
+    # DISTILL_CONFIG=distill_memory: the student that sees 2 s back (its own folder, /tmp/distill_run_memory,
+    # and runs/distill_gpu_memory.tar)
+    distill) X=${DISTILL_CONFIG:+_${DISTILL_CONFIG#distill_}}; R=/tmp/distill_run$X; T=runs/distill_gpu$X.tar
+        [ -d $R ] || [ ! -f $T ] || { mkdir -p $R && tar -C $R -xf $T; }
         SET=""; if [ -n "${DISTILL_WARP:-}" ]; then install_warp || exit 1
           python3 -c "import json; c = json.load(open('configs/paper.json')); c['scene']['impl'] = 'warp'; c['scene']['warp_scenes'] = 256; json.dump(c, open('/tmp/paper_warp.json', 'w'))"
           SET='{"task": "/tmp/paper_warp.json"}'; fi
         JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache timeout ${DISTILL_S:-560} python3 benchmarks/distill_quality.py --teacher heuristic --config experiment_paper \
-        --distill-config distill --distill-set "${DISTILL_SET:-}" --set "$SET" --run $R --out "$OUT/distill_quality.jsonl"
+        --distill-config ${DISTILL_CONFIG:-distill} --distill-set "${DISTILL_SET:-}" --set "$SET" --run $R --out "$OUT/distill_quality.jsonl"
         (cd $R && tar -cf "$OUT/distill_run.tar" $(ls -d checkpoint student experiment.json history.json \
           distill_metrics.jsonl distill_eval_parts distill_eval.json 2>/dev/null)) ;;
     # the scene under MuJoCo Warp (SceneConfig(impl="warp"); parts: benchmarks/gpu_warp_parts.sh), with
