@@ -77,13 +77,8 @@ class StudentConfig:
             raise ValueError(f"bad student config: frames, cloud_features and hidden sizes must be >= 1: {self}")
         if self.max_latency_steps < 0:
             raise ValueError(f"max_latency_steps must be >= 0, got {self.max_latency_steps}")
-        if self.frame_offsets is not None:
-            offsets = tuple(int(o) for o in self.frame_offsets)
-            object.__setattr__(self, "frame_offsets", offsets)
-            if len(offsets) != self.frames:
-                raise ValueError(f"frame_offsets {list(offsets)} give {len(offsets)} frames, frames is {self.frames}")
-            if offsets[-1] != 0 or any(a <= b for a, b in zip(offsets[:-1], offsets[1:], strict=True)):
-                raise ValueError(f"frame_offsets must decrease strictly to 0 (oldest first, newest 0): {list(offsets)}")
+        if self.frame_offsets is not None:  # checked, and a JSON list made a tuple
+            object.__setattr__(self, "frame_offsets", np_student.frame_offsets(self.frames, self.frame_offsets))
 
     @property
     def offsets(self) -> tuple[int, ...]:

@@ -137,8 +137,16 @@ class TactileCloud:
 
 
 def frame_offsets(frames: int, offsets=None) -> tuple[int, ...]:
-    """Ticks back of the frames a student sees, oldest first: `offsets`, or the last `frames`."""
-    return tuple(range(frames - 1, -1, -1)) if offsets is None else tuple(int(o) for o in offsets)
+    """Ticks back of the frames a student sees, oldest first: `offsets`, or the last `frames`.
+    Raises ValueError unless the offsets are `frames` many, strictly decreasing to 0."""
+    if offsets is None:
+        return tuple(range(frames - 1, -1, -1))
+    offsets = tuple(int(o) for o in offsets)
+    if len(offsets) != frames:
+        raise ValueError(f"frame_offsets {list(offsets)} give {len(offsets)} frames, frames is {frames}")
+    if offsets[-1] != 0 or any(a <= b for a, b in zip(offsets[:-1], offsets[1:], strict=True)):
+        raise ValueError(f"frame_offsets must decrease strictly to 0 (oldest first, newest 0): {list(offsets)}")
+    return offsets
 
 
 class FrameHistory:
@@ -255,11 +263,10 @@ def load_artefact(path) -> NumpyStudent:
             raise ArtefactError(f"{weights}: missing arrays {absent}")
         layers = [(z[f"w{i}"], z[f"b{i}"]) for i in range(config["layers"])]
         student = NumpyStudent(config, layers, z["rff_w"], z["rff_b"])
-    offsets = config.get("frame_offsets")
-    if offsets is not None and (len(offsets) != student.frames or list(offsets) != sorted(set(offsets), reverse=True)
-                                or offsets[-1] != 0):  # fmt: skip
-        raise ArtefactError(f"{meta}: frame_offsets {offsets} must be {student.frames} ticks back, strictly "
-                            "decreasing to 0")  # fmt: skip
+    try:
+        frame_offsets(student.frames, config.get("frame_offsets"))
+    except ValueError as e:
+        raise ArtefactError(f"{meta}: {e}") from None
     if len(config["taxel_order"]) != NUM_TAXELS:
         raise ArtefactError(f"{meta}: taxel_order has {len(config['taxel_order'])} entries, expected {NUM_TAXELS}")
     if layers[0][0].shape[0] != student.frames * student.frame_size:
