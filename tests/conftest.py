@@ -14,3 +14,24 @@ import jax  # noqa: E402
 
 jax.config.update("jax_compilation_cache_dir", str(Path(__file__).resolve().parents[1] / ".jax_cache"))
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
+
+import pytest  # noqa: E402
+
+_TESTS = Path(__file__).resolve().parent
+# Under pytest-xdist (README's `-n 2 --dist loadgroup`), a group runs whole on one worker, so a
+# module's fixtures compile once; tests/sim shares session fixtures (tests/sim/conftest.py), so it is
+# one group. Groups go out in this order, heaviest first, so the workers end together (CPU minutes
+# of a cold run, measured: README "Tests").
+_HEAVY_FIRST = ("cli/test_learn_cli.py", "deploy/test_deploy.py", "sim", "envs/test_bin_search.py")
+
+
+def _group(item) -> str:
+    rel = Path(str(item.fspath)).resolve().relative_to(_TESTS).as_posix()
+    return "sim" if rel.startswith("sim/") else rel
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        item.add_marker(pytest.mark.xdist_group(_group(item)))
+    rank = {g: i for i, g in enumerate(_HEAVY_FIRST)}
+    items.sort(key=lambda it: rank.get(_group(it), len(rank)))  # stable: each group keeps its order
