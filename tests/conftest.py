@@ -19,15 +19,17 @@ import pytest  # noqa: E402
 
 _TESTS = Path(__file__).resolve().parent
 # Under pytest-xdist (README's `-n 2 --dist loadgroup`), a group runs whole on one worker, so a
-# module's fixtures compile once; tests/sim shares session fixtures (tests/sim/conftest.py), so it is
-# one group. Groups go out in this order, heaviest first, so the workers end together (CPU minutes
-# of a cold run, measured: README "Tests").
-_HEAVY_FIRST = ("cli/test_learn_cli.py", "deploy/test_deploy.py", "sim", "envs/test_bin_search.py")
+# module's fixtures compile once. tests/sim shares session fixtures (tests/sim/conftest.py): one
+# group. The learning CLI test and the ablation notebook run the same small experiment through the
+# CLI, into this cache: one group, the CLI test first, so the notebook finds its programs compiled.
+# Groups go out heaviest first, so the workers end together (a cold run: README, "Tests").
+_GROUPS = {"sim/": "sim", "cli/test_learn_cli.py": "learn", "notebooks/": "learn"}
+_HEAVY_FIRST = ("learn", "deploy/test_deploy.py", "sharding/test_sharding.py", "sim", "envs/test_bin_search.py")
 
 
 def _group(item) -> str:
     rel = Path(str(item.fspath)).resolve().relative_to(_TESTS).as_posix()
-    return "sim" if rel.startswith("sim/") else rel
+    return next((g for prefix, g in _GROUPS.items() if rel.startswith(prefix)), rel)
 
 
 def pytest_collection_modifyitems(config, items):

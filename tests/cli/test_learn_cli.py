@@ -2,12 +2,21 @@
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 from PIL import Image
 
-from tactful_jax.cli.main import main
+from tactful_jax.cli.main import main as _main
+
+CACHE = str(Path(__file__).resolve().parents[2] / ".jax_cache")  # the tests' (conftest.py); the notebook's too
+
+
+def main(argv):
+    """The CLI with the tests' compilation cache: the ablation notebook test runs the same programs after this."""
+    return _main([*argv, "--cache-dir", CACHE])
+
 
 SMALL = json.dumps({"demo_envs": 2, "demo_steps": 8, "eval_envs": 2, "eval_steps": 6,
                     "ppo": {"num_envs": 2, "unroll_length": 2, "num_minibatches": 1, "total_updates": 2},
