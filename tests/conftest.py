@@ -18,11 +18,12 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 2.0)
 import pytest  # noqa: E402
 
 _TESTS = Path(__file__).resolve().parent
-# Under pytest-xdist (README's `-n 2 --dist loadgroup`), a group runs whole on one worker, so a
+# Under pytest-xdist (README's test command), a group runs whole on one worker, so a
 # module's fixtures compile once. tests/sim shares session fixtures (tests/sim/conftest.py): one
 # group. The learning CLI test and the ablation notebook run the same small experiment through the
 # CLI, into this cache: one group, the CLI test first, so the notebook finds its programs compiled.
-# Groups go out heaviest first, so the workers end together (a cold run: README, "Tests").
+# Groups go out heaviest first (with --no-loadscope-reorder; xdist's default starts the groups with
+# the most tests first), so the workers end together (cold-run times: README, "How they run").
 _GROUPS = {"sim/": "sim", "cli/test_learn_cli.py": "learn", "notebooks/": "learn"}
 _HEAVY_FIRST = ("learn", "deploy/test_deploy.py", "sharding/test_sharding.py", "sim", "envs/test_bin_search.py")
 
