@@ -2,15 +2,15 @@
 
 import json
 import math
-from pathlib import Path
 
+import jax
 import numpy as np
 import pytest
 from PIL import Image
 
 from tactful_jax.cli.main import main as _main
 
-CACHE = str(Path(__file__).resolve().parents[2] / ".jax_cache")  # the tests' (conftest.py); the notebook's too
+CACHE = jax.config.jax_compilation_cache_dir  # the tests' (set in conftest.py); the notebook's too
 
 
 def main(argv):
