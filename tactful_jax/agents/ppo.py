@@ -4,9 +4,11 @@
 (state, metrics)`: one jitted function that rolls the batched env for `unroll_length` steps,
 updates the observation normaliser, computes GAE with the critic (which sees the privileged
 observation), and runs `epochs` x `num_minibatches` clipped-surrogate steps with a linearly
-decaying learning rate. KL early stop: before each minibatch step the approximate KL between the
-rollout policy and the current one is measured on that minibatch; once above `target_kl`, that
-and all later steps of the update are skipped (masked, so the function stays one graph).
+decaying learning rate (to 0 at update `total_updates`, a runtime input of the program: a run
+resumed with a larger `total_updates` runs the same compiled update). KL early stop: before
+each minibatch step the approximate KL between the rollout policy and the current one is
+measured on that minibatch; once above `target_kl`, that and all later steps of the update are
+skipped (masked, so the function stays one graph).
 
 `PPOState` holds everything needed for an exact resume (params, optimiser, normaliser, env
 state, key, counters); checkpointing is the caller's (the CLI's) job.
@@ -95,15 +97,33 @@ class PPO:
     env: object
     networks: PolicyNetworks
     optimizer: optax.GradientTransformation
+    """The optimiser at `config.total_updates` (its state's structure is the same at any run length)."""
     init: object
     update: object
+    """state -> (state, metrics): `update_until` at `config.total_updates`."""
+    update_until: object
+    """(state, total_updates int32 []) -> (state, metrics): the jitted update with the learning rate decaying
+    linearly to 0 at update `total_updates`, which is traced, not baked in: every run length is one program
+    (a resumed run that trains longer finds it compiled, in memory or in the persistent cache)."""
     policy_obs: object
     """(normalizer, privileged obs [.., P]) -> normalised policy obs [.., k*D + k]."""
 
 
-def make_optimizer(config: PPOConfig) -> optax.GradientTransformation:
-    steps = config.total_updates * config.epochs * config.num_minibatches
-    schedule = optax.linear_schedule(config.learning_rate, 0.0, steps)
+def learning_rate(config: PPOConfig, total_updates: int | jax.Array | None = None):
+    """count -> learning rate: `config.learning_rate` decaying linearly to 0 over `total_updates` (default
+    `config.total_updates`) x epochs x minibatches optimiser steps, then 0 (optax's `linear_schedule`, with a
+    length that may be traced)."""
+    total = config.total_updates if total_updates is None else total_updates
+    steps = jnp.asarray(total, jnp.int32) * (config.epochs * config.num_minibatches)
+
+    def schedule(count):
+        return config.learning_rate * (1.0 - jnp.clip(count, 0, steps) / steps)
+
+    return schedule
+
+
+def make_optimizer(config: PPOConfig, total_updates: int | jax.Array | None = None) -> optax.GradientTransformation:
+    schedule = learning_rate(config, total_updates)
     return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(schedule))
 
 
@@ -190,7 +210,7 @@ def make_ppo(
         total = pg + config.value_cost * vl - config.entropy_cost * entropy
         return total, {"policy_loss": pg, "value_loss": vl, "entropy": entropy}
 
-    def make_minibatch_step(normalizer):
+    def make_minibatch_step(normalizer, optimizer):
         def minibatch_step(carry, xs):
             params, opt_state, stopped = carry
             batch, key = xs
@@ -207,13 +227,13 @@ def make_ppo(
 
         return minibatch_step
 
-    def update(state: PPOState):
+    def update(state: PPOState, total_updates: jax.Array):
         k_roll, k_epochs, k_next = jax.random.split(state.key, 3)
         env_state, tr = rollout(state.params, state.normalizer, state.env_state, k_roll)
         normalizer = state.normalizer
         if config.normalize_observations:
             normalizer = running_statistics.update(normalizer, tr.obs.reshape(-1, tr.obs.shape[-1]))
-        minibatch_step = make_minibatch_step(normalizer)
+        minibatch_step = make_minibatch_step(normalizer, make_optimizer(config, total_updates))
         # Old log-probs and values under the updated normaliser, so the first ratio is exactly 1.
         logits = networks.actor_logits(state.params, policy_obs(normalizer, tr.obs))
         old_log_prob = networks.dist.log_prob(logits, tr.raw_action)
@@ -255,8 +275,13 @@ def make_ppo(
                        state.env_steps + config.num_envs * config.unroll_length)  # fmt: skip
         return new, metrics
 
+    def at_config_length(update_until):
+        total = jnp.int32(config.total_updates)
+        return lambda state: update_until(state, total)
+
     if mesh is None:
-        return PPO(config, env, networks, optimizer, jax.jit(init), jax.jit(update), policy_obs)
+        until = jax.jit(update)
+        return PPO(config, env, networks, optimizer, jax.jit(init), at_config_length(until), until, policy_obs)
     from tactful_jax.agents import sharding
 
     sharding.check_divisible(config.num_envs, mesh)
@@ -265,6 +290,7 @@ def make_ppo(
         env_state=sharding.batch_shardings(abstract.env_state, config.num_envs, mesh)  # only the scenes are split
     )
     sharded_init = jax.jit(init, out_shardings=state_sharding)
-    sharded_update = jax.jit(update, in_shardings=(state_sharding,),
+    sharded_update = jax.jit(update, in_shardings=(state_sharding, sharding.replicated(mesh)),
                              out_shardings=(state_sharding, sharding.replicated(mesh)))  # fmt: skip
-    return PPO(config, env, networks, optimizer, sharded_init, sharded_update, policy_obs)
+    return PPO(config, env, networks, optimizer, sharded_init, at_config_length(sharded_update), sharded_update,
+               policy_obs)  # fmt: skip

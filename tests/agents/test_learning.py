@@ -1,15 +1,18 @@
 """Losses against hand-computed values; networks; BC and PPO on a trivial env; exact resume."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 from toy_env import A, D, K, ToyEnv
 
 from tactful_jax import checkpoints
 from tactful_jax.agents import losses
 from tactful_jax.agents.bc import BCConfig, train_bc
-from tactful_jax.agents.ppo import PPOConfig, make_ppo
+from tactful_jax.agents.ppo import PPOConfig, learning_rate, make_ppo
 from tactful_jax.networks import PolicyConfig, make_policy_networks, split_observation
 
 TINY = PolicyConfig(width=16, layers=1, heads=2, head_hidden=(32,))
@@ -134,6 +137,30 @@ def test_resume_from_checkpoint_gives_the_same_next_update(ppo, tmp_path):
     assert float(ma["policy_loss"]) == float(mb["policy_loss"])
     with pytest.raises(checkpoints.CheckpointError, match="no checkpoints"):
         checkpoints.restore_latest(tmp_path / "missing", state)
+
+
+def test_a_longer_run_is_the_same_program_with_its_own_learning_rate(ppo):
+    # The schedule is optax's linear decay to 0 over total_updates x epochs x minibatches steps.
+    steps = CFG.total_updates * CFG.epochs * CFG.num_minibatches
+    for total, count in [(None, 0), (None, 1), (None, steps // 2), (None, steps - 1), (None, steps), (None, steps + 9),
+                         (2 * CFG.total_updates, steps)]:  # fmt: skip
+        n = (total or CFG.total_updates) * CFG.epochs * CFG.num_minibatches
+        ref = optax.linear_schedule(CFG.learning_rate, 0.0, n)(count)
+        np.testing.assert_allclose(float(learning_rate(CFG, total)(count)), float(ref), rtol=1e-6, atol=1e-12)
+    # Extending a run (`tactful train --resume` with a larger total_updates) compiles nothing new: the run
+    # length is an input of the program, not a constant in it.
+    longer = make_ppo(ToyEnv(), dataclasses.replace(CFG, total_updates=3 * CFG.total_updates), K, D)
+    state, _ = ppo.update(ppo.init(jax.random.PRNGKey(5)))
+    text = lambda p, n: p.update_until.lower(state, jnp.int32(n)).as_text()  # noqa: E731
+    assert text(ppo, CFG.total_updates) == text(longer, 3 * CFG.total_updates)
+    # ...and its updates are the longer schedule's: exactly a PPO built for it from the start, not the short one's.
+    a, _ = ppo.update_until(state, jnp.int32(3 * CFG.total_updates))
+    b, _ = longer.update(state)
+    c, _ = ppo.update(state)
+    for x, y in zip(jax.tree.leaves(a.params), jax.tree.leaves(b.params), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+    leaves = zip(jax.tree.leaves(a.params), jax.tree.leaves(c.params), strict=True)
+    assert max(float(jnp.max(jnp.abs(x - y))) for x, y in leaves) > 0
 
 
 def test_warm_start_from_bc_keeps_the_actor_and_normaliser():
