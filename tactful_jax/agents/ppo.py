@@ -174,7 +174,7 @@ def make_ppo(
         if init_params is not None:  # e.g. the BC actor
             params = {**params, **init_params}
         env_state = train_env.reset(jax.random.split(k_env, config.num_envs))
-        return PPOState(
+        state = PPOState(
             params=params,
             opt_state=optimizer.init(params),
             normalizer=init_normalizer_state or init_normalizer(networks.critic_obs_size),
@@ -183,6 +183,9 @@ def make_ppo(
             update=jnp.zeros((), jnp.int32),
             env_steps=jnp.zeros((), jnp.float32),
         )
+        # No weak types (Brax's normaliser has a weak `std_eps`): a state restored from a checkpoint has none,
+        # and a fresh run's update must be the same program as the resumed run's (the persistent cache's key)
+        return jax.tree.map(lambda x: jax.lax.convert_element_type(x, jnp.asarray(x).dtype), state)
 
     def rollout(params, normalizer, env_state, key):
         def one(carry, k):
@@ -280,8 +283,11 @@ def make_ppo(
         return lambda state: update_until(state, total)
 
     if mesh is None:
+        # committed to the device, like a state restored from a checkpoint: the update's program is the same
+        # for both (uncommitted arguments lower without sharding annotations)
+        init_on_device = jax.jit(init, out_shardings=jax.sharding.SingleDeviceSharding(jax.devices()[0]))
         until = jax.jit(update)
-        return PPO(config, env, networks, optimizer, jax.jit(init), at_config_length(until), until, policy_obs)
+        return PPO(config, env, networks, optimizer, init_on_device, at_config_length(until), until, policy_obs)
     from tactful_jax.agents import sharding
 
     sharding.check_divisible(config.num_envs, mesh)

@@ -139,7 +139,7 @@ def test_resume_from_checkpoint_gives_the_same_next_update(ppo, tmp_path):
         checkpoints.restore_latest(tmp_path / "missing", state)
 
 
-def test_a_longer_run_is_the_same_program_with_its_own_learning_rate(ppo):
+def test_a_longer_run_is_the_same_program_with_its_own_learning_rate(ppo, tmp_path):
     # The schedule is optax's linear decay to 0 over total_updates x epochs x minibatches steps.
     steps = CFG.total_updates * CFG.epochs * CFG.num_minibatches
     for total, count in [(None, 0), (None, 1), (None, steps // 2), (None, steps - 1), (None, steps), (None, steps + 9),
@@ -148,11 +148,14 @@ def test_a_longer_run_is_the_same_program_with_its_own_learning_rate(ppo):
         ref = optax.linear_schedule(CFG.learning_rate, 0.0, n)(count)
         np.testing.assert_allclose(float(learning_rate(CFG, total)(count)), float(ref), rtol=1e-6, atol=1e-12)
     # Extending a run (`tactful train --resume` with a larger total_updates) compiles nothing new: the run
-    # length is an input of the program, not a constant in it.
+    # length is an input of the program, not a constant in it, and a restored state is the same kind of
+    # argument as a fresh one (no weak types, committed to the device), so the persistent cache's key is equal.
     longer = make_ppo(ToyEnv(), dataclasses.replace(CFG, total_updates=3 * CFG.total_updates), K, D)
     state, _ = ppo.update(ppo.init(jax.random.PRNGKey(5)))
-    text = lambda p, n: p.update_until.lower(state, jnp.int32(n)).as_text()  # noqa: E731
-    assert text(ppo, CFG.total_updates) == text(longer, 3 * CFG.total_updates)
+    checkpoints.save(tmp_path, 1, state, CFG)
+    _, restored = checkpoints.restore_latest(tmp_path, longer.init(jax.random.PRNGKey(6)))
+    text = lambda p, s, n: p.update_until.lower(s, jnp.int32(n)).as_text()  # noqa: E731
+    assert text(ppo, state, CFG.total_updates) == text(longer, restored, 3 * CFG.total_updates)
     # ...and its updates are the longer schedule's: exactly a PPO built for it from the start, not the short one's.
     a, _ = ppo.update_until(state, jnp.int32(3 * CFG.total_updates))
     b, _ = longer.update(state)
