@@ -65,7 +65,7 @@ for what in "$@"; do
     # that, and a fresh machine goes on with the evaluations left
     # DISTILL_WARP=1: the task under MuJoCo Warp (after `warp`'s parts are in /tmp/warp, see below);
     # DISTILL_CONFIG=distill_memory: the student that sees 2 s back (its own folder, /tmp/distill_run_memory,
-    # and runs/distill_gpu_memory.tar)
+    # and runs/distill_gpu_memory.tar); DISTILL_CONFIG=distill_recurrent: the GRU student (likewise _recurrent)
     distill) X=${DISTILL_CONFIG:+_${DISTILL_CONFIG#distill_}}; R=/tmp/distill_run$X; T=runs/distill_gpu$X.tar
         [ -d $R ] || [ ! -f $T ] || { mkdir -p $R && tar -C $R -xf $T; }
         SET=""; if [ -n "${DISTILL_WARP:-}" ]; then install_warp || exit 1

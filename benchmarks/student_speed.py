@@ -1,11 +1,12 @@
 """Student inference on one CPU core, as the robot computer runs it (NumPy, no JAX in the loop).
 
 Per tick: grow the student's tactile cloud from a 1062-taxel frame (`--active` taxels in contact),
-build the frame (features), run the MLP on the last frames. Metrics: student_step_ms (median and
-p99 of the whole tick), student_act_ms (the MLP alone). Goal: under 5 ms per step (a 50 Hz frame
-is 20 ms).
+build the frame (features), run the network on the last frames (a recurrent student's GRU
+too). Metrics: student_step_ms (median and p99 of the whole tick), student_act_ms (the network
+alone). Goal: under 5 ms per step (a 50 Hz frame is 20 ms). `--distill-config` picks the student
+(a configs/ distill file's `student`: distill, distill_memory, distill_recurrent).
 
-  OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/student_speed.py
+  OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/student_speed.py [--distill-config distill_recurrent]
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--ticks", type=int, default=2000)
     ap.add_argument("--active", type=int, default=40, help="taxels in contact per frame")
+    ap.add_argument("--distill-config", default="distill")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     import jax
@@ -41,14 +43,13 @@ def main() -> None:
     from tactful_jax.envs import BinSearchEnv
 
     env = BinSearchEnv(load_config("paper"))
-    cfg = ds.StudentConfig()
+    cfg = load_config(args.distill_config, cls=ds.DistillConfig).student
     student = ds.make_student(env, cfg)
     with tempfile.TemporaryDirectory() as tmp:
         ds.export(tmp, env, student, ds.init_params(student, jax.random.PRNGKey(0)))
         s = nps.load_artefact(tmp)
     rng = np.random.default_rng(0)
-    cloud = s.new_cloud()
-    window = np.zeros((s.frames, s.frame_size), np.float32)
+    cloud, history, memory = s.new_cloud(), s.new_history(), s.new_memory()
     lo, hi = np.asarray(s.config["workspace_lower"]), np.asarray(s.config["workspace_upper"])
     tick_ms, act_ms = [], []
     for _ in range(args.ticks):
@@ -58,13 +59,14 @@ def main() -> None:
         t0 = time.perf_counter()
         cloud.update(counts, taxels)
         f = s.frame(taxels[0], np.array([0.0, 1.0, 0.0, 0.0]), np.zeros(6), np.zeros(6), counts, cloud)
-        window = np.concatenate([window[1:], f[None]])
+        window = history.push(f)
         t1 = time.perf_counter()
-        s.act(window)
+        s.act(window, memory)
         t2 = time.perf_counter()
         tick_ms.append((t2 - t0) * 1e3)
         act_ms.append((t2 - t1) * 1e3)
-    fields = dict(batch=1, frames=cfg.frames, hidden=list(cfg.hidden), inputs=s.frames * s.frame_size,
+    fields = dict(batch=1, frames=cfg.frames, frame_offsets=list(s.offsets), hidden=list(cfg.hidden),
+                  recurrent=cfg.recurrent, distill_config=args.distill_config, inputs=s.frames * s.frame_size,
                   active_taxels=args.active, threads=1, cpu=platform.processor() or platform.machine(),
                   cloud_points_at_end=cloud.count, runtime="numpy " + np.__version__)  # fmt: skip
     emit("student_speed", "student_step_ms", round(float(np.median(tick_ms)), 4), "ms", args.out, stat="median",

@@ -71,10 +71,21 @@ class StudentConfig:
     bin_margin_m: float = 0.003
     """On the robot, contact points this close to the known bin are dropped."""
     max_latency_steps: int = 2
+    recurrent: int = 0
+    """H > 0: a GRU cell of H units between the last hidden layer and the output
+    (`deploy.student`), so the student remembers its whole episode (the heuristic teacher's sweep
+    row, how long it has explored a contact). A round then keeps whole episodes of every
+    `record_every`-th scene (instead of every `record_every`-th step of all scenes: as many samples),
+    and `fit` runs truncated backpropagation through time over them, `sequence` steps at a time,
+    carrying the state from one piece to the next. 0: the feed-forward MLP."""
+    sequence: int = 50
+    """A recurrent student's backpropagation window (control steps; 50: 2.5 s at 20 Hz)."""
 
     def __post_init__(self):
         if self.frames < 1 or self.cloud_features < 1 or not self.hidden or min(self.hidden) < 1:
             raise ValueError(f"bad student config: frames, cloud_features and hidden sizes must be >= 1: {self}")
+        if self.recurrent < 0 or self.sequence < 1:
+            raise ValueError(f"bad student config: recurrent must be >= 0 and sequence >= 1: {self}")
         if self.max_latency_steps < 0:
             raise ValueError(f"max_latency_steps must be >= 0, got {self.max_latency_steps}")
         if self.frame_offsets is not None:  # checked, and a JSON list made a tuple
@@ -150,14 +161,35 @@ def make_student(env: BinSearchEnv, config: StudentConfig = StudentConfig()) -> 
     return Student(config, w, b, env.workspace_lower, env.workspace_upper, env.config.point_capacity)
 
 
-def init_params(student: Student, key: jax.Array) -> list[dict]:
-    sizes = (student.input_size, *student.config.hidden, 12)
+def init_params(student: Student, key: jax.Array) -> list[dict] | dict:
+    """The MLP's layers [{w, b}, ...]; a recurrent student's are {"layers": ..., "gru": {gru_wi,
+    gru_wh, gru_bi, gru_bh}} (`deploy.student.GRU_ARRAYS`), the last layer then reading the GRU."""
+    n_h = student.config.recurrent
+    sizes = (student.input_size, *student.config.hidden, 12) if not n_h else (
+        student.input_size, *student.config.hidden, n_h, 12)  # fmt: skip
     params = []
     for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
+        if n_h and i == len(sizes) - 3:  # the GRU takes the last hidden layer's output to its state
+            continue
         key, k = jax.random.split(key)
         std = np.sqrt(2.0 / n_in) if i < len(sizes) - 2 else 0.01 / np.sqrt(n_in)
         params.append({"w": std * jax.random.normal(k, (n_in, n_out)), "b": jnp.zeros(n_out)})
-    return params
+    if not n_h:
+        return params
+    k_i, k_h = jax.random.split(key)
+    n_e = student.config.hidden[-1]
+    orthogonal = jax.nn.initializers.orthogonal()
+    gru = {
+        "gru_wi": jax.random.normal(k_i, (n_e, 3 * n_h)) / np.sqrt(n_e),
+        "gru_wh": jnp.concatenate([orthogonal(k, (n_h, n_h)) for k in jax.random.split(k_h, 3)], 1),
+        "gru_bi": jnp.zeros(3 * n_h),
+        "gru_bh": jnp.zeros(3 * n_h),
+    }
+    return {"layers": params, "gru": gru}
+
+
+def recurrent(params) -> bool:
+    return isinstance(params, dict)
 
 
 def apply(params: list[dict], x: jax.Array) -> jax.Array:
@@ -167,6 +199,41 @@ def apply(params: list[dict], x: jax.Array) -> jax.Array:
         h = h @ layer["w"] + layer["b"]
         h = jnp.tanh(h) if i == len(params) - 1 else jax.nn.relu(h)
     return h
+
+
+def gru_cell(gru: dict, x: jax.Array, h: jax.Array) -> jax.Array:
+    """JAX twin of `deploy.student.gru_cell`: [..., E], [..., H] -> [..., H]."""
+    n_h = h.shape[-1]
+    gi = x @ gru["gru_wi"] + gru["gru_bi"]
+    gh = h @ gru["gru_wh"] + gru["gru_bh"]
+    r = jax.nn.sigmoid(gi[..., :n_h] + gh[..., :n_h])
+    z = jax.nn.sigmoid(gi[..., n_h : 2 * n_h] + gh[..., n_h : 2 * n_h])
+    n = jnp.tanh(gi[..., 2 * n_h :] + r * gh[..., 2 * n_h :])
+    return (1.0 - z) * n + z * h
+
+
+def act(params, x: jax.Array, h: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """One step of any student: (input [..., input_size], state [..., H]) -> (action [..., 12], state).
+    A feed-forward student's state is empty ([..., 0]) and passes through."""
+    if not recurrent(params):
+        return apply(params, x), h
+    e = x
+    for layer in params["layers"][:-1]:
+        e = jax.nn.relu(e @ layer["w"] + layer["b"])
+    h = gru_cell(params["gru"], e, h)
+    out = params["layers"][-1]
+    return jnp.tanh(h @ out["w"] + out["b"]), h
+
+
+def apply_sequence(params, x: jax.Array, h0: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """A student over time: x [B, T, input] from state h0 [B, H] -> (actions [B, T, 12], final state)."""
+
+    def body(h, xt):
+        a, h = act(params, xt, h)
+        return h, a
+
+    h, a = jax.lax.scan(body, h0, jnp.swapaxes(x, 0, 1))
+    return jnp.swapaxes(a, 0, 1), h
 
 
 def cloud_features(student: Student, points: jax.Array, mask: jax.Array) -> jax.Array:
@@ -208,8 +275,10 @@ def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, la
     """The jitted DAgger rollout over `num_envs` scenes (each runs one episode, then holds).
 
     carry: (env state, teacher state, frames [B, max offset + 1 + L, D] newest last, delay [B],
-    teacher_drives [B], finished [B]). `step` returns (carry, record) with what the student saw,
-    the teacher's label and whether the scene was still running.
+    teacher_drives [B], finished [B], the student's state [B, H] (H = 0 for a feed-forward one)).
+    `step` returns (carry, record) with what the student saw, the teacher's label and whether the
+    scene was still running. The student acts (and so updates its state) in every scene, also
+    where the teacher drives.
     """
     sim.check_batch(env.scene, num_envs)
     lag = student.config.max_latency_steps
@@ -224,16 +293,17 @@ def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, la
         delay = jax.random.randint(k_delay, (num_envs,), 0, lag + 1) if latency else jnp.zeros(num_envs, jnp.int32)
         drive = jax.random.uniform(k_drive, (num_envs,)) < beta
         tstate = broadcast_batch(teacher_state, num_envs)
-        return state, tstate, ring, delay, drive, jnp.zeros(num_envs, bool)
+        memory = jnp.zeros((num_envs, student.config.recurrent))
+        return state, tstate, ring, delay, drive, jnp.zeros(num_envs, bool), memory
 
     def window(ring, delay):  # the frames `offsets` steps before the newest one the student has (delay late)
         return ring[ring_len - 1 - delay - offsets].reshape(-1)
 
     @jax.jit
     def step(params, carry, key):
-        state, tstate, ring, delay, drive, finished = carry
+        state, tstate, ring, delay, drive, finished, memory = carry
         x = jax.vmap(window)(ring, delay)
-        a_student = apply(params, x)
+        a_student, memory = act(params, x, memory)
         a_teacher, tstate = jax.vmap(teacher)(tstate, state.obs["state"], jax.random.split(key, num_envs))
         action = jnp.where(drive[:, None], a_teacher, a_student)
         nxt = jax.vmap(env.step)(state, action)
@@ -241,23 +311,34 @@ def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, la
         f = jax.vmap(lambda s: hardware_frame(student, s))(nxt)
         ring = jnp.concatenate([ring[:, 1:], f[:, None]], axis=1)
         record = {"x": x, "label": jnp.clip(a_teacher, -1.0, 1.0), "active": ~finished}
-        return (nxt, tstate, ring, delay, drive, finished | (nxt.done > 0)), record
+        return (nxt, tstate, ring, delay, drive, finished | (nxt.done > 0), memory), record
 
     return Rollout(jax.jit(init), step, student.frame_size)
 
 
 def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, key: jax.Array,
               record: bool = True, record_every: int = 1):  # fmt: skip
-    """(inputs [N, input], labels [N, 12], final metrics {name: [B]}) of one round, the samples of
-    steps 0, record_every, 2 record_every, ... (the others stay on the device). With record=False
-    (evaluation) inputs and labels are None."""
+    """(inputs, labels, mask, final metrics {name: [B]}) of one round. A feed-forward student's
+    samples are those of steps 0, record_every, 2 record_every, ... of the running scenes (the
+    others stay on the device): inputs [N, input], labels [N, 12], mask None. A recurrent
+    student's are the whole episodes of scenes 0, record_every, 2 record_every, ...: inputs
+    [S, steps, input], labels [S, steps, 12] and mask [S, steps] (the scene still ran; inputs
+    after its end are 0). With record=False (evaluation) all three are None."""
     k_init, k_run = jax.random.split(key)
     carry = rollout.init(k_init, teacher_state, beta)
     drive = np.asarray(carry[4]) if record else None  # who drives each scene: fixed for the round
-    xs, ys = [], []
+    episodes = recurrent(params)
+    scenes = np.arange(0, len(carry[4]), record_every) if episodes else None
+    xs, ys, ms = [], [], []
     for i, k in enumerate(jax.random.split(k_run, steps)):
         carry, rec = rollout.step(params, carry, k)
-        if record and i % record_every == 0:
+        if record and episodes:
+            active, x, y = (np.asarray(rec[n][scenes]) for n in ("active", "x", "label"))
+            _check_samples(x[active], y[active], i, rollout.frame_size, active, drive[scenes])
+            xs.append(np.where(active[:, None], x, 0.0))
+            ys.append(np.where(active[:, None], y, 0.0))
+            ms.append(active)
+        elif record and i % record_every == 0:
             active = np.asarray(rec["active"])
             xs.append(np.asarray(rec["x"])[active])
             ys.append(np.asarray(rec["label"])[active])
@@ -265,7 +346,14 @@ def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, 
         if bool(np.all(np.asarray(carry[5]))):
             break
     metrics = {k: np.asarray(v) for k, v in carry[0].metrics.items()}
-    return (np.concatenate(xs), np.concatenate(ys), metrics) if record else (None, None, metrics)
+    if not record:
+        return None, None, None, metrics
+    if not episodes:
+        return np.concatenate(xs), np.concatenate(ys), None, metrics
+    pad = steps - len(xs)  # every scene ended before `steps`: the rest is no sample
+    x, y, m = (np.stack(a, 1) for a in (xs, ys, ms))
+    x, y, m = (np.pad(a, [(0, 0), (0, pad)] + [(0, 0)] * (a.ndim - 2)) for a in (x, y, m))
+    return x.astype(np.float32), y.astype(np.float32), m, metrics
 
 
 INPUT_BOUND = 1e3
@@ -298,8 +386,68 @@ def _check_samples(x: np.ndarray, y: np.ndarray, step: int, frame_size: int, act
         )
 
 
-def fit(params, x: np.ndarray, y: np.ndarray, config: DistillConfig, key: jax.Array):
-    """Refit the student on (x, y) for `epochs`; returns (params, final mean loss)."""
+def _sequence_loss(params, x, y, m, h0):
+    """Masked MSE of a recurrent student over sequences from state h0; (loss, final state)."""
+    a, h = apply_sequence(params, x, h0)
+    err = jnp.mean((a - y) ** 2, -1)
+    return jnp.sum(jnp.where(m, err, 0.0)) / jnp.maximum(jnp.sum(m), 1), h
+
+
+def _fit_sequences(params, x, y, m, config: DistillConfig, key: jax.Array):
+    """Truncated backpropagation through time: each minibatch of episodes runs from the zero state
+    in pieces of `sequence` steps, one update a piece, the state carried (not differentiated)
+    into the next; pieces past every episode's end are skipped. A minibatch holds
+    batch_size / sequence episodes, so an update sees about batch_size steps as in the MLP's fit."""
+    opt = optax.adam(config.learning_rate)
+    opt_state = opt.init(params)
+    n, steps = x.shape[:2]
+    seq = config.student.sequence
+    bs = min(max(config.batch_size // seq, 1), n)
+    pad = -steps % seq
+    if pad:
+        x, y, m = (np.pad(a, [(0, 0), (0, pad)] + [(0, 0)] * (a.ndim - 2)) for a in (x, y, m))
+    n_h = params["gru"]["gru_wh"].shape[0]
+
+    @jax.jit
+    def update(params, opt_state, xb, yb, mb, h):
+        (loss, h), g = jax.value_and_grad(_sequence_loss, has_aux=True)(params, xb, yb, mb, h)
+        updates, opt_state = opt.update(g, opt_state, params)
+        return optax.apply_updates(params, updates), opt_state, loss, jax.lax.stop_gradient(h)
+
+    losses = []
+    for k in jax.random.split(key, config.epochs):
+        perm = np.asarray(jax.random.permutation(k, n))
+        losses = []
+        for i in range(n // bs):
+            idx = np.sort(perm[i * bs : (i + 1) * bs])
+            h = jnp.zeros((bs, n_h))
+            for t in range(0, steps + pad, seq):
+                mb = m[idx, t : t + seq]
+                if not mb.any():
+                    break  # masks only end: every later piece is empty too
+                params, opt_state, loss, h = update(params, opt_state, jnp.asarray(x[idx, t : t + seq]),
+                                                    jnp.asarray(y[idx, t : t + seq]), jnp.asarray(mb), h)  # fmt: skip
+                losses.append(float(loss))
+                if not np.isfinite(losses[-1]):
+                    raise FloatingPointError(f"student fit diverged: loss {losses[-1]} at batch {i}, step {t}")
+    _check_finite(params)
+    return params, float(np.mean(losses)) if losses else float("nan")
+
+
+def _check_finite(params) -> None:
+    if not all(bool(jnp.all(jnp.isfinite(p))) for p in jax.tree.leaves(params)):  # the last update is not in `losses`
+        raise FloatingPointError("student fit diverged: its last update left non-finite parameters")
+
+
+def fit(params, x: np.ndarray, y: np.ndarray, config: DistillConfig, key: jax.Array, mask: np.ndarray | None = None):
+    """Refit the student on (x, y) for `epochs`; returns (params, final mean loss). A recurrent
+    student's samples are episodes with their `mask` (`run_round`), fitted by `_fit_sequences`."""
+    if recurrent(params):
+        if mask is None or x.ndim != 3 or mask.shape != x.shape[:2] or y.shape != (*x.shape[:2], 12):
+            got = f"{list(x.shape)}, {list(y.shape)}, {None if mask is None else list(mask.shape)}"
+            raise ValueError(f"a recurrent student fits episodes: inputs [S, T, input], labels [S, T, 12] and mask "
+                             f"[S, T], got {got}")  # fmt: skip
+        return _fit_sequences(params, x, y, mask, config, key)
     opt = optax.adam(config.learning_rate)
     opt_state = opt.init(params)
     n = len(x)
@@ -320,12 +468,17 @@ def fit(params, x: np.ndarray, y: np.ndarray, config: DistillConfig, key: jax.Ar
             losses.append(float(loss))
             if not np.isfinite(losses[-1]):
                 raise FloatingPointError(f"student fit diverged: loss {losses[-1]} at batch {i} of {n // bs}")
-    if not all(bool(jnp.all(jnp.isfinite(p))) for p in jax.tree.leaves(params)):  # the last update is not in `losses`
-        raise FloatingPointError("student fit diverged: its last update left non-finite parameters")
+    _check_finite(params)
     return params, float(np.mean(losses))
 
 
-def imitation_loss(params, x, y) -> float:
+def imitation_loss(params, x, y, mask=None) -> float:
+    """Mean squared error on (x, y); a recurrent student's on its episodes from the zero state."""
+    if recurrent(params):
+        n_h = params["gru"]["gru_wh"].shape[0]
+        loss, _ = jax.jit(_sequence_loss)(params, jnp.asarray(x), jnp.asarray(y), jnp.asarray(mask),
+                                          jnp.zeros((len(x), n_h)))  # fmt: skip
+        return float(loss)
     return float(jnp.mean((apply(params, jnp.asarray(x)) - jnp.asarray(y)) ** 2))
 
 
@@ -334,12 +487,13 @@ RESUME_FREE = ("rounds", "eval_envs", "eval_steps")
 
 
 def _resume(run_dir: Path, config: DistillConfig, params):
-    """(rounds done, params, xs, ys, history) saved in `run_dir`; (0, params, [], [], []) if none.
+    """(rounds done, params, xs, ys, ms, history) saved in `run_dir`; (0, params, [], [], [], [])
+    if none (ms: a recurrent student's masks, else Nones).
     A folder made with another config (beyond RESUME_FREE) or holding more rounds than asked is
     refused, as is one whose round files do not match its checkpoint."""
     done = checkpoints.latest_step(run_dir / "checkpoint")
     if done is None:
-        return 0, params, [], [], []
+        return 0, params, [], [], [], []
     saved = checkpoints.read_config(run_dir / "checkpoint")
     want = checkpoints.config_to_dict(config)
     diff = sorted(k for k in set(saved) | set(want) if k not in RESUME_FREE and saved.get(k) != want.get(k))
@@ -354,27 +508,28 @@ def _resume(run_dir: Path, config: DistillConfig, params):
         history = json.loads(log.read_text())
         if len(history) < done:  # more is a round logged, then cut off before its student was saved
             raise ValueError(f"{log} logs {len(history)} rounds, its checkpoint {done}")
-        return done, state["params"], [], [], history[:done]
+        return done, state["params"], [], [], [], history[:done]
     files = [run_dir / "rounds" / f"{r:03d}.npz" for r in range(done)]
     missing = [f.name for f in files if not f.is_file()]
     if missing:
         why = " (further rounds train on them)" if done < config.rounds else ""
         raise ValueError(f"{run_dir} has a checkpoint after round {done} but lacks rounds/{', '.join(missing)}{why}")
-    xs, ys, history = [], [], []
+    xs, ys, ms, history = [], [], [], []
     for f in files:
         with np.load(f) as z:
             xs.append(z["x"])
             ys.append(z["y"])
+            ms.append(z["m"] if "m" in z.files else None)
             history.append(json.loads(str(z["row"])))
-    return done, state["params"], xs, ys, history
+    return done, state["params"], xs, ys, ms, history
 
 
-def _save_round(run_dir: Path, config: DistillConfig, r: int, params, x, y, history: list[dict]) -> None:
+def _save_round(run_dir: Path, config: DistillConfig, r: int, params, x, y, m, history: list[dict]) -> None:
     """Round r's samples (written whole, then renamed), the rounds' log, then the student after it."""
     folder = run_dir / "rounds"
     folder.mkdir(parents=True, exist_ok=True)
     tmp = folder / f"{r:03d}.tmp.npz"
-    np.savez(tmp, x=x, y=y, row=json.dumps(history[-1]))
+    np.savez(tmp, x=x, y=y, row=json.dumps(history[-1]), **({} if m is None else {"m": m}))
     tmp.replace(folder / f"{r:03d}.npz")
     log = run_dir / "history.tmp.json"
     log.write_text(json.dumps(history, indent=1))
@@ -390,10 +545,10 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
     key = jax.random.PRNGKey(config.seed)
     key, k_init = jax.random.split(key)
     params = init_params(student, k_init)
-    start, xs, ys, history = 0, [], [], []
+    start, xs, ys, ms, history = 0, [], [], [], []
     if run_dir is not None:
         run_dir = Path(run_dir)
-        start, params, xs, ys, history = _resume(run_dir, config, params)
+        start, params, xs, ys, ms, history = _resume(run_dir, config, params)
         if start:
             log({"resumed_after_round": start - 1, "samples": history[-1]["samples"]})
     rollout = make_rollout(env, student, teacher, config.envs, config.randomize_latency)
@@ -403,18 +558,22 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
             continue
         t0 = time.perf_counter()
         beta = config.beta * config.beta_decay**r
-        x, y, m = run_round(rollout, params, teacher_state, beta, config.steps, k_roll,
-                            record_every=config.record_every)  # fmt: skip
-        loss_before = imitation_loss(params, x, y)  # on the states this student (mix) visited
+        x, y, mask, metrics = run_round(rollout, params, teacher_state, beta, config.steps, k_roll,
+                                        record_every=config.record_every)  # fmt: skip
+        loss_before = imitation_loss(params, x, y, mask)  # on the states this student (mix) visited
         xs.append(x)
         ys.append(y)
-        params, loss = fit(params, np.concatenate(xs), np.concatenate(ys), config, k_fit)
-        row = {"round": r, "beta": beta, "samples": int(sum(len(a) for a in xs)), "loss_before": loss_before,
-               "train_loss": loss, "success": float(m["success"].mean()),
+        ms.append(mask)
+        seqs = mask is not None
+        params, loss = fit(params, np.concatenate(xs), np.concatenate(ys), config, k_fit,
+                           np.concatenate(ms) if seqs else None)  # fmt: skip
+        samples = int(sum(a.sum() for a in ms)) if seqs else int(sum(len(a) for a in xs))
+        row = {"round": r, "beta": beta, "samples": samples, "loss_before": loss_before,
+               "train_loss": loss, "success": float(metrics["success"].mean()),
                "seconds": time.perf_counter() - t0}  # fmt: skip
         history.append(row)
         if run_dir is not None:
-            _save_round(run_dir, config, r, params, x, y, history)
+            _save_round(run_dir, config, r, params, x, y, mask, history)
         log(row)
     return student, params, history
 
@@ -422,7 +581,7 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
 def evaluate(rollout: Rollout, params, teacher_state, steps: int, key, drive_teacher: bool) -> dict:
     """Success and Chamfer of the student (or the teacher) on the episodes of `rollout`
     (`make_rollout`; one compile serves both, on the same scenes for the same key)."""
-    _, _, m = run_round(rollout, params, teacher_state, 1.0 if drive_teacher else 0.0, steps, key, record=False)
+    *_, m = run_round(rollout, params, teacher_state, 1.0 if drive_teacher else 0.0, steps, key, record=False)
     ch = m["chamfer_m"]
     got = ch >= 0
     return {"success_rate": float(m["success"].mean()), "chamfer_m": float(ch[got].mean()) if got.any() else None,
@@ -471,9 +630,12 @@ def export(path, env: BinSearchEnv, student: Student, params, provenance: dict |
         "observation": "p 9, j 6, h 6, raw taxel frame 1062 / 4095, cloud features 2F + 7 (deploy/student.py)",
         "provenance": provenance or {},
     }
-    layers = [(np.asarray(p["w"]), np.asarray(p["b"])) for p in params]
-    return np_student.save_artefact(path, config, layers, student.rff_w, student.rff_b)
+    seq = recurrent(params)
+    layers = [(np.asarray(p["w"]), np.asarray(p["b"])) for p in (params["layers"] if seq else params)]
+    gru = {k: np.asarray(v) for k, v in params["gru"].items()} if seq else None
+    return np_student.save_artefact(path, config, layers, student.rff_w, student.rff_b, gru)
 
 
-__all__ = ["DistillConfig", "Rollout", "Student", "StudentConfig", "apply", "cloud_features", "distill", "evaluate",
-           "export", "hardware_frame", "init_params", "make_student", "run_round"]  # fmt: skip
+__all__ = ["DistillConfig", "Rollout", "Student", "StudentConfig", "act", "apply", "apply_sequence",
+           "cloud_features", "distill", "evaluate", "export", "gru_cell", "hardware_frame", "init_params",
+           "make_student", "run_round"]  # fmt: skip

@@ -94,6 +94,7 @@ class ControlLoop:
         self.clock = clock or WallClock()
         self.cloud = student.new_cloud()
         self.history = student.new_history()
+        self.memory = student.new_memory()  # a recurrent student's state over the episode (None: none)
         self.report = LoopReport()
         r = np.asarray(student.config["hand_target_ranges"], np.float64)
         self.hand_lower, self.hand_upper = r[:, 0], r[:, 1]
@@ -143,7 +144,7 @@ class ControlLoop:
         counts = np.asarray(frame.counts, np.float32)
         self.report.new_points += self.cloud.update(counts, self.kinematics.taxel_positions(arm, hand))
         f = self.student.frame(arm.tcp_pos, arm.flange_quat, arm.joints, hand.joints, counts, self.cloud)
-        a = self.student.act(self.history.push(f))
+        a = self.student.act(self.history.push(f), self.memory)
         scale = self.student.config["action_scale"]
         translation, rotation = a[:3] * scale[0], a[3:6] * scale[1]
         self.check_command(arm, translation, rotation)

@@ -22,6 +22,15 @@ oldest first, the newest 0 (`FrameHistory` keeps them), through an MLP with ReLU
 and a tanh output: the 12 actions in [-1, 1] (delta end-effector pose, delta hand targets;
 scaled by `action_scale`).
 
+A recurrent student (`recurrent` H > 0 in its config) has a GRU cell of H units between the last
+hidden layer and the tanh output, so that it remembers beyond its frames (where it has swept, how
+long it has probed a contact): `act(window, memory)` reads and updates the state `new_memory()`
+gives at the start of an episode (zeros, as in training). The cell is PyTorch's and ONNX's GRU
+(`linear_before_reset`): r, z, n gates in that order in `gru_wi` [E, 3H], `gru_wh` [H, 3H],
+`gru_bi`, `gru_bh` [3H]:
+  r = sigmoid(x Wi_r + bi_r + h Wh_r + bh_r),  z = sigmoid(x Wi_z + bi_z + h Wh_z + bh_z),
+  n = tanh(x Wi_n + bi_n + r * (h Wh_n + bh_n)),  h' = (1 - z) n + z h.
+
 Artefact (a folder): `student.json` (format, layer sizes, feature constants, workspace, bin,
 action scales, hand ranges, the vendor taxel order) and `student.npz` (weights).
 """
@@ -176,6 +185,31 @@ def mlp_forward(layers: list[tuple[np.ndarray, np.ndarray]], x: np.ndarray) -> n
     return h
 
 
+GRU_ARRAYS = ("gru_wi", "gru_wh", "gru_bi", "gru_bh")
+
+
+def _sigmoid(x: np.ndarray) -> np.ndarray:
+    return 0.5 * (np.tanh(0.5 * x) + 1.0)  # no overflow warning for large |x|
+
+
+def gru_cell(gru: dict, x: np.ndarray, h: np.ndarray) -> np.ndarray:
+    """One GRU step (module docstring): `x` [..., E], `h` [..., H] -> h' [..., H]."""
+    n_h = h.shape[-1]
+    gi = x @ gru["gru_wi"] + gru["gru_bi"]
+    gh = h @ gru["gru_wh"] + gru["gru_bh"]
+    r = _sigmoid(gi[..., :n_h] + gh[..., :n_h])
+    z = _sigmoid(gi[..., n_h : 2 * n_h] + gh[..., n_h : 2 * n_h])
+    n = np.tanh(gi[..., 2 * n_h :] + r * gh[..., 2 * n_h :])
+    return ((1.0 - z) * n + z * h).astype(np.float32)
+
+
+@dataclasses.dataclass
+class Memory:
+    """A recurrent student's state over one episode (`NumpyStudent.new_memory`); `act` updates it."""
+
+    h: np.ndarray  # [H] float32
+
+
 @dataclasses.dataclass
 class NumpyStudent:
     """A loaded artefact: `act(window)` maps [frames, frame_size] to 12 actions in [-1, 1]."""
@@ -184,6 +218,8 @@ class NumpyStudent:
     layers: list[tuple[np.ndarray, np.ndarray]]
     rff_w: np.ndarray
     rff_b: np.ndarray
+    gru: dict | None = None
+    """The GRU cell's arrays (GRU_ARRAYS) of a recurrent student, between `layers[:-1]` and `layers[-1]`."""
 
     @property
     def frames(self) -> int:
@@ -198,14 +234,35 @@ class NumpyStudent:
         """Ticks back of the frames in `act`'s window, oldest first."""
         return frame_offsets(self.frames, self.config.get("frame_offsets"))
 
+    @property
+    def recurrent(self) -> int:
+        """The GRU's units (0: a feed-forward student)."""
+        return int(self.config.get("recurrent", 0))
+
     def new_history(self) -> FrameHistory:
         return FrameHistory(self.offsets)
 
-    def act(self, window: np.ndarray) -> np.ndarray:
+    def new_memory(self) -> Memory | None:
+        """The state at the start of an episode (None for a feed-forward student)."""
+        return Memory(np.zeros(self.recurrent, np.float32)) if self.recurrent else None
+
+    def act(self, window: np.ndarray, memory: Memory | None = None) -> np.ndarray:
+        """[frames, frame_size] -> 12 actions in [-1, 1]; a recurrent student needs its `memory`
+        (`new_memory()` at the episode's start) and updates it."""
         window = np.asarray(window, np.float32)
         if window.shape != (self.frames, self.frame_size):
             raise ValueError(f"student input must be [{self.frames}, {self.frame_size}], got {list(window.shape)}")
-        return mlp_forward(self.layers, window.reshape(-1))
+        if self.gru is None:
+            return mlp_forward(self.layers, window.reshape(-1))
+        if memory is None or np.shape(memory.h) != (self.recurrent,):
+            got = None if memory is None else list(np.shape(memory.h))
+            raise ValueError(f"a recurrent student needs its memory of [{self.recurrent}] (new_memory()), got {got}")
+        e = window.reshape(-1)
+        for w, b in self.layers[:-1]:
+            e = np.maximum(e @ w + b, 0.0)
+        memory.h = gru_cell(self.gru, e, np.asarray(memory.h, np.float32))
+        w, b = self.layers[-1]
+        return np.tanh(memory.h @ w + b)
 
     def frame(self, tcp_pos, flange_quat, arm_joints, hand_joints, counts, cloud: TactileCloud) -> np.ndarray:
         """One frame from hardware readings (see the module docstring)."""
@@ -225,13 +282,17 @@ class NumpyStudent:
         return TactileCloud(c["cloud_capacity"], c["novelty_m"], c["threshold_counts"], c["bin"], c["bin_margin_m"])
 
 
-def save_artefact(path, config: dict, layers, rff_w, rff_b) -> Path:
-    """Write `student.json` and `student.npz` into the folder `path`."""
+def save_artefact(path, config: dict, layers, rff_w, rff_b, gru: dict | None = None) -> Path:
+    """Write `student.json` and `student.npz` into the folder `path` (with `gru`, its arrays
+    GRU_ARRAYS, a recurrent student: `config["recurrent"]` is then their H)."""
     path = Path(path)
     path.mkdir(parents=True, exist_ok=True)
     arrays = {"rff_w": np.asarray(rff_w, np.float32), "rff_b": np.asarray(rff_b, np.float32)}
     for i, (w, b) in enumerate(layers):
         arrays[f"w{i}"], arrays[f"b{i}"] = np.asarray(w, np.float32), np.asarray(b, np.float32)
+    if gru is not None:
+        arrays.update({k: np.asarray(gru[k], np.float32) for k in GRU_ARRAYS})
+        config = {**config, "recurrent": int(arrays["gru_wh"].shape[0])}
     np.savez(path / "student.npz", **arrays)
     (path / "student.json").write_text(json.dumps({"format": FORMAT, "layers": len(layers), **config}, indent=2))
     return path
@@ -256,13 +317,26 @@ def load_artefact(path) -> NumpyStudent:
     missing = [k for k in REQUIRED if k not in config]
     if missing:
         raise ArtefactError(f"{meta}: missing {missing}")
+    recurrent = config.get("recurrent", 0)
+    if not isinstance(recurrent, int) or recurrent < 0:
+        raise ArtefactError(f"{meta}: recurrent must be a whole number of GRU units >= 0, got {recurrent!r}")
     with np.load(weights) as z:
         need = ["rff_w", "rff_b"] + [f"{p}{i}" for i in range(config["layers"]) for p in "wb"]
+        need += list(GRU_ARRAYS) if recurrent else []
         absent = [k for k in need if k not in z.files]
         if absent:
             raise ArtefactError(f"{weights}: missing arrays {absent}")
         layers = [(z[f"w{i}"], z[f"b{i}"]) for i in range(config["layers"])]
-        student = NumpyStudent(config, layers, z["rff_w"], z["rff_b"])
+        gru = {k: z[k] for k in GRU_ARRAYS} if recurrent else None
+        student = NumpyStudent(config, layers, z["rff_w"], z["rff_b"], gru)
+    if gru is not None:
+        e, n_h = layers[-2][0].shape[1] if len(layers) > 1 else student.frames * student.frame_size, recurrent
+        want = {"gru_wi": (e, 3 * n_h), "gru_wh": (n_h, 3 * n_h), "gru_bi": (3 * n_h,), "gru_bh": (3 * n_h,)}
+        bad = [f"{k} {list(gru[k].shape)} (expected {list(s)})" for k, s in want.items() if gru[k].shape != s]
+        if layers[-1][0].shape[0] != n_h:
+            bad.append(f"w{len(layers) - 1} takes {layers[-1][0].shape[0]} inputs, the GRU gives {n_h}")
+        if bad:
+            raise ArtefactError(f"{weights}: a recurrent student of {n_h} units, but {'; '.join(bad)}")
     try:
         frame_offsets(student.frames, config.get("frame_offsets"))
     except ValueError as e:

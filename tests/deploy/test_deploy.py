@@ -244,9 +244,10 @@ def test_evaluation_equals_the_recording_rollout_and_a_finished_run_needs_no_sam
     params = ds.init_params(student, jax.random.PRNGKey(3))
     key = jax.random.PRNGKey(5)
     for beta in (1.0, 0.0):
-        x_all, y_all, want = ds.run_round(rollout, params, tstate, beta, 12, key)
-        _, _, got = ds.run_round(rollout, params, tstate, beta, 12, key, record=False)
-        x3, y3, got3 = ds.run_round(rollout, params, tstate, beta, 12, key, record_every=3)
+        x_all, y_all, mask, want = ds.run_round(rollout, params, tstate, beta, 12, key)
+        *nothing, got = ds.run_round(rollout, params, tstate, beta, 12, key, record=False)
+        x3, y3, _, got3 = ds.run_round(rollout, params, tstate, beta, 12, key, record_every=3)
+        assert mask is None and nothing == [None, None, None]
         assert want.keys() == got.keys() == got3.keys()
         for k in want:
             np.testing.assert_array_equal(got[k], want[k], err_msg=k)
@@ -285,7 +286,7 @@ def test_frame_offsets_show_the_same_past_in_training_and_on_the_robot(env, tmp_
     teacher = lambda s, obs, key: heuristic.act(hcfg, s, obs)  # noqa: E731
     rollout = ds.make_rollout(env, student, teacher, 2, latency=False)
     steps, fs = 6, student.frame_size
-    x, _, _ = ds.run_round(rollout, ds.init_params(student, jax.random.PRNGKey(0)), heuristic.init_state(hcfg), 1.0,
+    x, *_ = ds.run_round(rollout, ds.init_params(student, jax.random.PRNGKey(0)), heuristic.init_state(hcfg), 1.0,
                            steps, jax.random.PRNGKey(4))  # fmt: skip
     x = x.reshape(steps, 2, 3, fs)
     newest = x[:, :, -1]  # the frame of step i's state, i = 0 (reset) .. steps - 1
@@ -307,6 +308,138 @@ def test_frame_offsets_show_the_same_past_in_training_and_on_the_robot(env, tmp_
         ds.StudentConfig(frames=3, frame_offsets=(1, 0))
     with pytest.raises(ValueError, match="decrease strictly to 0"):
         ds.StudentConfig(frames=2, frame_offsets=(2, 1))
+
+
+RECURRENT = dataclasses.replace(SMALL, frames=1, recurrent=6, sequence=4)
+
+
+def _nonzero_gru(params, key):
+    """Random non-zero biases for the GRU (init has zeros), so every term of the cell counts."""
+    gru = {k: v + (0.3 * jax.random.normal(jax.random.fold_in(key, i), v.shape) if k.endswith("b") else 0.0)
+           for i, (k, v) in enumerate(params["gru"].items())}  # fmt: skip
+    return {"layers": [{"w": p["w"] * 3.0, "b": p["b"] + 0.1} for p in params["layers"]], "gru": gru}
+
+
+def test_recurrent_student_is_flax_s_gru_and_numpy_equals_jax_with_its_memory(env, tmp_path):
+    """The cell equals flax.linen.GRUCell (an independent implementation of the same equations) with
+    the packed gates unpacked; the NumPy artefact carries its state through an episode like the
+    JAX student's scan, and starts again from `new_memory()`."""
+    import flax.linen as nn
+
+    student = ds.make_student(env, RECURRENT)
+    params = _nonzero_gru(ds.init_params(student, jax.random.PRNGKey(1)), jax.random.PRNGKey(2))
+    g, n_h = params["gru"], RECURRENT.recurrent
+    cut = lambda a, i: a[..., i * n_h : (i + 1) * n_h]  # noqa: E731
+    ref = {"ir": {"kernel": cut(g["gru_wi"], 0), "bias": cut(g["gru_bi"], 0) + cut(g["gru_bh"], 0)},
+           "iz": {"kernel": cut(g["gru_wi"], 1), "bias": cut(g["gru_bi"], 1) + cut(g["gru_bh"], 1)},
+           "in": {"kernel": cut(g["gru_wi"], 2), "bias": cut(g["gru_bi"], 2)},
+           "hr": {"kernel": cut(g["gru_wh"], 0)}, "hz": {"kernel": cut(g["gru_wh"], 1)},
+           "hn": {"kernel": cut(g["gru_wh"], 2), "bias": cut(g["gru_bh"], 2)}}  # fmt: skip
+    rng = np.random.default_rng(0)
+    e, h = rng.normal(size=(4, 32)).astype(np.float32), rng.uniform(-1, 1, (4, n_h)).astype(np.float32)
+    want, _ = nn.GRUCell(features=n_h).apply({"params": ref}, jnp.asarray(h), jnp.asarray(e))
+    np.testing.assert_allclose(np.asarray(ds.gru_cell(g, jnp.asarray(e), jnp.asarray(h))), want, atol=1e-6)
+    np.testing.assert_allclose(nps.gru_cell({k: np.asarray(v) for k, v in g.items()}, e, h), want, atol=1e-6)
+
+    x = rng.normal(size=(7, 1, student.frame_size)).astype(np.float32)
+    a_jax, h_jax = ds.apply_sequence(params, jnp.asarray(x.reshape(1, 7, -1)), jnp.zeros((1, n_h)))
+    ds.export(tmp_path, env, student, params)
+    loaded = nps.load_artefact(tmp_path)
+    assert loaded.recurrent == n_h and json.loads((tmp_path / "student.json").read_text())["recurrent"] == n_h
+    memory = loaded.new_memory()
+    got = np.stack([loaded.act(w, memory) for w in x])
+    np.testing.assert_allclose(got, a_jax[0], atol=2e-5)
+    np.testing.assert_allclose(memory.h, h_jax[0], atol=2e-5)
+    assert np.abs(got[-1] - got[0]).max() > 1e-3  # the state changes what it does
+    np.testing.assert_allclose(loaded.act(x[0], loaded.new_memory()), got[0], atol=1e-6)
+    with pytest.raises(ValueError, match=r"needs its memory of \[6\]"):
+        loaded.act(x[0])
+    arrays = dict(np.load(tmp_path / "student.npz"))
+    np.savez(tmp_path / "student.npz", **dict(arrays, gru_wh=arrays["gru_wh"][:, :-1]))
+    with pytest.raises(nps.ArtefactError, match=r"gru_wh \[6, 17\] \(expected \[6, 18\]\)"):
+        nps.load_artefact(tmp_path)
+    np.savez(tmp_path / "student.npz", **{k: v for k, v in arrays.items() if k != "gru_bi"})
+    with pytest.raises(nps.ArtefactError, match="missing arrays \\['gru_bi'\\]"):
+        nps.load_artefact(tmp_path)
+
+
+def test_recurrent_fit_learns_what_no_window_shows(env):
+    """The action at t is tanh(2 x[t-3]) of an input the newest frame cannot show: the GRU fitted
+    by truncated backpropagation (pieces of 4 steps, so most steps need the state carried from
+    the piece before) gets it to a fraction of what the best feed-forward student can, on held-out
+    episodes; labels after an episode's end (5.0, out of reach of tanh) are masked out."""
+
+    def episodes(student, n, seed, steps=24, lag=3):
+        rng = np.random.default_rng(seed)
+        x = np.zeros((n, steps, student.input_size), np.float32)
+        x[..., 0] = rng.normal(size=(n, steps))
+        y = np.zeros((n, steps, 12), np.float32)
+        y[:, lag:, 0] = np.tanh(2 * x[:, :-lag, 0])
+        mask = np.arange(steps)[None] < rng.integers(steps // 2, steps + 1, n)[:, None]
+        y[~mask], x[~mask] = 5.0, 0.0
+        return x, y, mask
+
+    losses = {}
+    for config in (dataclasses.replace(RECURRENT, hidden=(32,), recurrent=16), SMALL):
+        student = ds.make_student(env, dataclasses.replace(config, frames=1, frame_offsets=None))
+        x, y, m = episodes(student, 64, 0)
+        xt, yt, mt = episodes(student, 32, 1)
+        params = ds.init_params(student, jax.random.PRNGKey(0))
+        cfg = ds.DistillConfig(student=student.config, epochs=40, batch_size=64, learning_rate=3e-3)
+        if config.recurrent:
+            params, _ = ds.fit(params, x, y, cfg, jax.random.PRNGKey(1), m)
+            losses["gru"] = ds.imitation_loss(params, xt, yt, mt)
+            with pytest.raises(ValueError, match="a recurrent student fits episodes"):
+                ds.fit(params, x[m], y[m], cfg, jax.random.PRNGKey(1))
+        else:
+            params, _ = ds.fit(params, x[m], y[m], dataclasses.replace(cfg, batch_size=256), jax.random.PRNGKey(1))
+            losses["mlp"] = ds.imitation_loss(params, xt[mt], yt[mt])
+    per_action = float(np.var(np.tanh(2 * np.random.default_rng(2).normal(size=100_000)))) / 12  # 1 of 12 moves
+    assert losses["mlp"] > 0.5 * per_action  # x[t] says nothing of x[t-3]
+    assert losses["gru"] < 0.05 * losses["mlp"], losses
+
+
+def test_a_recurrent_dagger_keeps_whole_episodes_resumes_exactly_and_drives_the_robot(env, tmp_path):
+    """DAgger with the GRU student: a round keeps the whole episodes of every 2nd scene with their
+    masks (the state carried through the rollout, also where the teacher drives), a run cut off
+    after round 0 resumes to the same student, and the exported artefact drives the hardware loop
+    against the simulated robot with its memory."""
+    hcfg = heuristic.make_heuristic(env)
+    teacher = lambda s, obs, key: heuristic.act(hcfg, s, obs)  # noqa: E731
+    tstate = heuristic.init_state(hcfg)
+    cfg = dataclasses.replace(ds.DistillConfig(student=RECURRENT), rounds=2, envs=4, steps=10, record_every=2,
+                              epochs=15, batch_size=8, eval_envs=4)  # fmt: skip
+    student = ds.make_student(env, RECURRENT)
+    rollout = ds.make_rollout(env, student, teacher, 4, latency=True)
+    params = _nonzero_gru(ds.init_params(student, jax.random.PRNGKey(3)), jax.random.PRNGKey(4))
+    x, y, m, metrics = ds.run_round(rollout, params, tstate, 0.5, 10, jax.random.PRNGKey(5), record_every=2)
+    assert x.shape == (2, 10, student.input_size) and y.shape == (2, 10, 12) and m.shape == (2, 10)
+    assert m[:, 0].all() and set(metrics) >= {"success"}
+    # the state matters: the last step's action after the episode's inputs is not that from a fresh state
+    a_seq, _ = ds.apply_sequence(params, jnp.asarray(x), jnp.zeros((2, RECURRENT.recurrent)))
+    a_first, _ = ds.act(params, jnp.asarray(x[:, -1]), jnp.zeros((2, RECURRENT.recurrent)))
+    assert np.abs(np.asarray(a_seq[:, -1]) - np.asarray(a_first)).max() > 1e-3
+
+    run = lambda c, folder: ds.distill(env, teacher, tstate, c, lambda r: None, folder)  # noqa: E731
+    student, trained, history = run(cfg, tmp_path / "whole")
+    assert history[0]["samples"] == 20 and history[1]["samples"] == 40  # 2 scenes x 10 steps a round
+    assert history[-1]["train_loss"] < 0.5 * history[0]["loss_before"]
+    with np.load(tmp_path / "whole" / "rounds" / "001.npz") as z:
+        assert z["x"].shape == (2, 10, student.input_size) and z["m"].dtype == bool
+    run(dataclasses.replace(cfg, rounds=1), tmp_path / "cut")
+    _, resumed, again = run(cfg, tmp_path / "cut")
+    assert [h["samples"] for h in again] == [h["samples"] for h in history]
+    for a, b in zip(jax.tree.leaves(resumed), jax.tree.leaves(trained), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    ev = ds.evaluate(rollout, trained, tstate, 6, jax.random.PRNGKey(6), drive_teacher=False)
+    assert ev["episodes"] == 4 and 0.0 <= ev["success_rate"] <= 1.0
+
+    path = ds.export(tmp_path / "artefact", env, student, trained)
+    robot, loop, s = _loop(env, path)
+    assert s.recurrent == RECURRENT.recurrent and loop.memory is not None
+    before = loop.memory.h.copy()
+    report = loop.run(max_ticks=5, done=lambda: robot.done)
+    assert report.ticks == 5 and report.stopped is None and not np.array_equal(loop.memory.h, before)
 
 
 @pytest.mark.parametrize("bad", [{"rounds": 0}, {"eval_steps": 0}, {"beta": 1.5}, {"record_every": 0}])
