@@ -401,42 +401,39 @@ def test_recurrent_fit_learns_what_no_window_shows(env):
 
 def test_a_recurrent_dagger_keeps_whole_episodes_resumes_exactly_and_drives_the_robot(env, tmp_path):
     """DAgger with the GRU student: a round keeps the whole episodes of every 2nd scene with their
-    masks (the state carried through the rollout, also where the teacher drives), a run cut off
-    after round 0 resumes to the same student, and the exported artefact drives the hardware loop
+    masks, the state carried through them; the run with its newest student removed (as if cut off
+    after round 0) resumes to the same student; the exported artefact drives the hardware loop
     against the simulated robot with its memory."""
+    import shutil
+
     hcfg = heuristic.make_heuristic(env)
     teacher = lambda s, obs, key: heuristic.act(hcfg, s, obs)  # noqa: E731
-    tstate = heuristic.init_state(hcfg)
     cfg = dataclasses.replace(ds.DistillConfig(student=RECURRENT), rounds=2, envs=4, steps=10, record_every=2,
                               epochs=15, batch_size=8, eval_envs=4)  # fmt: skip
-    student = ds.make_student(env, RECURRENT)
-    rollout = ds.make_rollout(env, student, teacher, 4, latency=True)
-    params = _nonzero_gru(ds.init_params(student, jax.random.PRNGKey(3)), jax.random.PRNGKey(4))
-    x, y, m, metrics = ds.run_round(rollout, params, tstate, 0.5, 10, jax.random.PRNGKey(5), record_every=2)
-    assert x.shape == (2, 10, student.input_size) and y.shape == (2, 10, 12) and m.shape == (2, 10)
-    assert m[:, 0].all() and set(metrics) >= {"success"}
-    # the state matters: the last step's action after the episode's inputs is not that from a fresh state
-    a_seq, _ = ds.apply_sequence(params, jnp.asarray(x), jnp.zeros((2, RECURRENT.recurrent)))
-    a_first, _ = ds.act(params, jnp.asarray(x[:, -1]), jnp.zeros((2, RECURRENT.recurrent)))
-    assert np.abs(np.asarray(a_seq[:, -1]) - np.asarray(a_first)).max() > 1e-3
+    run = lambda: ds.distill(env, teacher, heuristic.init_state(hcfg), cfg, lambda r: None, tmp_path)  # noqa: E731
+    student, trained, history = run()
+    assert [h["samples"] for h in history] == [20, 40]  # scenes 0 and 2, 10 steps each (none ends), a round
+    assert history[-1]["train_loss"] < 0.5 * history[0]["loss_before"]  # it learns the teacher's actions
+    with np.load(tmp_path / "rounds" / "001.npz") as z:
+        x, m = z["x"], z["m"]
+    assert x.shape == (2, 10, student.input_size) and m.dtype == bool and m.all()
+    # its state matters: the last step's action after the episode is not the one from a fresh state
+    n_h = RECURRENT.recurrent
+    a_seq, _ = ds.apply_sequence(trained, jnp.asarray(x), jnp.zeros((2, n_h)))
+    a_fresh, _ = ds.act(trained, jnp.asarray(x[:, -1]), jnp.zeros((2, n_h)))
+    assert np.abs(np.asarray(a_seq[:, -1]) - np.asarray(a_fresh)).max() > 1e-3
 
-    run = lambda c, folder: ds.distill(env, teacher, tstate, c, lambda r: None, folder)  # noqa: E731
-    student, trained, history = run(cfg, tmp_path / "whole")
-    assert history[0]["samples"] == 20 and history[1]["samples"] == 40  # 2 scenes x 10 steps a round
-    assert history[-1]["train_loss"] < 0.5 * history[0]["loss_before"]
-    with np.load(tmp_path / "whole" / "rounds" / "001.npz") as z:
-        assert z["x"].shape == (2, 10, student.input_size) and z["m"].dtype == bool
-    run(dataclasses.replace(cfg, rounds=1), tmp_path / "cut")
-    _, resumed, again = run(cfg, tmp_path / "cut")
-    assert [h["samples"] for h in again] == [h["samples"] for h in history]
+    shutil.rmtree(tmp_path / "checkpoint" / "checkpoints" / "2")  # the student after round 1
+    notes = []
+    _, resumed, again = ds.distill(env, teacher, heuristic.init_state(hcfg), cfg, notes.append, tmp_path)
+    assert notes[0] == {"resumed_after_round": 0, "samples": 20} and again == [
+        dict(h, seconds=a["seconds"]) for h, a in zip(history, again, strict=True)]  # fmt: skip
     for a, b in zip(jax.tree.leaves(resumed), jax.tree.leaves(trained), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    ev = ds.evaluate(rollout, trained, tstate, 6, jax.random.PRNGKey(6), drive_teacher=False)
-    assert ev["episodes"] == 4 and 0.0 <= ev["success_rate"] <= 1.0
 
     path = ds.export(tmp_path / "artefact", env, student, trained)
     robot, loop, s = _loop(env, path)
-    assert s.recurrent == RECURRENT.recurrent and loop.memory is not None
+    assert s.recurrent == n_h and loop.memory is not None
     before = loop.memory.h.copy()
     report = loop.run(max_ticks=5, done=lambda: robot.done)
     assert report.ticks == 5 and report.stopped is None and not np.array_equal(loop.memory.h, before)
