@@ -130,6 +130,11 @@ def cmd_export_student(args) -> int:
 
     _, env, student, params, provenance = _restore(Path(args.run))
     path = ds.export(args.out, env, student, params, provenance)
+    if args.onnx:
+        from tactful_jax.deploy import student as nps
+        from tactful_jax.deploy.onnx_export import to_onnx
+
+        to_onnx(nps.load_artefact(path), path)
     print(json.dumps({"student": str(path), "files": sorted(p.name for p in path.iterdir())}))
     return 0
 
@@ -190,6 +195,7 @@ def add_parsers(sub, cache_arg) -> None:
     e = sub.add_parser("export-student", help="write the NumPy artefact of a distill run")
     e.add_argument("--run", default="runs/distill")
     e.add_argument("--out", default="runs/distill/student")
+    e.add_argument("--onnx", action="store_true", help="also write student.onnx (needs the onnx extra)")
     cache_arg(e)
     e.set_defaults(fn=cmd_export_student)
     r = sub.add_parser("run", help="drive the hardware loop with a student artefact against the simulated robot")

@@ -439,6 +439,59 @@ def test_a_recurrent_dagger_keeps_whole_episodes_resumes_exactly_and_drives_the_
     assert report.ticks == 5 and report.stopped is None and not np.array_equal(loop.memory.h, before)
 
 
+def test_onnx_runtime_equals_the_numpy_student_and_the_cli_exports_it(env, tmp_path):
+    """`to_onnx` of a feed-forward and of a recurrent artefact: ONNX Runtime's actions (and GRU
+    state, fed back tick by tick) equal the NumPy student's over an episode of random windows;
+    `tactful export-student --onnx` writes it beside the artefact from a distill run's checkpoint."""
+    import onnxruntime as ort  # the dev extra installs it: a missing one fails, not skips
+
+    from tactful_jax import checkpoints
+    from tactful_jax.agents.experiment import ExperimentConfig
+    from tactful_jax.cli.main import main
+    from tactful_jax.deploy.onnx_export import to_onnx
+
+    rng = np.random.default_rng(0)
+    for config in (dataclasses.replace(SMALL, hidden=(32, 16)), RECURRENT):
+        student = ds.make_student(env, config)
+        params = ds.init_params(student, jax.random.PRNGKey(1))
+        if config.recurrent:
+            params = _nonzero_gru(params, jax.random.PRNGKey(2))
+        else:
+            params = [{"w": p["w"] * 3.0, "b": p["b"] + 0.1} for p in params]
+        folder = ds.export(tmp_path / f"r{config.recurrent}", env, student, params)
+        loaded = nps.load_artefact(folder)
+        session = ort.InferenceSession(str(to_onnx(loaded, folder)), providers=["CPUExecutionProvider"])
+        assert [i.name for i in session.get_inputs()] == (["window", "h"] if config.recurrent else ["window"])
+        memory, h = loaded.new_memory(), np.zeros((1, 1, config.recurrent), np.float32)
+        got, want = [], []
+        for window in rng.normal(size=(6, config.frames, student.frame_size)).astype(np.float32):
+            want.append(loaded.act(window, memory))
+            if config.recurrent:
+                a, h = session.run(None, {"window": window, "h": h})
+                np.testing.assert_allclose(h[0, 0], memory.h, atol=1e-5)
+            else:
+                (a,) = session.run(None, {"window": window})
+            got.append(a[0])
+        assert np.abs(want).max() > 0.05
+        np.testing.assert_allclose(got, want, atol=1e-5)
+
+    exp = load_config("experiment_smoke", cls=ExperimentConfig)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "experiment.json").write_text(json.dumps(checkpoints.config_to_dict(exp)))
+    from tactful_jax.cli.learn import _env
+
+    student = ds.make_student(_env(exp), RECURRENT)
+    params = _nonzero_gru(ds.init_params(student, jax.random.PRNGKey(3)), jax.random.PRNGKey(4))
+    checkpoints.save(run / "checkpoint", 1, {"params": params}, ds.DistillConfig(student=RECURRENT))
+    assert main(["export-student", "--run", str(run), "--out", str(run / "student"), "--onnx", "--cache-dir", ""]) == 0
+    loaded = nps.load_artefact(run / "student")
+    session = ort.InferenceSession(str(run / "student" / "student.onnx"), providers=["CPUExecutionProvider"])
+    window = rng.normal(size=(1, student.frame_size)).astype(np.float32)
+    a, _ = session.run(None, {"window": window, "h": np.zeros((1, 1, RECURRENT.recurrent), np.float32)})
+    np.testing.assert_allclose(a[0], loaded.act(window, loaded.new_memory()), atol=1e-5)
+
+
 @pytest.mark.parametrize("bad", [{"rounds": 0}, {"eval_steps": 0}, {"beta": 1.5}, {"record_every": 0}])
 def test_bad_distill_configs_are_refused(bad):
     with pytest.raises(ValueError, match=next(iter(bad))):
