@@ -16,6 +16,10 @@ gain, offset, noise and dead taxels per episode (`TaskConfig.randomize_sensor`),
 The teacher is any policy `(policy_state, obs_state, key) -> (action, policy_state)` on the env's
 own observation: a trained PPO actor, BC, or the heuristic.
 
+A recurrent student (`StudentConfig.recurrent`: a GRU before the output) carries its state through
+the rollout; its rounds keep whole episodes of some scenes, and `fit` runs truncated
+backpropagation through time over them (`_fit_sequences`).
+
 With a run folder, every round leaves the student (orbax, `checkpoint/` at step = rounds done)
 and its samples (`rounds/<r>.npz`) there, and `distill` on a folder that holds them resumes after
 the last saved round, with the result of a run that never stopped (a GPU call cut off at its
