@@ -169,14 +169,13 @@ def init_params(student: Student, key: jax.Array) -> list[dict] | dict:
     """The MLP's layers [{w, b}, ...]; a recurrent student's are {"layers": ..., "gru": {gru_wi,
     gru_wh, gru_bi, gru_bh}} (`deploy.student.GRU_ARRAYS`), the last layer then reading the GRU."""
     n_h = student.config.recurrent
-    sizes = (student.input_size, *student.config.hidden, 12) if not n_h else (
-        student.input_size, *student.config.hidden, n_h, 12)  # fmt: skip
+    sizes = (student.input_size, *student.config.hidden)
+    # ReLU layers, then the tanh output reading the last hidden layer (or the GRU's state)
+    shapes = [*zip(sizes[:-1], sizes[1:], strict=True), (n_h or sizes[-1], 12)]
     params = []
-    for i, (n_in, n_out) in enumerate(zip(sizes[:-1], sizes[1:], strict=True)):
-        if n_h and i == len(sizes) - 3:  # the GRU takes the last hidden layer's output to its state
-            continue
+    for i, (n_in, n_out) in enumerate(shapes):
         key, k = jax.random.split(key)
-        std = np.sqrt(2.0 / n_in) if i < len(sizes) - 2 else 0.01 / np.sqrt(n_in)
+        std = np.sqrt(2.0 / n_in) if i < len(shapes) - 1 else 0.01 / np.sqrt(n_in)
         params.append({"w": std * jax.random.normal(k, (n_in, n_out)), "b": jnp.zeros(n_out)})
     if not n_h:
         return params
@@ -418,7 +417,6 @@ def _fit_sequences(params, x, y, m, config: DistillConfig, key: jax.Array):
         updates, opt_state = opt.update(g, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, loss, jax.lax.stop_gradient(h)
 
-    losses = []
     for k in jax.random.split(key, config.epochs):
         perm = np.asarray(jax.random.permutation(k, n))
         losses = []

@@ -330,7 +330,8 @@ def load_artefact(path) -> NumpyStudent:
         gru = {k: z[k] for k in GRU_ARRAYS} if recurrent else None
         student = NumpyStudent(config, layers, z["rff_w"], z["rff_b"], gru)
     if gru is not None:
-        e, n_h = layers[-2][0].shape[1] if len(layers) > 1 else student.frames * student.frame_size, recurrent
+        n_h = recurrent
+        e = layers[-2][0].shape[1] if len(layers) > 1 else student.frames * student.frame_size  # the GRU's input
         want = {"gru_wi": (e, 3 * n_h), "gru_wh": (n_h, 3 * n_h), "gru_bi": (3 * n_h,), "gru_bh": (3 * n_h,)}
         bad = [f"{k} {list(gru[k].shape)} (expected {list(s)})" for k, s in want.items() if gru[k].shape != s]
         if layers[-1][0].shape[0] != n_h:
