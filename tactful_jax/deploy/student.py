@@ -80,19 +80,23 @@ def _box_sdf(p: np.ndarray, centre, half) -> np.ndarray:
     return np.linalg.norm(np.maximum(d, 0.0), axis=-1) + np.minimum(np.max(d, axis=-1), 0.0)
 
 
-def bin_sdf(bin_spec: dict, points: np.ndarray) -> np.ndarray:
-    """Signed distance (m) of points [P, 3] to the bin's floor plane (z = 0) and wall boxes."""
+def bin_walls(bin_spec: dict) -> tuple[np.ndarray, np.ndarray]:
+    """The bin's four wall boxes: centres and half extents [4, 3] (m)."""
     cx, cy = bin_spec["center_m"]
     hx, hy = bin_spec["inner_half_m"]
     h, t = bin_spec["wall_height_m"], bin_spec["wall_thickness_m"]
-    walls = [
-        ((cx + hx + t / 2, cy, h / 2), (t / 2, hy + t, h / 2)),
-        ((cx - hx - t / 2, cy, h / 2), (t / 2, hy + t, h / 2)),
-        ((cx, cy + hy + t / 2, h / 2), (hx + t, t / 2, h / 2)),
-        ((cx, cy - hy - t / 2, h / 2), (hx + t, t / 2, h / 2)),
-    ]
-    d = [points[:, 2]] + [_box_sdf(points, c, s) for c, s in walls]
-    return np.min(np.stack(d), axis=0)
+    centres = [(cx + hx + t / 2, cy, h / 2), (cx - hx - t / 2, cy, h / 2), (cx, cy + hy + t / 2, h / 2),
+               (cx, cy - hy - t / 2, h / 2)]  # fmt: skip
+    halves = [(t / 2, hy + t, h / 2), (t / 2, hy + t, h / 2), (hx + t, t / 2, h / 2), (hx + t, t / 2, h / 2)]
+    return np.asarray(centres), np.asarray(halves)
+
+
+def bin_sdf(bin_spec: dict, points: np.ndarray, walls: tuple[np.ndarray, np.ndarray] | None = None) -> np.ndarray:
+    """Signed distance (m) of points [P, 3] to the bin's floor plane (z = 0) and wall boxes
+    (`walls`: `bin_walls(bin_spec)`, precomputed by a caller that asks often)."""
+    centres, halves = bin_walls(bin_spec) if walls is None else walls
+    walls_d = _box_sdf(points[:, None, :], centres, halves)  # [P, 4]
+    return np.minimum(points[:, 2], walls_d.min(axis=1))
 
 
 # ----------------------------------------------------------------------------- features
@@ -116,30 +120,94 @@ class TactileCloud:
     """The student's own tactile cloud, built on the robot as the env builds its own: taxels whose
     counts exceed `threshold_counts` are contact points at their world positions, points within
     `bin_margin_m` of the (known) bin are dropped, and a point joins when it is farther than
-    `novelty_m` from every stored point (first come, first kept) until `capacity`."""
+    `novelty_m` from every stored point (first come, first kept, in taxel order) until `capacity`.
 
-    def __init__(self, capacity: int, novelty_m: float, threshold_counts: float, bin_spec: dict, bin_margin_m: float):
+    With `encoder` (lower, upper, rff_w, rff_b, as `cloud_features` takes them) the cloud keeps its
+    features as it grows: the cloud only ever gains points, so the sums and maxima over points of
+    cos(u W + b), u and u^2 are updated with the new points alone and `features()` costs O(F), not
+    O(n F) as `cloud_features` on the whole cloud does (which it equals, up to float32 rounding)."""
+
+    def __init__(
+        self, capacity: int, novelty_m: float, threshold_counts: float, bin_spec: dict, bin_margin_m: float,
+        encoder: tuple | None = None,
+    ):  # fmt: skip
         self.points = np.zeros((capacity, 3), np.float32)
         self.count = 0
         self.capacity, self.novelty_m = capacity, novelty_m
         self.threshold_counts, self.bin_spec, self.bin_margin_m = threshold_counts, bin_spec, bin_margin_m
+        self._walls = bin_walls(bin_spec)
+        self.encoder = None
+        if encoder is not None:
+            lower, upper, w, b = encoder
+            self.encoder = (np.asarray(lower, np.float32), np.asarray(upper, np.float32), w, b)
+            self._sum = np.zeros(w.shape[1])  # float64 running sums over points
+            self._max = np.full(w.shape[1], -np.inf, np.float32)
+            self._u_sum, self._u_sq = np.zeros(3), np.zeros(3)
 
     def update(self, counts: np.ndarray, taxel_pos: np.ndarray) -> int:
         """Add the frame's contact points; returns how many were new."""
-        active = counts > self.threshold_counts
-        cand = taxel_pos[active]
-        if len(cand):
-            cand = cand[bin_sdf(self.bin_spec, cand) > self.bin_margin_m]
-        added = 0
-        for p in cand.astype(np.float32):
-            if self.count >= self.capacity:
+        room = self.capacity - self.count
+        cand = np.asarray(taxel_pos[counts > self.threshold_counts], np.float32)
+        if room <= 0 or not len(cand):
+            return 0
+        cand = cand[bin_sdf(self.bin_spec, cand, self._walls) > self.bin_margin_m]
+        far = self._far(cand)
+        # and from the frame's earlier candidates that joined (in taxel order)
+        r2 = np.float32(self.novelty_m) ** 2
+        conflict = (((cand[:, None] - cand[None]) ** 2).sum(axis=2) <= r2).tolist()
+        keep: list[int] = []
+        for i in np.flatnonzero(far).tolist():
+            if len(keep) == room:
                 break
-            stored = self.points[: self.count]
-            if self.count == 0 or np.min(np.linalg.norm(stored - p, axis=1)) > self.novelty_m:
-                self.points[self.count] = p
-                self.count += 1
-                added += 1
-        return added
+            row = conflict[i]
+            if not any(row[j] for j in keep):
+                keep.append(i)
+        new = cand[keep]
+        self.points[self.count : self.count + len(new)] = new
+        self.count += len(new)
+        if self.encoder is not None and len(new):
+            lower, upper, w, b = self.encoder
+            u = (2 * (new - lower) / (upper - lower) - 1).astype(np.float32)
+            feat = np.cos(u @ w + b)
+            self._sum += feat.sum(axis=0, dtype=np.float64)
+            self._max = np.maximum(self._max, feat.max(axis=0))
+            self._u_sum += u.sum(axis=0, dtype=np.float64)
+            self._u_sq += (u.astype(np.float64) ** 2).sum(axis=0)
+        return len(new)
+
+    def _far(self, cand: np.ndarray) -> np.ndarray:
+        """[K] whether each candidate is farther than novelty_m from every stored point: squared
+        distances |c|^2 - 2 c.p + |p|^2 (bin-centred, one matrix product) among the stored points in
+        the candidates' bounding box grown by novelty_m, and where that is within rounding of the
+        radius, the exact sum of squared differences (the simulator's formula)."""
+        r2 = np.float32(self.novelty_m) ** 2
+        if not self.count or not len(cand):
+            return np.ones(len(cand), bool)
+        stored = self.points[: self.count]
+        r = np.float32(self.novelty_m)
+        stored = stored[np.all((stored >= cand.min(0) - r) & (stored <= cand.max(0) + r), axis=1)]
+        if not len(stored):
+            return np.ones(len(cand), bool)
+        centre = np.float32([*self.bin_spec["center_m"], 0.0])
+        c, q = cand - centre, stored - centre
+        d2 = ((c * c).sum(1)[:, None] - 2 * (c @ q.T) + (q * q).sum(1)[None]).min(axis=1)
+        far = d2 > r2
+        # |error| of the expansion <= ~8 ulp of |c|^2 + |p|^2 (< 1 m^2 here): 1e-6 m^2 is ample
+        for i in np.flatnonzero(np.abs(d2 - r2) < 1e-6):
+            far[i] = ((stored - cand[i]) ** 2).sum(axis=1).min() > r2
+        return far
+
+    def features(self) -> np.ndarray:
+        """[2F + 7] features of the cloud (`cloud_features`), from the running sums; needs `encoder`."""
+        if self.encoder is None:
+            raise ValueError("this TactileCloud has no encoder: build it with NumpyStudent.new_cloud()")
+        n_feat = self._sum.shape[0]
+        if self.count == 0:
+            return np.zeros(2 * n_feat + 7, np.float32)
+        centroid = self._u_sum / self.count
+        spread = np.sqrt(np.maximum(self._u_sq / self.count - centroid**2, 0.0))
+        n = np.log1p(self.count) / np.log1p(self.capacity)
+        return np.concatenate([self._sum / self.count, self._max, [n], centroid, spread]).astype(np.float32)
 
 
 # ----------------------------------------------------------------------------- the network
@@ -274,12 +342,17 @@ class NumpyStudent:
         r = np.asarray(c["hand_ranges"], np.float32)
         h = (np.asarray(hand_joints) - r[:, 0]) / (r[:, 1] - r[:, 0])
         f = np.asarray(counts, np.float32) / FULL_SCALE_COUNTS
-        g = cloud_features(cloud.points, cloud.count, lo, hi, self.rff_w, self.rff_b, cloud.capacity)
+        if cloud.encoder is not None and cloud.encoder[2] is self.rff_w and cloud.encoder[3] is self.rff_b:
+            g = cloud.features()  # this student's cloud (new_cloud): O(F) a tick
+        else:
+            g = cloud_features(cloud.points, cloud.count, lo, hi, self.rff_w, self.rff_b, cloud.capacity)
         return np.concatenate([p, j, h, f, g]).astype(np.float32)
 
     def new_cloud(self) -> TactileCloud:
         c = self.config
-        return TactileCloud(c["cloud_capacity"], c["novelty_m"], c["threshold_counts"], c["bin"], c["bin_margin_m"])
+        lo, hi = c["workspace_lower"], c["workspace_upper"]
+        return TactileCloud(c["cloud_capacity"], c["novelty_m"], c["threshold_counts"], c["bin"], c["bin_margin_m"],
+                            encoder=(lo, hi, self.rff_w, self.rff_b))  # fmt: skip
 
 
 def save_artefact(path, config: dict, layers, rff_w, rff_b, gru: dict | None = None) -> Path:
