@@ -18,6 +18,7 @@ from tactful_jax.deploy import student as nps
 from tactful_jax.deploy.interfaces import ArmState, SafetyError, SensorError, TactileFrame
 from tactful_jax.deploy.sim_robot import SimRobot
 from tactful_jax.envs import BinSearchEnv
+from tactful_jax.geometry.point_buffer import insert_points, make_point_buffer
 from tactful_jax.sim import taxels as tx
 
 SMALL = ds.StudentConfig(frames=2, hidden=(32,), cloud_features=8)
@@ -104,6 +105,50 @@ def test_bin_sdf_matches_the_simulator(env):
             "wall_thickness_m": b.wall_thickness_m}  # fmt: skip
     p = np.random.default_rng(0).uniform([0.3, -0.35, -0.05], [1.1, 0.35, 0.3], (500, 3)).astype(np.float32)
     np.testing.assert_allclose(nps.bin_sdf(spec, p), np.asarray(tx.bin_sdf(b, jnp.asarray(p))), atol=1e-6)
+
+
+def _sequential_cloud(frames, capacity, novelty_m, threshold, spec, margin):
+    """The novelty rule candidate by candidate, in float64 (the spec, independent of both buffers)."""
+    stored = []
+    for counts, pos in frames:
+        for p in pos[(counts > threshold) & (nps.bin_sdf(spec, pos) > margin)].astype(np.float64):
+            if len(stored) < capacity and all(np.linalg.norm(p - q) > novelty_m for q in stored):
+                stored.append(p)
+    return np.asarray(stored)
+
+
+def test_the_students_cloud_grows_as_the_simulators_buffer_and_keeps_its_features():
+    spec = {"center_m": [0.7, 0.0], "inner_half_m": [0.3, 0.25], "wall_height_m": 0.2, "wall_thickness_m": 0.02}
+    lo, hi = np.float32([0.3, -0.35, -0.05]), np.float32([1.1, 0.35, 0.4])
+    rng = np.random.default_rng(5)
+    w, b = (rng.normal(size=(3, 16)) * 3).astype(np.float32), rng.uniform(0, 2 * np.pi, 16).astype(np.float32)
+    capacity, novelty, thr, margin = 200, 0.005, 100.0, 0.003
+    cloud = nps.TactileCloud(capacity, novelty, thr, spec, margin, encoder=(lo, hi, w, b))
+    buffer = make_point_buffer(capacity)
+    centres = rng.uniform([0.45, -0.2, 0.0], [0.95, 0.2, 0.15], (12, 3))
+    frames, added = [], []
+    for t in range(40):  # clusters of 60 taxels at 4 mm spread: conflicts within a frame and with
+        # the stored points (centres come back), some below the floor or in a wall, then overflow
+        pos = (centres[rng.integers(len(centres))] + rng.normal(0, 0.004, (60, 3))).astype(np.float32)
+        pos[:3] = [[0.7, 0.0, -0.01], [0.385, 0.0, 0.1], [1.011, 0.1, 0.05]]  # floor, wall, wall
+        counts = np.where(rng.random(60) < 0.7, rng.uniform(101, 4095, 60), rng.uniform(0, 100, 60)).astype(np.float32)
+        counts[:3] = 3000.0
+        frames.append((counts, pos))
+        before = cloud.count
+        added.append(cloud.update(counts, pos))
+        assert added[-1] == cloud.count - before
+        mask = (counts > thr) & (nps.bin_sdf(spec, pos) > margin)
+        buffer, _ = insert_points(buffer, jnp.asarray(pos), jnp.asarray(mask), novelty)
+        assert cloud.count == int(buffer.count), t
+        np.testing.assert_array_equal(cloud.points[: cloud.count], np.asarray(buffer.points)[: cloud.count])
+        want = nps.cloud_features(cloud.points, cloud.count, lo, hi, w, b, capacity)
+        np.testing.assert_allclose(cloud.features(), want, atol=2e-6)
+    ref = _sequential_cloud(frames, capacity, novelty, thr, spec, margin)
+    assert cloud.count == len(ref) == capacity and 0 in added[-5:]  # it filled and then took no more
+    np.testing.assert_allclose(cloud.points, ref, atol=1e-7)
+    assert not np.any(nps.bin_sdf(spec, cloud.points) <= margin)
+    with pytest.raises(ValueError, match="no encoder"):
+        nps.TactileCloud(capacity, novelty, thr, spec, margin).features()
 
 
 @pytest.fixture(scope="module")
