@@ -5,6 +5,12 @@ chamfer_m per method; student_success_ratio = student / teacher success, null wh
 never succeeds) plus the final imitation loss.
 
   python benchmarks/distill_quality.py --teacher heuristic --config experiment_smoke --distill-config distill_smoke
+
+`--evaluate RUN` evaluates a finished (or cut-off) distill run's newest student instead, and its
+heuristic teacher on the same scenes, here, on `--eval-envs` scenes (e.g. a GPU run's folder
+brought back, on a CPU): rows success_rate and chamfer_m per method, and the ratio when both ran.
+
+  python benchmarks/distill_quality.py --evaluate runs/distill_gpu_recurrent --eval-envs 8 --methods student teacher
 """
 
 from __future__ import annotations
@@ -29,7 +35,16 @@ def main() -> None:
     ap.add_argument("--set", default="", help="JSON overrides of the experiment config (e.g. its task)")
     ap.add_argument("--run", default="", help="keep the distill run here (default: a temporary folder)")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--evaluate", default="", help="a distill run folder: evaluate its student (no DAgger)")
+    ap.add_argument("--eval-envs", type=int, default=8)
+    ap.add_argument("--eval-steps", type=int, default=0, help="0: the task's horizon")
+    ap.add_argument("--methods", nargs="+", choices=["student", "teacher"], default=["student", "teacher"])
+    ap.add_argument("--randomised", action="store_true", help="with the sensor randomisation (and latency)")
+    ap.add_argument("--seed", type=int, default=7)
+    ap.add_argument("--run-label", default="", help="where the evaluated run was trained (free text, kept in rows)")
     args = ap.parse_args()
+    if args.evaluate:
+        return evaluate_run(args)
     from tactful_jax.cli.config import load_config
     from tactful_jax.cli.main import main as tactful
 
@@ -58,6 +73,45 @@ def main() -> None:
                  batch=r["episodes"], steps=r["steps"], **fields)  # fmt: skip
     emit("distill_quality", "imitation_mse", round(log[-1]["train_loss"], 5), "mse", args.out, method="student",
          **fields)  # fmt: skip
+
+
+def evaluate_run(args) -> None:
+    import time
+    from pathlib import Path
+
+    import jax
+
+    from tactful_jax import checkpoints
+    from tactful_jax.agents import distill as ds
+    from tactful_jax.cli.deploy import _restore
+    from tactful_jax.cli.learn import _env, _heuristic_policy
+    from tactful_jax.config_utils import build_config
+
+    run = Path(args.evaluate)
+    exp, _, student, params, manifest = _restore(run)
+    if manifest.get("teacher") != "heuristic":
+        raise SystemExit(f"--evaluate evaluates heuristic-taught runs; {run} was taught by {manifest.get('teacher')!r}")
+    env = _env(exp, {"randomize_sensor": args.randomised})
+    teacher, tstate = _heuristic_policy(env)
+    dcfg = build_config(ds.DistillConfig, checkpoints.read_config(run / "checkpoint"))
+    rollout = ds.make_rollout(env, student, teacher, args.eval_envs, args.randomised and dcfg.randomize_latency)
+    steps = args.eval_steps or env.config.horizon
+    rounds = len([x for x in open(run / "distill_metrics.jsonl") if x.strip()])
+    fields = dict(teacher="heuristic", task=exp.task, run_label=args.run_label, rounds=rounds,
+                  student=dict(frames=student.config.frames, recurrent=student.config.recurrent),
+                  sensor_randomisation=args.randomised, batch=args.eval_envs, steps=steps, seed=args.seed)  # fmt: skip
+    success = {}
+    for who in args.methods:
+        t0 = time.perf_counter()
+        got = ds.evaluate(rollout, params, tstate, steps, jax.random.PRNGKey(args.seed), drive_teacher=who == "teacher")
+        success[who] = got["success_rate"]
+        for metric, unit in (("success_rate", "fraction"), ("chamfer_m", "m")):
+            emit("distill_quality", metric, got[metric], unit, args.out, method=who,
+                 seconds=round(time.perf_counter() - t0, 1), **fields)  # fmt: skip
+    if len(success) == 2:
+        t = success["teacher"]
+        emit("distill_quality", "student_success_ratio", success["student"] / t if t > 0 else None, "ratio", args.out,
+             method="student", teacher_success_rate=t, **fields)  # fmt: skip
 
 
 if __name__ == "__main__":
