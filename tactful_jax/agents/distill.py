@@ -321,7 +321,8 @@ def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, la
 
 def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, key: jax.Array,
               record: bool = True, record_every: int = 1):  # fmt: skip
-    """(inputs, labels, mask, final metrics {name: [B]}) of one round. A feed-forward student's
+    """(inputs, labels, mask, final metrics {name: [B]}, with `teacher_drove` [B] bool when recording)
+    of one round. A feed-forward student's
     samples are those of steps 0, record_every, 2 record_every, ... of the running scenes (the
     others stay on the device): inputs [N, input], labels [N, 12], mask None. A recurrent
     student's are the whole episodes of scenes 0, record_every, 2 record_every, ...: inputs
@@ -351,6 +352,7 @@ def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, 
     metrics = {k: np.asarray(v) for k, v in carry[0].metrics.items()}
     if not record:
         return None, None, None, metrics
+    metrics["teacher_drove"] = drive
     if not episodes:
         return np.concatenate(xs), np.concatenate(ys), None, metrics
     pad = steps - len(xs)  # every scene ended before `steps`: the rest is no sample
@@ -570,8 +572,11 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
         params, loss = fit(params, np.concatenate(xs), np.concatenate(ys), config, k_fit,
                            np.concatenate(ms) if seqs else None)  # fmt: skip
         samples = int(sum(a.sum() for a in ms)) if seqs else int(sum(len(a) for a in xs))
+        drove, won = metrics["teacher_drove"], metrics["success"]
         row = {"round": r, "beta": beta, "samples": samples, "loss_before": loss_before,
-               "train_loss": loss, "success": float(metrics["success"].mean()),
+               "train_loss": loss, "success": float(won.mean()), "teacher_driven": int(drove.sum()),
+               "success_teacher_driven": float(won[drove].mean()) if drove.any() else None,
+               "success_student_driven": float(won[~drove].mean()) if (~drove).any() else None,
                "seconds": time.perf_counter() - t0}  # fmt: skip
         history.append(row)
         if run_dir is not None:

@@ -258,6 +258,12 @@ def test_dagger_fits_the_teacher_exports_and_resumes_exactly(env, tmp_path):
     run = lambda c, folder: ds.distill(env, teacher, heuristic.init_state(hcfg), c, lambda r: None, folder)  # noqa: E731
     student, params, history = run(cfg, tmp_path / "whole")
     assert [h["beta"] for h in history] == [1.0, 0.5]
+    # Success split by who drove each scene: the teacher drives all of round 0 (beta 1).
+    assert history[0]["teacher_driven"] == 2 and history[0]["success_student_driven"] is None
+    for h in history:
+        n_t = h["teacher_driven"]
+        split = [(n_t, h["success_teacher_driven"]), (cfg.envs - n_t, h["success_student_driven"])]
+        assert sum(n * (s or 0.0) for n, s in split) == pytest.approx(cfg.envs * h["success"])
     # Cut off after round 0, then the same folder with the whole config: the same student.
     run(dataclasses.replace(cfg, rounds=1), tmp_path / "cut")
     notes = []
