@@ -321,8 +321,8 @@ def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, la
 
 def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, key: jax.Array,
               record: bool = True, record_every: int = 1):  # fmt: skip
-    """(inputs, labels, mask, final metrics {name: [B]}, with `teacher_drove` [B] bool when recording)
-    of one round. A feed-forward student's
+    """(inputs, labels, mask, final metrics {name: [B]}, `teacher_drove` [B] bool among them) of one
+    round. A feed-forward student's
     samples are those of steps 0, record_every, 2 record_every, ... of the running scenes (the
     others stay on the device): inputs [N, input], labels [N, 12], mask None. A recurrent
     student's are the whole episodes of scenes 0, record_every, 2 record_every, ...: inputs
@@ -330,7 +330,7 @@ def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, 
     after its end are 0). With record=False (evaluation) all three are None."""
     k_init, k_run = jax.random.split(key)
     carry = rollout.init(k_init, teacher_state, beta)
-    drive = np.asarray(carry[4]) if record else None  # who drives each scene: fixed for the round
+    drive = np.asarray(carry[4])  # who drives each scene: fixed for the round
     episodes = recurrent(params)
     scenes = np.arange(0, len(carry[4]), record_every) if episodes else None
     xs, ys, ms = [], [], []
@@ -349,10 +349,9 @@ def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, 
             _check_samples(xs[-1], ys[-1], i, rollout.frame_size, active, drive)
         if bool(np.all(np.asarray(carry[5]))):
             break
-    metrics = {k: np.asarray(v) for k, v in carry[0].metrics.items()}
+    metrics = {**{k: np.asarray(v) for k, v in carry[0].metrics.items()}, "teacher_drove": drive}
     if not record:
         return None, None, None, metrics
-    metrics["teacher_drove"] = drive
     if not episodes:
         return np.concatenate(xs), np.concatenate(ys), None, metrics
     pad = steps - len(xs)  # every scene ended before `steps`: the rest is no sample
