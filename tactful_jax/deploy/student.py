@@ -192,8 +192,9 @@ class TactileCloud:
         c, q = cand - centre, stored - centre
         d2 = ((c * c).sum(1)[:, None] - 2 * (c @ q.T) + (q * q).sum(1)[None]).min(axis=1)
         far = d2 > r2
-        # |error| of the expansion <= ~8 ulp of |c|^2 + |p|^2 (< 1 m^2 here): 1e-6 m^2 is ample
-        for i in np.flatnonzero(np.abs(d2 - r2) < 1e-6):
+        # the expansion's float32 error is a few 6e-8 of |c|^2 + |p|^2 + 2|c.p| (< 2 m^2 about the bin):
+        # under 1e-6 m^2; candidates within 4e-6 of the radius (r^2 is 2.5e-5 at 5 mm) are recomputed
+        for i in np.flatnonzero(np.abs(d2 - r2) < 4e-6):
             far[i] = ((stored - cand[i]) ** 2).sum(axis=1).min() > r2
         return far
 
