@@ -96,7 +96,7 @@ def evaluate_run(args) -> None:
     dcfg = build_config(ds.DistillConfig, checkpoints.read_config(run / "checkpoint"))
     rollout = ds.make_rollout(env, student, teacher, args.eval_envs, args.randomised and dcfg.randomize_latency)
     steps = args.eval_steps or env.config.horizon
-    rounds = len([x for x in open(run / "distill_metrics.jsonl") if x.strip()])
+    rounds = checkpoints.latest_step(run / "checkpoint")  # the student's step is the rounds it had
     fields = dict(teacher="heuristic", task=exp.task, run_label=args.run_label, rounds=rounds,
                   student=dict(frames=student.config.frames, recurrent=student.config.recurrent),
                   sensor_randomisation=args.randomised, batch=args.eval_envs, steps=steps, seed=args.seed)  # fmt: skip
