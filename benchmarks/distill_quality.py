@@ -83,7 +83,7 @@ def evaluate_run(args) -> None:
 
     from tactful_jax import checkpoints
     from tactful_jax.agents import distill as ds
-    from tactful_jax.cli.deploy import _restore
+    from tactful_jax.cli.deploy import _restore, eval_rollout
     from tactful_jax.cli.learn import _env, _heuristic_policy
     from tactful_jax.config_utils import build_config
 
@@ -91,10 +91,9 @@ def evaluate_run(args) -> None:
     exp, _, student, params, manifest = _restore(run)
     if manifest.get("teacher") != "heuristic":
         raise SystemExit(f"--evaluate evaluates heuristic-taught runs; {run} was taught by {manifest.get('teacher')!r}")
-    env = _env(exp, {"randomize_sensor": args.randomised})
-    teacher, tstate = _heuristic_policy(env)
     dcfg = build_config(ds.DistillConfig, checkpoints.read_config(run / "checkpoint"))
-    rollout = ds.make_rollout(env, student, teacher, args.eval_envs, args.randomised and dcfg.randomize_latency)
+    teacher, tstate = _heuristic_policy(_env(exp))  # its config does not depend on the sensor's randomisation
+    env, rollout = eval_rollout(exp, student, teacher, dcfg, args.eval_envs, args.randomised)
     steps = args.eval_steps or env.config.horizon
     rounds = checkpoints.latest_step(run / "checkpoint")  # the student's step is the rounds it had
     fields = dict(teacher="heuristic", task=exp.task, run_label=args.run_label, rounds=rounds,

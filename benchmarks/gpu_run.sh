@@ -49,7 +49,7 @@ for what in "$@"; do
         wait
         timeout ${TASK_S:-200} python3 benchmarks/task_speed.py --config paper --batch "${B[@]}" \
           --out "$OUT/task_speed.jsonl"; unset JAX_COMPILATION_CACHE_DIR ;;
-    train) timeout 420 python3 benchmarks/train_speed.py --config experiment_paper --updates 3 \
+    train) timeout ${TRAIN_S:-420} python3 benchmarks/train_speed.py --config experiment_paper --updates 3 \
         --out "$OUT/train_speed.jsonl" ;;
     pspeed) timeout ${PSPEED_S:-150} python3 benchmarks/perception_quality.py --weights default --skip quality identification \
         --batch 4096 --out "$OUT/perception_quality.jsonl" ;;
@@ -65,7 +65,8 @@ for what in "$@"; do
     # that, and a fresh machine goes on with the evaluations left
     # DISTILL_WARP=1: the task under MuJoCo Warp (after `warp`'s parts are in /tmp/warp, see below);
     # DISTILL_CONFIG=distill_memory: the student that sees 2 s back (its own folder, /tmp/distill_run_memory,
-    # and runs/distill_gpu_memory.tar); DISTILL_CONFIG=distill_recurrent: the GRU student (likewise _recurrent)
+    # and runs/distill_gpu_memory.tar); DISTILL_CONFIG=distill_recurrent: the GRU student (likewise _recurrent);
+    # DISTILL_CONFIG=distill_recurrent_long: the GRU fitted over whole episodes (_recurrent_long)
     distill) X=${DISTILL_CONFIG:+_${DISTILL_CONFIG#distill_}}; R=/tmp/distill_run$X; T=runs/distill_gpu$X.tar
         [ -d $R ] || [ ! -f $T ] || { mkdir -p $R && tar -C $R -xf $T; }
         SET=""; if [ -n "${DISTILL_WARP:-}" ]; then install_warp || exit 1

@@ -22,6 +22,16 @@ def _distill_config(args):
     return load_config(args.distill_config, json.loads(args.distill_set) if args.distill_set else {}, cls=DistillConfig)
 
 
+def eval_rollout(exp, student, teacher, dcfg, envs: int, randomised: bool):
+    """(env, rollout) for evaluating a student and its teacher on `envs` scenes, with or without the
+    sensor model's randomisation (and then the latency too, if `dcfg.randomize_latency`)."""
+    from tactful_jax.agents import distill as ds
+    from tactful_jax.cli.learn import _env
+
+    env = _env(exp, {"randomize_sensor": randomised})
+    return env, ds.make_rollout(env, student, teacher, envs, randomised and dcfg.randomize_latency)
+
+
 def compare(exp, student, params, teacher, tstate, dcfg, seed: int = 7, parts: Path | None = None) -> list[dict]:
     """Student vs teacher success and Chamfer, with and without sensor randomisation (same scenes).
     With `parts`, each evaluation's row is kept there as it ends (`sensor_randomisation_<r>_<who>.json`)
@@ -30,7 +40,6 @@ def compare(exp, student, params, teacher, tstate, dcfg, seed: int = 7, parts: P
     import jax
 
     from tactful_jax.agents import distill as ds
-    from tactful_jax.cli.learn import _env
 
     rows = []
     for randomised in (False, True):
@@ -47,9 +56,7 @@ def compare(exp, student, params, teacher, tstate, dcfg, seed: int = 7, parts: P
                 res[who] = kept["row"]
                 continue
             if rollout is None:
-                env = _env(exp, {"randomize_sensor": randomised})
-                latency = randomised and dcfg.randomize_latency
-                rollout = ds.make_rollout(env, student, teacher, dcfg.eval_envs, latency)
+                env, rollout = eval_rollout(exp, student, teacher, dcfg, dcfg.eval_envs, randomised)
             steps = dcfg.eval_steps or env.config.horizon
             got = ds.evaluate(rollout, params, tstate, steps, jax.random.PRNGKey(seed), drive_teacher=who == "teacher")
             row = {"method": who, "sensor_randomisation": randomised, "steps": steps, **got}
