@@ -68,9 +68,11 @@ def main() -> None:
                  sensor_randomisation=sr, teacher_success_rate=r["teacher_success_rate"], batch=r["episodes"],
                  steps=r["steps"], **fields)  # fmt: skip
             continue
+        # an evaluation kept from an earlier call (compare's parts) names the code and device it ran on
+        measured = {k: r[k] for k in ("measured_commit", "measured_device") if k in r}
         for metric, unit in (("success_rate", "fraction"), ("chamfer_m", "m")):
             emit("distill_quality", metric, r[metric], unit, args.out, method=r["method"], sensor_randomisation=sr,
-                 batch=r["episodes"], steps=r["steps"], **fields)  # fmt: skip
+                 batch=r["episodes"], steps=r["steps"], **measured, **fields)  # fmt: skip
     emit("distill_quality", "imitation_mse", round(log[-1]["train_loss"], 5), "mse", args.out, method="student",
          **fields)  # fmt: skip
 

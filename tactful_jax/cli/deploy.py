@@ -22,6 +22,13 @@ def _distill_config(args):
     return load_config(args.distill_config, json.loads(args.distill_set) if args.distill_set else {}, cls=DistillConfig)
 
 
+def _device() -> str:
+    import jax
+
+    d = jax.devices()[0]
+    return f"{d.platform}:{d.device_kind}"
+
+
 def eval_rollout(exp, student, teacher, dcfg, envs: int, randomised: bool):
     """(env, rollout) for evaluating a student and its teacher on `envs` scenes, with or without the
     sensor model's randomisation (and then the latency too, if `dcfg.randomize_latency`)."""
@@ -36,10 +43,12 @@ def compare(exp, student, params, teacher, tstate, dcfg, seed: int = 7, parts: P
     """Student vs teacher success and Chamfer, with and without sensor randomisation (same scenes).
     With `parts`, each evaluation's row is kept there as it ends (`sensor_randomisation_<r>_<who>.json`)
     and reused by a later call for the same evaluation (eval_envs, eval_steps, seed) and,
-    for the student's, the same student (rounds), so a cut-off run evaluates only what is missing."""
+    for the student's, the same student (rounds), so a cut-off run evaluates only what is missing.
+    Each row names the code and device that measured it (`measured_commit`, `measured_device`)."""
     import jax
 
     from tactful_jax.agents import distill as ds
+    from tactful_jax.provenance import code_revision
 
     rows = []
     for randomised in (False, True):
@@ -59,7 +68,8 @@ def compare(exp, student, params, teacher, tstate, dcfg, seed: int = 7, parts: P
                 env, rollout = eval_rollout(exp, student, teacher, dcfg, dcfg.eval_envs, randomised)
             steps = dcfg.eval_steps or env.config.horizon
             got = ds.evaluate(rollout, params, tstate, steps, jax.random.PRNGKey(seed), drive_teacher=who == "teacher")
-            row = {"method": who, "sensor_randomisation": randomised, "steps": steps, **got}
+            row = {"method": who, "sensor_randomisation": randomised, "steps": steps, **got,
+                   "measured_commit": code_revision(), "measured_device": _device()}  # fmt: skip
             if part is not None:
                 part.parent.mkdir(parents=True, exist_ok=True)
                 part.write_text(json.dumps({"for": tag, "row": row}, indent=2))

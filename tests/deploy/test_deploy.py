@@ -555,6 +555,7 @@ def test_distill_cli_reuses_kept_evaluations_and_refuses_another_experiment(tmp_
     from tactful_jax import checkpoints
     from tactful_jax.cli import deploy, learn
     from tactful_jax.cli.main import main
+    from tactful_jax.provenance import code_revision
 
     dcfg = ds.DistillConfig(rounds=2, eval_envs=3, eval_steps=5)
     parts = tmp_path / "parts"
@@ -577,6 +578,13 @@ def test_distill_cli_reuses_kept_evaluations_and_refuses_another_experiment(tmp_
         # The same call again: every row is kept, nothing is evaluated, the rows are the same.
         evaluated.clear()
         assert deploy.compare(None, None, None, None, None, dcfg, parts=parts) == rows and evaluated == []
+        # Each evaluation names the code that ran it, kept with it: a part from an earlier commit says so.
+        assert {r["measured_commit"] for r in rows if "metric" not in r} == {code_revision()}
+        kept = json.loads((parts / "sensor_randomisation_false_teacher.json").read_text())
+        kept["row"]["measured_commit"] = "0123abc"
+        (parts / "sensor_randomisation_false_teacher.json").write_text(json.dumps(kept))
+        again = deploy.compare(None, None, None, None, None, dcfg, parts=parts)
+        assert [r.get("measured_commit") for r in again][:2] == ["0123abc", code_revision()] and evaluated == []
         # Another student (3 rounds): only the student is evaluated again; another evaluation
         # (eval_envs) evaluates both; a cut-off call keeps what ended before it.
         deploy.compare(None, None, None, None, None, dataclasses.replace(dcfg, rounds=3), parts=parts)
