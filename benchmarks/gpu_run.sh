@@ -50,7 +50,7 @@ for what in "$@"; do
         timeout ${TASK_S:-200} python3 benchmarks/task_speed.py --config paper --batch "${B[@]}" \
           --out "$OUT/task_speed.jsonl"; unset JAX_COMPILATION_CACHE_DIR ;;
     train) timeout ${TRAIN_S:-420} python3 benchmarks/train_speed.py --config experiment_paper --updates 3 \
-        --out "$OUT/train_speed.jsonl" ;;
+        ${TRAIN_ARGS:-} --out "$OUT/train_speed.jsonl" ;;
     pspeed) timeout ${PSPEED_S:-150} python3 benchmarks/perception_quality.py --weights default --skip quality identification \
         --batch 4096 --out "$OUT/perception_quality.jsonl" ;;
     heuristic) timeout ${HEURISTIC_S:-420} python3 benchmarks/task_quality.py --run heuristic --config experiment_paper --envs 768 \
