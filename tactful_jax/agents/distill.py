@@ -206,8 +206,12 @@ def apply(params: list[dict], x: jax.Array) -> jax.Array:
 
 def gru_cell(gru: dict, x: jax.Array, h: jax.Array) -> jax.Array:
     """JAX twin of `deploy.student.gru_cell`: [..., E], [..., H] -> [..., H]."""
+    return _gru_step(gru, x @ gru["gru_wi"] + gru["gru_bi"], h)
+
+
+def _gru_step(gru: dict, gi: jax.Array, h: jax.Array) -> jax.Array:
+    """The cell from its input's projection gi = x W_i + b_i [..., 3H] and the state [..., H]."""
     n_h = h.shape[-1]
-    gi = x @ gru["gru_wi"] + gru["gru_bi"]
     gh = h @ gru["gru_wh"] + gru["gru_bh"]
     r = jax.nn.sigmoid(gi[..., :n_h] + gh[..., :n_h])
     z = jax.nn.sigmoid(gi[..., n_h : 2 * n_h] + gh[..., n_h : 2 * n_h])
@@ -229,14 +233,22 @@ def act(params, x: jax.Array, h: jax.Array) -> tuple[jax.Array, jax.Array]:
 
 
 def apply_sequence(params, x: jax.Array, h0: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """A student over time: x [B, T, input] from state h0 [B, H] -> (actions [B, T, 12], final state)."""
+    """A student over time: x [B, T, input] from state h0 [B, H] -> (actions [B, T, 12], final state).
+    `act` step by step, with the layers that do not recur (the MLP, the GRU's input projection, the
+    output) applied to all steps at once: only the cell's recurrence is scanned."""
+    if not recurrent(params):
+        return apply(params, x), h0
+    e = x
+    for layer in params["layers"][:-1]:
+        e = jax.nn.relu(e @ layer["w"] + layer["b"])
+    gru, out = params["gru"], params["layers"][-1]
 
-    def body(h, xt):
-        a, h = act(params, xt, h)
-        return h, a
+    def body(h, gi):
+        h = _gru_step(gru, gi, h)
+        return h, h
 
-    h, a = jax.lax.scan(body, h0, jnp.swapaxes(x, 0, 1))
-    return jnp.swapaxes(a, 0, 1), h
+    h, hs = jax.lax.scan(body, h0, jnp.swapaxes(e @ gru["gru_wi"] + gru["gru_bi"], 0, 1))
+    return jnp.tanh(jnp.swapaxes(hs, 0, 1) @ out["w"] + out["b"]), h
 
 
 def cloud_features(student: Student, points: jax.Array, mask: jax.Array) -> jax.Array:

@@ -394,6 +394,12 @@ def test_recurrent_student_is_flax_s_gru_and_numpy_equals_jax_with_its_memory(en
 
     x = rng.normal(size=(7, 1, student.frame_size)).astype(np.float32)
     a_jax, h_jax = ds.apply_sequence(params, jnp.asarray(x.reshape(1, 7, -1)), jnp.zeros((1, n_h)))
+    h_step, a_step = jnp.zeros((1, n_h)), []  # the scan (its layers over all steps at once) is `act` step by step
+    for w in x:
+        a, h_step = ds.act(params, jnp.asarray(w), h_step)
+        a_step.append(a[0])
+    np.testing.assert_allclose(a_jax[0], np.stack(a_step), atol=1e-6)
+    np.testing.assert_allclose(h_jax, h_step, atol=1e-6)
     ds.export(tmp_path, env, student, params)
     loaded = nps.load_artefact(tmp_path)
     assert loaded.recurrent == n_h and json.loads((tmp_path / "student.json").read_text())["recurrent"] == n_h
