@@ -8,7 +8,7 @@ import time
 
 import jax
 
-from tactful_jax.provenance import code_revision
+from tactful_jax.provenance import code_revision, device_name
 
 _REVISION = code_revision(os.path.dirname(os.path.abspath(__file__)))
 """Read when the script starts: a commit made while a long benchmark runs is not the code it ran."""
@@ -18,11 +18,6 @@ def commit() -> str:
     """The measured code's git revision ("+dirty" when tracked files differ; TACTFUL_COMMIT overrides),
     as it was when the benchmark started."""
     return _REVISION
-
-
-def device_name() -> str:
-    d = jax.devices()[0]
-    return f"{d.platform}:{d.device_kind}"
 
 
 def emit(benchmark: str, metric: str, value: float, unit: str, out=None, **fields) -> dict:

@@ -23,3 +23,11 @@ def code_revision(cwd: str | Path | None = None) -> str:
         return head + ("+dirty" if changed else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
+
+
+def device_name() -> str:
+    """The device results are measured on, as JAX names it ("gpu:NVIDIA H200", "cpu:cpu")."""
+    import jax
+
+    d = jax.devices()[0]
+    return f"{d.platform}:{d.device_kind}"

@@ -22,13 +22,6 @@ def _distill_config(args):
     return load_config(args.distill_config, json.loads(args.distill_set) if args.distill_set else {}, cls=DistillConfig)
 
 
-def _device() -> str:
-    import jax
-
-    d = jax.devices()[0]
-    return f"{d.platform}:{d.device_kind}"
-
-
 def eval_rollout(exp, student, teacher, dcfg, envs: int, randomised: bool):
     """(env, rollout) for evaluating a student and its teacher on `envs` scenes, with or without the
     sensor model's randomisation (and then the latency too, if `dcfg.randomize_latency`)."""
@@ -48,7 +41,7 @@ def compare(exp, student, params, teacher, tstate, dcfg, seed: int = 7, parts: P
     import jax
 
     from tactful_jax.agents import distill as ds
-    from tactful_jax.provenance import code_revision
+    from tactful_jax.provenance import code_revision, device_name
 
     rows = []
     for randomised in (False, True):
@@ -69,7 +62,7 @@ def compare(exp, student, params, teacher, tstate, dcfg, seed: int = 7, parts: P
             steps = dcfg.eval_steps or env.config.horizon
             got = ds.evaluate(rollout, params, tstate, steps, jax.random.PRNGKey(seed), drive_teacher=who == "teacher")
             row = {"method": who, "sensor_randomisation": randomised, "steps": steps, **got,
-                   "measured_commit": code_revision(), "measured_device": _device()}  # fmt: skip
+                   "measured_commit": code_revision(), "measured_device": device_name()}  # fmt: skip
             if part is not None:
                 part.parent.mkdir(parents=True, exist_ok=True)
                 part.write_text(json.dumps({"for": tag, "row": row}, indent=2))
