@@ -43,6 +43,7 @@ def compare(exp, student, params, teacher, tstate, dcfg, seed: int = 7, parts: P
     from tactful_jax.agents import distill as ds
     from tactful_jax.provenance import code_revision, device_name
 
+    measured = {"measured_commit": code_revision(), "measured_device": device_name()}
     rows = []
     for randomised in (False, True):
         env = rollout = None
@@ -61,8 +62,7 @@ def compare(exp, student, params, teacher, tstate, dcfg, seed: int = 7, parts: P
                 env, rollout = eval_rollout(exp, student, teacher, dcfg, dcfg.eval_envs, randomised)
             steps = dcfg.eval_steps or env.config.horizon
             got = ds.evaluate(rollout, params, tstate, steps, jax.random.PRNGKey(seed), drive_teacher=who == "teacher")
-            row = {"method": who, "sensor_randomisation": randomised, "steps": steps, **got,
-                   "measured_commit": code_revision(), "measured_device": device_name()}  # fmt: skip
+            row = {"method": who, "sensor_randomisation": randomised, "steps": steps, **got, **measured}
             if part is not None:
                 part.parent.mkdir(parents=True, exist_ok=True)
                 part.write_text(json.dumps({"for": tag, "row": row}, indent=2))
