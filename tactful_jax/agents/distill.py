@@ -48,6 +48,7 @@ import optax
 
 from tactful_jax import checkpoints, sim
 from tactful_jax.agents.rollout import broadcast_batch, hold_finished
+from tactful_jax.config_utils import build_config
 from tactful_jax.deploy import student as np_student
 from tactful_jax.envs.bin_search import BinSearchEnv
 from tactful_jax.sim import hand as hand_lib
@@ -84,12 +85,22 @@ class StudentConfig:
     carrying the state from one piece to the next. 0: the feed-forward MLP."""
     sequence: int = 50
     """A recurrent student's backpropagation window (control steps; 50: 2.5 s at 20 Hz)."""
+    memory_targets: int = 0
+    """M > 0 (a recurrent student only): the GRU state also predicts the teacher's memory, M values
+    a step (`make_rollout`'s `teacher_memory`; the heuristic's: `heuristic.memory_features`),
+    through a linear head used in training only (never exported). Supervised at every step, the
+    state must hold what the teacher remembers, its probe timer included, so a fit in short pieces
+    need not find a 480-step count from the actions alone (benchmarks/recurrent_memory.py).
+    0: actions only."""
 
     def __post_init__(self):
         if self.frames < 1 or self.cloud_features < 1 or not self.hidden or min(self.hidden) < 1:
             raise ValueError(f"bad student config: frames, cloud_features and hidden sizes must be >= 1: {self}")
         if self.recurrent < 0 or self.sequence < 1:
             raise ValueError(f"bad student config: recurrent must be >= 0 and sequence >= 1: {self}")
+        if self.memory_targets < 0 or (self.memory_targets and not self.recurrent):
+            raise ValueError(f"bad student config: memory_targets must be >= 0, and > 0 only with a recurrent "
+                             f"student (the GRU state predicts them): {self}")  # fmt: skip
         if self.max_latency_steps < 0:
             raise ValueError(f"max_latency_steps must be >= 0, got {self.max_latency_steps}")
         if self.frame_offsets is not None:  # checked, and a JSON list made a tuple
@@ -117,6 +128,8 @@ class DistillConfig:
     epochs: int = 20
     batch_size: int = 256
     learning_rate: float = 1e-3
+    memory_weight: float = 1.0
+    """Weight of the teacher-memory MSE (`StudentConfig.memory_targets`) beside the actions' MSE."""
     randomize_latency: bool = True
     eval_envs: int = 16
     eval_steps: int | None = None
@@ -131,6 +144,8 @@ class DistillConfig:
             )
         if self.eval_steps is not None and self.eval_steps < 1:
             raise ValueError(f"bad distill config: eval_steps must be >= 1 or None (the horizon): {self.eval_steps}")
+        if self.memory_weight < 0:
+            raise ValueError(f"bad distill config: memory_weight must be >= 0, got {self.memory_weight}")
         if not 0 <= self.beta <= 1 or not 0 <= self.beta_decay <= 1:
             raise ValueError(f"beta and beta_decay must be in [0, 1], got {self.beta}, {self.beta_decay}")
 
@@ -167,7 +182,8 @@ def make_student(env: BinSearchEnv, config: StudentConfig = StudentConfig()) -> 
 
 def init_params(student: Student, key: jax.Array) -> list[dict] | dict:
     """The MLP's layers [{w, b}, ...]; a recurrent student's are {"layers": ..., "gru": {gru_wi,
-    gru_wh, gru_bi, gru_bh}} (`deploy.student.GRU_ARRAYS`), the last layer then reading the GRU."""
+    gru_wh, gru_bi, gru_bh}} (`deploy.student.GRU_ARRAYS`), the last layer then reading the GRU,
+    and with `memory_targets` M a "memory" head {w [H, M], b [M]} on the GRU state (training only)."""
     n_h = student.config.recurrent
     sizes = (student.input_size, *student.config.hidden)
     # ReLU layers, then the tanh output reading the last hidden layer (or the GRU's state)
@@ -188,7 +204,11 @@ def init_params(student: Student, key: jax.Array) -> list[dict] | dict:
         "gru_bi": jnp.zeros(3 * n_h),
         "gru_bh": jnp.zeros(3 * n_h),
     }
-    return {"layers": params, "gru": gru}
+    n_m = student.config.memory_targets
+    if not n_m:
+        return {"layers": params, "gru": gru}
+    head = {"w": jax.random.normal(jax.random.fold_in(k_h, 1), (n_h, n_m)) / np.sqrt(n_h), "b": jnp.zeros(n_m)}
+    return {"layers": params, "gru": gru, "memory": head}
 
 
 def recurrent(params) -> bool:
@@ -238,17 +258,24 @@ def apply_sequence(params, x: jax.Array, h0: jax.Array) -> tuple[jax.Array, jax.
     output) applied to all steps at once: only the cell's recurrence is scanned."""
     if not recurrent(params):
         return apply(params, x), h0
+    hs, h = _states(params, x, h0)
+    out = params["layers"][-1]
+    return jnp.tanh(hs @ out["w"] + out["b"]), h
+
+
+def _states(params, x: jax.Array, h0: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """A recurrent student's GRU states over time: x [B, T, input] -> (states [B, T, H], final state)."""
     e = x
     for layer in params["layers"][:-1]:
         e = jax.nn.relu(e @ layer["w"] + layer["b"])
-    gru, out = params["gru"], params["layers"][-1]
+    gru = params["gru"]
 
     def body(h, gi):
         h = _gru_step(gru, gi, h)
         return h, h
 
     h, hs = jax.lax.scan(body, h0, jnp.swapaxes(e @ gru["gru_wi"] + gru["gru_bi"], 0, 1))
-    return jnp.tanh(jnp.swapaxes(hs, 0, 1) @ out["w"] + out["b"]), h
+    return jnp.swapaxes(hs, 0, 1), h
 
 
 def cloud_features(student: Student, points: jax.Array, mask: jax.Array) -> jax.Array:
@@ -286,14 +313,16 @@ class Rollout(NamedTuple):
     frame_size: int  # an input is `frames` frames of this size, oldest first
 
 
-def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, latency: bool) -> Rollout:
+def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, latency: bool,
+                 teacher_memory: Callable | None = None) -> Rollout:  # fmt: skip
     """The jitted DAgger rollout over `num_envs` scenes (each runs one episode, then holds).
 
     carry: (env state, teacher state, frames [B, max offset + 1 + L, D] newest last, delay [B],
     teacher_drives [B], finished [B], the student's state [B, H] (H = 0 for a feed-forward one)).
     `step` returns (carry, record) with what the student saw, the teacher's label and whether the
     scene was still running. The student acts (and so updates its state) in every scene, also
-    where the teacher drives.
+    where the teacher drives. With `teacher_memory` (teacher state -> [M]), a label is the
+    teacher's action then its memory after the step ([12 + M]: `StudentConfig.memory_targets`).
     """
     sim.check_batch(env.scene, num_envs)
     lag = student.config.max_latency_steps
@@ -325,7 +354,10 @@ def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, la
         nxt = hold_finished(finished, nxt, state)
         f = jax.vmap(lambda s: hardware_frame(student, s))(nxt)
         ring = jnp.concatenate([ring[:, 1:], f[:, None]], axis=1)
-        record = {"x": x, "label": jnp.clip(a_teacher, -1.0, 1.0), "active": ~finished}
+        label = jnp.clip(a_teacher, -1.0, 1.0)
+        if teacher_memory is not None:
+            label = jnp.concatenate([label, jax.vmap(teacher_memory)(tstate)], axis=-1)
+        record = {"x": x, "label": label, "active": ~finished}
         return (nxt, tstate, ring, delay, drive, finished | (nxt.done > 0), memory), record
 
     return Rollout(jax.jit(init), step, student.frame_size)
@@ -402,11 +434,24 @@ def _check_samples(x: np.ndarray, y: np.ndarray, step: int, frame_size: int, act
         )
 
 
-def _sequence_loss(params, x, y, m, h0):
-    """Masked MSE of a recurrent student over sequences from state h0; (loss, final state)."""
-    a, h = apply_sequence(params, x, h0)
-    err = jnp.mean((a - y) ** 2, -1)
-    return jnp.sum(jnp.where(m, err, 0.0)) / jnp.maximum(jnp.sum(m), 1), h
+def _sequence_losses(params, x, y, m, h0):
+    """Masked MSEs of a recurrent student over sequences from state h0: (actions' MSE, the
+    teacher-memory head's MSE (0 without one), final state). y: [B, T, 12 (+ M)]."""
+    hs, h = _states(params, x, h0)
+    out = params["layers"][-1]
+    n = jnp.maximum(jnp.sum(m), 1)
+    masked_mean = lambda err: jnp.sum(jnp.where(m, jnp.mean(err, -1), 0.0)) / n  # noqa: E731
+    loss = masked_mean((jnp.tanh(hs @ out["w"] + out["b"]) - y[..., :12]) ** 2)
+    if "memory" not in params:
+        return loss, jnp.zeros(()), h
+    head = params["memory"]
+    return loss, masked_mean((hs @ head["w"] + head["b"] - y[..., 12:]) ** 2), h
+
+
+def _sequence_loss(params, x, y, m, h0, memory_weight: float = 1.0):
+    """The fitted loss: actions' MSE + memory_weight x the memory head's; (loss, final state)."""
+    loss, memory, h = _sequence_losses(params, x, y, m, h0)
+    return loss + memory_weight * memory, h
 
 
 def _fit_sequences(params, x, y, m, config: DistillConfig, key: jax.Array):
@@ -426,7 +471,7 @@ def _fit_sequences(params, x, y, m, config: DistillConfig, key: jax.Array):
 
     @jax.jit
     def update(params, opt_state, xb, yb, mb, h):
-        (loss, h), g = jax.value_and_grad(_sequence_loss, has_aux=True)(params, xb, yb, mb, h)
+        (loss, h), g = jax.value_and_grad(_sequence_loss, has_aux=True)(params, xb, yb, mb, h, config.memory_weight)
         updates, opt_state = opt.update(g, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, loss, jax.lax.stop_gradient(h)
 
@@ -458,10 +503,15 @@ def fit(params, x: np.ndarray, y: np.ndarray, config: DistillConfig, key: jax.Ar
     """Refit the student on (x, y) for `epochs`; returns (params, final mean loss). A recurrent
     student's samples are episodes with their `mask` (`run_round`), fitted by `_fit_sequences`."""
     if recurrent(params):
-        if mask is None or x.ndim != 3 or mask.shape != x.shape[:2] or y.shape != (*x.shape[:2], 12):
+        n_y = 12 + config.student.memory_targets
+        if mask is None or x.ndim != 3 or mask.shape != x.shape[:2] or y.shape != (*x.shape[:2], n_y):
             got = f"{list(x.shape)}, {list(y.shape)}, {None if mask is None else list(mask.shape)}"
-            raise ValueError(f"a recurrent student fits episodes: inputs [S, T, input], labels [S, T, 12] and mask "
-                             f"[S, T], got {got}")  # fmt: skip
+            raise ValueError(f"a recurrent student fits episodes: inputs [S, T, input], labels [S, T, {n_y}] "
+                             f"(12 actions + {config.student.memory_targets} memory targets) and mask [S, T], "
+                             f"got {got}")  # fmt: skip
+        if ("memory" in params) != bool(config.student.memory_targets):
+            raise ValueError(f"the student's parameters {'have' if 'memory' in params else 'lack'} a memory head, "
+                             f"its config asks for memory_targets={config.student.memory_targets}")  # fmt: skip
         return _fit_sequences(params, x, y, mask, config, key)
     opt = optax.adam(config.learning_rate)
     opt_state = opt.init(params)
@@ -488,13 +538,24 @@ def fit(params, x: np.ndarray, y: np.ndarray, config: DistillConfig, key: jax.Ar
 
 
 def imitation_loss(params, x, y, mask=None) -> float:
-    """Mean squared error on (x, y); a recurrent student's on its episodes from the zero state."""
+    """Mean squared error of the actions on (x, y); a recurrent student's on its episodes from the
+    zero state (labels beyond the 12 actions are memory targets: `memory_loss`)."""
     if recurrent(params):
-        n_h = params["gru"]["gru_wh"].shape[0]
-        loss, _ = jax.jit(_sequence_loss)(params, jnp.asarray(x), jnp.asarray(y), jnp.asarray(mask),
-                                          jnp.zeros((len(x), n_h)))  # fmt: skip
-        return float(loss)
+        return _recurrent_losses(params, x, y, mask)[0]
     return float(jnp.mean((apply(params, jnp.asarray(x)) - jnp.asarray(y)) ** 2))
+
+
+def memory_loss(params, x, y, mask) -> float | None:
+    """The memory head's MSE on the teacher-memory targets (y[..., 12:]) of episodes from the zero
+    state; None for a student without one."""
+    return _recurrent_losses(params, x, y, mask)[1] if recurrent(params) and "memory" in params else None
+
+
+def _recurrent_losses(params, x, y, mask) -> tuple[float, float]:
+    n_h = params["gru"]["gru_wh"].shape[0]
+    loss, memory, _ = jax.jit(_sequence_losses)(params, jnp.asarray(x), jnp.asarray(y), jnp.asarray(mask),
+                                                jnp.zeros((len(x), n_h)))  # fmt: skip
+    return float(loss), float(memory)
 
 
 RESUME_FREE = ("rounds", "eval_envs", "eval_steps")
@@ -509,7 +570,8 @@ def _resume(run_dir: Path, config: DistillConfig, params):
     done = checkpoints.latest_step(run_dir / "checkpoint")
     if done is None:
         return 0, params, [], [], [], []
-    saved = checkpoints.read_config(run_dir / "checkpoint")
+    # the saved config with today's defaults for fields added since it was written
+    saved = checkpoints.config_to_dict(build_config(DistillConfig, checkpoints.read_config(run_dir / "checkpoint")))
     want = checkpoints.config_to_dict(config)
     diff = sorted(k for k in set(saved) | set(want) if k not in RESUME_FREE and saved.get(k) != want.get(k))
     if diff:
@@ -553,9 +615,11 @@ def _save_round(run_dir: Path, config: DistillConfig, r: int, params, x, y, m, h
 
 
 def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = DistillConfig(), log=print,
-            run_dir=None):  # fmt: skip
+            run_dir=None, teacher_memory: Callable | None = None):  # fmt: skip
     """DAgger. Returns (student, params, history: one dict per round). With `run_dir`, each round
-    is saved there and a folder holding saved rounds is resumed (module docstring)."""
+    is saved there and a folder holding saved rounds is resumed (module docstring).
+    `teacher_memory` (teacher state -> [M]) gives a student with `memory_targets` M its targets."""
+    _check_teacher_memory(config.student, teacher_memory, teacher_state)
     student = make_student(env, config.student)
     key = jax.random.PRNGKey(config.seed)
     key, k_init = jax.random.split(key)
@@ -566,7 +630,8 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
         start, params, xs, ys, ms, history = _resume(run_dir, config, params)
         if start:
             log({"resumed_after_round": start - 1, "samples": history[-1]["samples"]})
-    rollout = make_rollout(env, student, teacher, config.envs, config.randomize_latency)
+    rollout = make_rollout(env, student, teacher, config.envs, config.randomize_latency,
+                           teacher_memory if config.student.memory_targets else None)  # fmt: skip
     for r in range(config.rounds):
         key, k_roll, k_fit = jax.random.split(key, 3)
         if r < start:  # the keys of a saved round are drawn again, so a resumed run matches
@@ -576,6 +641,7 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
         x, y, mask, metrics = run_round(rollout, params, teacher_state, beta, config.steps, k_roll,
                                         record_every=config.record_every)  # fmt: skip
         loss_before = imitation_loss(params, x, y, mask)  # on the states this student (mix) visited
+        memory_before = memory_loss(params, x, y, mask)
         xs.append(x)
         ys.append(y)
         ms.append(mask)
@@ -589,11 +655,27 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
                "success_teacher_driven": float(won[drove].mean()) if drove.any() else None,
                "success_student_driven": float(won[~drove].mean()) if (~drove).any() else None,
                "seconds": time.perf_counter() - t0}  # fmt: skip
+        if memory_before is not None:
+            row["memory_loss_before"] = memory_before
         history.append(row)
         if run_dir is not None:
             _save_round(run_dir, config, r, params, x, y, mask, history)
         log(row)
     return student, params, history
+
+
+def _check_teacher_memory(config: StudentConfig, teacher_memory, teacher_state) -> None:
+    """A student with memory_targets needs a teacher memory of that many values a step."""
+    if not config.memory_targets:
+        return
+    if teacher_memory is None:
+        raise ValueError(f"the student predicts {config.memory_targets} teacher-memory targets (memory_targets) but "
+                         "the teacher has no memory to give (teacher_memory; the heuristic's is "
+                         "heuristic.memory_features): set memory_targets 0")  # fmt: skip
+    shape = jax.eval_shape(teacher_memory, teacher_state).shape
+    if shape != (config.memory_targets,):
+        raise ValueError(f"the teacher's memory has shape {list(shape)}, the student's memory_targets is "
+                         f"{config.memory_targets}")  # fmt: skip
 
 
 def evaluate(rollout: Rollout, params, teacher_state, steps: int, key, drive_teacher: bool) -> dict:
@@ -655,5 +737,5 @@ def export(path, env: BinSearchEnv, student: Student, params, provenance: dict |
 
 
 __all__ = ["DistillConfig", "Rollout", "Student", "StudentConfig", "act", "apply", "apply_sequence",
-           "cloud_features", "distill", "evaluate", "export", "gru_cell", "hardware_frame", "init_params",
-           "make_student", "run_round"]  # fmt: skip
+           "cloud_features", "distill", "evaluate", "export", "gru_cell", "hardware_frame", "imitation_loss",
+           "init_params", "make_student", "memory_loss", "run_round"]  # fmt: skip
