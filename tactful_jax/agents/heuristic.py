@@ -379,6 +379,41 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     return jnp.clip(action, -1.0, 1.0), new
 
 
+MEMORY_FEATURES = 16
+"""Values of `memory_features`."""
+
+
+def memory_features(config: HeuristicConfig, state: HeuristicState) -> jax.Array:
+    """What the heuristic remembers, as MEMORY_FEATURES values in about [-1, 1], for a student
+    that learns to hold it (`distill.StudentConfig.memory_targets`): exploring (0/1); the
+    exploration's progress (timer / explore_steps, at most 1: with max_objects the last one never
+    ends); sin and cos of the phase within the probe; the probe's parity (full or partial grasp);
+    sin and cos of the probe's place on the ring; the ring cycle's two bits (half-probe turn, 0.6
+    radius); the ring's centre x, y and the sweep's waypoint x, y, z (workspace box to [-1, 1]);
+    the fractions of explored slots used and of explorations started (out of max_explored)."""
+    per_probe = max(config.explore_steps // config.probes, 1)
+    t = state.timer
+    probe, cycle = (t // per_probe) % config.probes, t // (per_probe * config.probes)
+    frac = (t % per_probe) / per_probe
+    ang = 2 * jnp.pi * probe / config.probes
+    lo, hi = jnp.asarray(config.workspace_lower), jnp.asarray(config.workspace_upper)
+    box = lambda p, d: 2 * (p - lo[:d]) / (hi[:d] - lo[:d]) - 1  # noqa: E731
+    waypoints = jnp.asarray(raster(config))
+    n = float(config.max_explored)
+    return jnp.concatenate([
+        jnp.stack([
+            (state.phase == EXPLORE).astype(jnp.float32),
+            jnp.minimum(t / config.explore_steps, 1.0),
+            jnp.sin(2 * jnp.pi * frac), jnp.cos(2 * jnp.pi * frac),
+            (probe % 2).astype(jnp.float32), jnp.sin(ang), jnp.cos(ang),
+            (cycle % 2).astype(jnp.float32), ((cycle // 2) % 2).astype(jnp.float32),
+        ]),
+        box(state.centre, 2),
+        box(waypoints[state.waypoint % waypoints.shape[0]], 3),
+        jnp.stack([jnp.sum(state.explored_mask) / n, jnp.minimum(state.objects, n) / n]),
+    ]).astype(jnp.float32)  # fmt: skip
+
+
 def make_heuristic(env) -> HeuristicConfig:
     """The heuristic's static config for a `BinSearchEnv` (workspace box, history, step size).
 

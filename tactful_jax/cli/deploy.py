@@ -78,7 +78,7 @@ def compare(exp, student, params, teacher, tstate, dcfg, seed: int = 7, parts: P
 def cmd_distill(args) -> int:
     from tactful_jax import checkpoints
     from tactful_jax.agents import distill as ds
-    from tactful_jax.cli.learn import load_policy
+    from tactful_jax.cli.learn import HEURISTIC, heuristic_memory, load_policy
 
     out = Path(args.out)
     exp, env, teacher, tstate, kind = load_policy(args.teacher, args)
@@ -103,7 +103,8 @@ def cmd_distill(args) -> int:
             log.flush()
         print(json.dumps(row), flush=True)
 
-    student, params, history = ds.distill(env, teacher, tstate, dcfg, log=record, run_dir=out)
+    memory = heuristic_memory(env) if kind == HEURISTIC and dcfg.student.memory_targets else None
+    student, params, history = ds.distill(env, teacher, tstate, dcfg, log=record, run_dir=out, teacher_memory=memory)
     log.close()
     # the saved rounds are the record: a call cut off between saving a round and logging it left a gap
     (out / "distill_metrics.jsonl").write_text("".join(json.dumps(row) + "\n" for row in history))

@@ -55,6 +55,15 @@ def _heuristic_policy(env):
     return (lambda s, obs, key: heuristic.act(hcfg, s, obs)), heuristic.init_state(hcfg)
 
 
+def heuristic_memory(env):
+    """The heuristic's memory as a student's targets: state -> [heuristic.MEMORY_FEATURES]."""
+    from functools import partial
+
+    from tactful_jax.agents import heuristic
+
+    return partial(heuristic.memory_features, heuristic.make_heuristic(env))
+
+
 def cmd_collect_demos(args) -> int:
     import jax
 
