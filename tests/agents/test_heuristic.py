@@ -105,6 +105,29 @@ def test_sweep_heads_for_the_waypoint_then_explores_a_contact_then_resumes():
     assert int(s3.phase) == h.EXPLORE
 
 
+def test_memory_features_are_what_the_heuristic_remembers():
+    """Hand-derived: a fresh sweep, then a probe half-way through the first ring, then a quarter
+    into probe 1 of the fourth ring (past explore_steps, as the never-ending last exploration)."""
+    wp = h.raster(CFG)
+    lo, hi = np.array(LO), np.array(HI)
+    box = lambda p: 2 * (np.asarray(p) - lo[: len(p)]) / (hi - lo)[: len(p)] - 1  # noqa: E731
+    s0 = h.init_state(CFG)
+    want = [0, 0, 0, 1, 0, 0, 1, 0, 0, *box([0.0, 0.0]), *box(wp[0]), 0, 0]
+    np.testing.assert_allclose(h.memory_features(CFG, s0), want, atol=1e-6)
+    per = CFG.explore_steps // CFG.probes  # 20 steps a probe
+    s1 = s0.replace(phase=jnp.int32(h.EXPLORE), timer=jnp.int32(2 * per + per // 2), centre=jnp.asarray([0.7, 0.3]),
+                    waypoint=jnp.int32(len(wp) + 3), explored_mask=jnp.asarray([True, False, False, False]),
+                    objects=jnp.int32(2))  # fmt: skip
+    a = 2 * np.pi * 2 / CFG.probes  # probe 2
+    want = [1, 50 / 120, 0, -1, 0, np.sin(a), np.cos(a), 0, 0, 0, 1, *box(wp[3]), 0.25, 0.5]
+    np.testing.assert_allclose(h.memory_features(CFG, s1), want, atol=1e-6)
+    s2 = s1.replace(timer=jnp.int32(per * (3 * CFG.probes + 1) + per // 4), objects=jnp.int32(7))
+    a = 2 * np.pi / CFG.probes  # probe 1 (a partial grasp), cycle 3: turned by half a probe, at 0.6 of the radius
+    want = [1, 1, 1, 0, 1, np.sin(a), np.cos(a), 1, 1, 0, 1, *box(wp[3]), 0.25, 1]
+    np.testing.assert_allclose(h.memory_features(CFG, s2), want, atol=1e-6)
+    assert h.memory_features(CFG, s2).shape == (h.MEMORY_FEATURES,)
+
+
 def test_heuristic_reads_only_the_policy_observation():
     """Perturbing everything the heuristic must not see (privileged pose, object poses) is moot by
     construction: `act` takes the policy observation alone; the same observation gives the same

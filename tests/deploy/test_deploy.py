@@ -411,6 +411,21 @@ def test_recurrent_student_is_flax_s_gru_and_numpy_equals_jax_with_its_memory(en
     np.testing.assert_allclose(loaded.act(x[0], loaded.new_memory()), got[0], atol=1e-6)
     with pytest.raises(ValueError, match=r"needs its memory of \[6\]"):
         loaded.act(x[0])
+    # the fitted losses on 5 of the 7 steps: the actions' MSE, and a memory head's (training only)
+    # on the NumPy student's states
+    head = {"w": rng.normal(size=(n_h, 3)).astype(np.float32), "b": rng.normal(size=3).astype(np.float32)}
+    y = rng.uniform(-1, 1, (1, 7, 15)).astype(np.float32)
+    m = np.arange(7)[None] < 5
+    memory, hs = loaded.new_memory(), []
+    for w in x:
+        loaded.act(w, memory)
+        hs.append(np.asarray(memory.h).reshape(-1))
+    want_a = np.mean((got - y[0, :, :12]) ** 2, -1)[:5].mean()
+    want_m = np.mean((np.stack(hs) @ head["w"] + head["b"] - y[0, :, 12:]) ** 2, -1)[:5].mean()
+    with_head = dict(params, memory={k: jnp.asarray(v) for k, v in head.items()})
+    assert ds.imitation_loss(with_head, x.reshape(1, 7, -1), y, m) == pytest.approx(want_a, rel=1e-4)
+    assert ds.memory_loss(with_head, x.reshape(1, 7, -1), y, m) == pytest.approx(want_m, rel=1e-4)
+    assert ds.memory_loss(params, x.reshape(1, 7, -1), y, m) is None
     arrays = dict(np.load(tmp_path / "student.npz"))
     np.savez(tmp_path / "student.npz", **dict(arrays, gru_wh=arrays["gru_wh"][:, :-1]))
     with pytest.raises(nps.ArtefactError, match=r"gru_wh \[6, 17\] \(expected \[6, 18\]\)"):
@@ -458,22 +473,38 @@ def test_recurrent_fit_learns_what_no_window_shows(env):
 
 def test_a_recurrent_dagger_keeps_whole_episodes_resumes_exactly_and_drives_the_robot(env, tmp_path):
     """DAgger with the GRU student: a round keeps the whole episodes of every 2nd scene with their
-    masks, the state carried through them; the run with its newest student removed (as if cut off
-    after round 0) resumes to the same student; the exported artefact drives the hardware loop
-    against the simulated robot with its memory."""
+    masks, the state carried through them, and the teacher's memory after each step as the memory
+    head's targets (here a counter beside the heuristic's: its step count / 10); the run with its
+    newest student removed (as if cut off after round 0) resumes to the same student, also from a
+    config written before a field with its default existed; the exported artefact (no memory head)
+    drives the hardware loop against the simulated robot with its memory."""
     import shutil
 
     hcfg = heuristic.make_heuristic(env)
-    teacher = lambda s, obs, key: heuristic.act(hcfg, s, obs)  # noqa: E731
-    cfg = dataclasses.replace(ds.DistillConfig(student=RECURRENT), rounds=2, envs=4, steps=10, record_every=2,
-                              epochs=15, batch_size=8, eval_envs=4)  # fmt: skip
-    run = lambda: ds.distill(env, teacher, heuristic.init_state(hcfg), cfg, lambda r: None, tmp_path)  # noqa: E731
+
+    def teacher(s, obs, key):
+        a, hs = heuristic.act(hcfg, s[0], obs)
+        return a, (hs, s[1] + 1)
+
+    count = lambda s: jnp.stack([s[1] / 10.0])  # noqa: E731
+    tstate = (heuristic.init_state(hcfg), jnp.int32(0))
+    cfg = dataclasses.replace(ds.DistillConfig(student=dataclasses.replace(RECURRENT, memory_targets=1)), rounds=2,
+                              envs=4, steps=10, record_every=2, epochs=15, batch_size=8, eval_envs=4)  # fmt: skip
+    with pytest.raises(ValueError, match="the teacher has no memory to give"):
+        ds.distill(env, teacher, tstate, cfg, lambda r: None, tmp_path)
+    with pytest.raises(ValueError, match=r"the teacher's memory has shape \[2\], the student's memory_targets is 1"):
+        ds.distill(env, teacher, tstate, cfg, lambda r: None, tmp_path, lambda s: jnp.zeros(2))
+    run = lambda: ds.distill(env, teacher, tstate, cfg, lambda r: None, tmp_path, count)  # noqa: E731
     student, trained, history = run()
     assert [h["samples"] for h in history] == [20, 40]  # scenes 0 and 2, 10 steps each (none ends), a round
     assert history[-1]["train_loss"] < 0.5 * history[0]["loss_before"]  # it learns the teacher's actions
     with np.load(tmp_path / "rounds" / "001.npz") as z:
-        x, m = z["x"], z["m"]
+        x, y, m = z["x"], z["y"], z["m"]
     assert x.shape == (2, 10, student.input_size) and m.dtype == bool and m.all()
+    assert y.shape == (2, 10, 13)
+    np.testing.assert_allclose(y[..., 12], np.broadcast_to(np.arange(1, 11) / 10, (2, 10)), atol=1e-6)
+    # the head learnt the count (its MSE from the fresh student's ~0.3, a constant's 0.0825)
+    assert ds.memory_loss(trained, x, y, m) < 0.5 * history[0]["memory_loss_before"]
     # its state matters: the last step's action after the episode is not the one from a fresh state
     n_h = RECURRENT.recurrent
     a_seq, _ = ds.apply_sequence(trained, jnp.asarray(x), jnp.zeros((2, n_h)))
@@ -481,8 +512,11 @@ def test_a_recurrent_dagger_keeps_whole_episodes_resumes_exactly_and_drives_the_
     assert np.abs(np.asarray(a_seq[:, -1]) - np.asarray(a_fresh)).max() > 1e-3
 
     shutil.rmtree(tmp_path / "checkpoint" / "checkpoints" / "2")  # the student after round 1
+    saved = json.loads((tmp_path / "checkpoint" / "config.json").read_text())
+    del saved["memory_weight"]  # as written before the field existed (its default: the run's)
+    (tmp_path / "checkpoint" / "config.json").write_text(json.dumps(saved))
     notes = []
-    _, resumed, again = ds.distill(env, teacher, heuristic.init_state(hcfg), cfg, notes.append, tmp_path)
+    _, resumed, again = ds.distill(env, teacher, tstate, cfg, notes.append, tmp_path, count)
     assert notes[0] == {"resumed_after_round": 0, "samples": 20} and again == [
         dict(h, seconds=a["seconds"]) for h, a in zip(history, again, strict=True)]  # fmt: skip
     for a, b in zip(jax.tree.leaves(resumed), jax.tree.leaves(trained), strict=True):
@@ -491,6 +525,8 @@ def test_a_recurrent_dagger_keeps_whole_episodes_resumes_exactly_and_drives_the_
     path = ds.export(tmp_path / "artefact", env, student, trained)
     robot, loop, s = _loop(env, path)
     assert s.recurrent == n_h and loop.memory is not None
+    a, _ = ds.act(trained, jnp.asarray(x[0, 0]), jnp.zeros(n_h))
+    np.testing.assert_allclose(s.act(x[0, :1].reshape(1, -1), s.new_memory()), a, atol=2e-5)
     before = loop.memory.h.copy()
     report = loop.run(max_ticks=5, done=lambda: robot.done)
     assert report.ticks == 5 and report.stopped is None and not np.array_equal(loop.memory.h, before)
