@@ -585,10 +585,13 @@ def test_onnx_runtime_equals_the_numpy_student_and_the_cli_exports_it(env, tmp_p
     np.testing.assert_allclose(a[0], loaded.act(window, loaded.new_memory()), atol=1e-5)
 
 
-@pytest.mark.parametrize("bad", [{"rounds": 0}, {"eval_steps": 0}, {"beta": 1.5}, {"record_every": 0}])
+@pytest.mark.parametrize("bad", [{"rounds": 0}, {"eval_steps": 0}, {"beta": 1.5}, {"record_every": 0},
+                                 {"memory_weight": -1.0}])  # fmt: skip
 def test_bad_distill_configs_are_refused(bad):
     with pytest.raises(ValueError, match=next(iter(bad))):
         ds.DistillConfig(**bad)
+    with pytest.raises(ValueError, match="memory_targets must be >= 0, and > 0 only with a recurrent student"):
+        ds.StudentConfig(memory_targets=4)  # a feed-forward student has no state to hold them
 
 
 def test_distill_cli_reuses_kept_evaluations_and_refuses_another_experiment(tmp_path, capsys, monkeypatch):
