@@ -20,10 +20,11 @@ A recurrent student (`StudentConfig.recurrent`: a GRU before the output) carries
 the rollout; its rounds keep whole episodes of some scenes, and `fit` runs truncated
 backpropagation through time over them (`_fit_sequences`).
 
-With a run folder, every round leaves the student (orbax, `checkpoint/` at step = rounds done)
-and its samples (`rounds/<r>.npz`) there, and `distill` on a folder that holds them resumes after
-the last saved round, with the result of a run that never stopped (a GPU call cut off at its
-time limit loses at most one round). `history.json` holds the rounds' log: once every round is
+With a run folder, every round leaves its samples (`rounds/<r>.npz`, as soon as its rollout ends)
+and then the student (orbax, `checkpoint/` at step = rounds done) there, and `distill` on a folder
+that holds them resumes after the last saved round (from the samples of a round cut off in its
+fit), with the result of a run that never stopped (a GPU call cut off at its time limit loses at
+most the rollout or the fit under way). `history.json` holds the rounds' log: once every round is
 done, `checkpoint/` and it are all a folder needs to be evaluated and exported (the round samples,
 ~0.7 GB a round, only serve further rounds), so a finished run moves between machines small.
 
@@ -572,8 +573,7 @@ def _resume(run_dir: Path, config: DistillConfig, params):
         return 0, params, [], [], [], []
     # the saved config with today's defaults for fields added since it was written
     saved = checkpoints.config_to_dict(build_config(DistillConfig, checkpoints.read_config(run_dir / "checkpoint")))
-    want = checkpoints.config_to_dict(config)
-    diff = sorted(k for k in set(saved) | set(want) if k not in RESUME_FREE and saved.get(k) != want.get(k))
+    diff = _config_diff(saved, config)
     if diff:
         raise ValueError(f"{run_dir} holds a distillation with another config ({', '.join(diff)} differ); "
                          "use another --out or the same config")  # fmt: skip
@@ -581,33 +581,68 @@ def _resume(run_dir: Path, config: DistillConfig, params):
         raise ValueError(f"{run_dir} holds {done} DAgger rounds, more than the {config.rounds} asked for")
     _, state = checkpoints.restore_latest(run_dir / "checkpoint", {"params": params})
     log = run_dir / "history.json"
-    if done == config.rounds and log.is_file():  # nothing left to train: the samples are not needed
-        history = json.loads(log.read_text())
-        if len(history) < done:  # more is a round logged, then cut off before its student was saved
-            raise ValueError(f"{log} logs {len(history)} rounds, its checkpoint {done}")
-        return done, state["params"], [], [], [], history[:done]
+    history = json.loads(log.read_text()) if log.is_file() else []
+    if len(history) < done:  # more is a round logged, then cut off before its student was saved
+        raise ValueError(f"{log} logs {len(history)} rounds, its checkpoint {done}")
+    history = history[:done]
+    if done == config.rounds:  # nothing left to train: the samples are not needed
+        return done, state["params"], [], [], [], history
     files = [run_dir / "rounds" / f"{r:03d}.npz" for r in range(done)]
     missing = [f.name for f in files if not f.is_file()]
     if missing:
-        why = " (further rounds train on them)" if done < config.rounds else ""
-        raise ValueError(f"{run_dir} has a checkpoint after round {done} but lacks rounds/{', '.join(missing)}{why}")
-    xs, ys, ms, history = [], [], [], []
+        raise ValueError(f"{run_dir} has a checkpoint after round {done} but lacks rounds/{', '.join(missing)} "
+                         "(further rounds train on them)")  # fmt: skip
+    xs, ys, ms = [], [], []
     for f in files:
         with np.load(f) as z:
             xs.append(z["x"])
             ys.append(z["y"])
             ms.append(z["m"] if "m" in z.files else None)
-            history.append(json.loads(str(z["row"])))
     return done, state["params"], xs, ys, ms, history
 
 
-def _save_round(run_dir: Path, config: DistillConfig, r: int, params, x, y, m, history: list[dict]) -> None:
-    """Round r's samples (written whole, then renamed), the rounds' log, then the student after it."""
+def _resume_key(config: DistillConfig) -> dict:
+    """The config a resumed run must share with its folder (all but RESUME_FREE)."""
+    return {k: v for k, v in checkpoints.config_to_dict(config).items() if k not in RESUME_FREE}
+
+
+def _config_diff(saved: dict, config: DistillConfig) -> list[str]:
+    """The fields (beyond RESUME_FREE) in which a saved config dict differs from `config`."""
+    want = _resume_key(config)
+    return sorted(k for k in set(saved) | set(want) if k not in RESUME_FREE and saved.get(k) != want.get(k))
+
+
+def _save_samples(run_dir: Path, config: DistillConfig, r: int, x, y, m, metrics: dict) -> None:
+    """Round r's samples and the rollout's success and drivers (written whole, then renamed), before
+    its fit: a call cut off in the fit leaves them for the next (`_pending_samples`)."""
     folder = run_dir / "rounds"
     folder.mkdir(parents=True, exist_ok=True)
     tmp = folder / f"{r:03d}.tmp.npz"
-    np.savez(tmp, x=x, y=y, row=json.dumps(history[-1]), **({} if m is None else {"m": m}))
+    np.savez(tmp, x=x, y=y, success=metrics["success"], teacher_drove=metrics["teacher_drove"],
+             config=json.dumps(_resume_key(config)), **({} if m is None else {"m": m}))  # fmt: skip
     tmp.replace(folder / f"{r:03d}.npz")
+
+
+def _pending_samples(run_dir: Path, config: DistillConfig, r: int):
+    """(x, y, mask, metrics) of round r's rollout if a call was cut off after it (in its fit), else
+    None. Samples of another config are refused; a file without its config (written after its fit
+    by code before this) is rolled out again and overwritten."""
+    f = run_dir / "rounds" / f"{r:03d}.npz"
+    if not f.is_file():
+        return None
+    with np.load(f) as z:
+        if "config" not in z.files:
+            return None
+        diff = _config_diff(json.loads(str(z["config"])), config)
+        if diff:
+            raise ValueError(f"{f} holds samples of another distill config ({', '.join(diff)} differ); use another "
+                             "--out or the same config")  # fmt: skip
+        metrics = {"success": z["success"], "teacher_drove": z["teacher_drove"]}
+        return z["x"], z["y"], z["m"] if "m" in z.files else None, metrics
+
+
+def _save_round(run_dir: Path, config: DistillConfig, r: int, params, history: list[dict]) -> None:
+    """After round r's fit: the rounds' log, then the student (its samples are saved before the fit)."""
     log = run_dir / "history.tmp.json"
     log.write_text(json.dumps(history, indent=1))
     log.replace(run_dir / "history.json")
@@ -638,8 +673,15 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
             continue
         t0 = time.perf_counter()
         beta = config.beta * config.beta_decay**r
-        x, y, mask, metrics = run_round(rollout, params, teacher_state, beta, config.steps, k_roll,
-                                        record_every=config.record_every)  # fmt: skip
+        pending = _pending_samples(run_dir, config, r) if run_dir is not None and r == start else None
+        if pending is not None:  # the last call was cut off in this round's fit: the same samples
+            x, y, mask, metrics = pending
+            log({"resumed_round_samples": r})
+        else:
+            x, y, mask, metrics = run_round(rollout, params, teacher_state, beta, config.steps, k_roll,
+                                            record_every=config.record_every)  # fmt: skip
+            if run_dir is not None:
+                _save_samples(run_dir, config, r, x, y, mask, metrics)
         loss_before = imitation_loss(params, x, y, mask)  # on the states this student (mix) visited
         memory_before = memory_loss(params, x, y, mask)
         xs.append(x)
@@ -659,7 +701,7 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
             row["memory_loss_before"] = memory_before
         history.append(row)
         if run_dir is not None:
-            _save_round(run_dir, config, r, params, x, y, mask, history)
+            _save_round(run_dir, config, r, params, history)
         log(row)
     return student, params, history
 

@@ -84,8 +84,10 @@ def cmd_distill(args) -> int:
     exp, env, teacher, tstate, kind = load_policy(args.teacher, args)
     dcfg = _distill_config(args)
     provenance = {"teacher": args.teacher, "teacher_kind": kind, "task": exp.task}
-    resuming = checkpoints.latest_step(out / "checkpoint") is not None
-    if resuming:  # ds.distill checks the distill config; the teacher and task are checked here
+    # a call ran here before (its rounds, or a round's samples saved before its fit, go on): ds.distill
+    # checks the distill config; the teacher and task are checked here
+    resuming = (out / "checkpoint" / "manifest.json").is_file()
+    if resuming:
         saved = checkpoints.read_manifest(out / "checkpoint")
         saved_exp = json.loads((out / "experiment.json").read_text()) if (out / "experiment.json").is_file() else None
         if saved.get("teacher") != args.teacher or saved_exp != checkpoints.config_to_dict(exp):

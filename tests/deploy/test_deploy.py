@@ -511,16 +511,21 @@ def test_a_recurrent_dagger_keeps_whole_episodes_resumes_exactly_and_drives_the_
     a_fresh, _ = ds.act(trained, jnp.asarray(x[:, -1]), jnp.zeros((2, n_h)))
     assert np.abs(np.asarray(a_seq[:, -1]) - np.asarray(a_fresh)).max() > 1e-3
 
-    shutil.rmtree(tmp_path / "checkpoint" / "checkpoints" / "2")  # the student after round 1
+    # As if cut off in round 1's fit: its samples are kept (saved as its rollout ended), its student not.
+    shutil.rmtree(tmp_path / "checkpoint" / "checkpoints" / "2")
     saved = json.loads((tmp_path / "checkpoint" / "config.json").read_text())
     del saved["memory_weight"]  # as written before the field existed (its default: the run's)
     (tmp_path / "checkpoint" / "config.json").write_text(json.dumps(saved))
     notes = []
     _, resumed, again = ds.distill(env, teacher, tstate, cfg, notes.append, tmp_path, count)
-    assert notes[0] == {"resumed_after_round": 0, "samples": 20} and again == [
+    assert notes[:2] == [{"resumed_after_round": 0, "samples": 20}, {"resumed_round_samples": 1}] and again == [
         dict(h, seconds=a["seconds"]) for h, a in zip(history, again, strict=True)]  # fmt: skip
     for a, b in zip(jax.tree.leaves(resumed), jax.tree.leaves(trained), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # round 0's samples with no student saved (cut off in its fit) are another config's: refused
+    shutil.rmtree(tmp_path / "checkpoint")
+    with pytest.raises(ValueError, match=r"rounds/000.npz holds samples of another distill config \(epochs differ\)"):
+        ds.distill(env, teacher, tstate, dataclasses.replace(cfg, epochs=3), lambda r: None, tmp_path, count)
 
     path = ds.export(tmp_path / "artefact", env, student, trained)
     robot, loop, s = _loop(env, path)
