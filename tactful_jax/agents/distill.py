@@ -450,9 +450,10 @@ def _sequence_losses(params, x, y, m, h0):
 
 
 def _sequence_loss(params, x, y, m, h0, memory_weight: float = 1.0):
-    """The fitted loss: actions' MSE + memory_weight x the memory head's; (loss, final state)."""
+    """The fitted loss: actions' MSE + memory_weight x the memory head's; (loss, (final state,
+    actions' MSE))."""
     loss, memory, h = _sequence_losses(params, x, y, m, h0)
-    return loss + memory_weight * memory, h
+    return loss + memory_weight * memory, (h, loss)
 
 
 def _fit_sequences(params, x, y, m, config: DistillConfig, key: jax.Array):
@@ -472,9 +473,10 @@ def _fit_sequences(params, x, y, m, config: DistillConfig, key: jax.Array):
 
     @jax.jit
     def update(params, opt_state, xb, yb, mb, h):
-        (loss, h), g = jax.value_and_grad(_sequence_loss, has_aux=True)(params, xb, yb, mb, h, config.memory_weight)
+        (total, (h, loss)), g = jax.value_and_grad(_sequence_loss, has_aux=True)(params, xb, yb, mb, h,
+                                                                                 config.memory_weight)  # fmt: skip
         updates, opt_state = opt.update(g, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, loss, jax.lax.stop_gradient(h)
+        return optax.apply_updates(params, updates), opt_state, total, loss, jax.lax.stop_gradient(h)
 
     for k in jax.random.split(key, config.epochs):
         perm = np.asarray(jax.random.permutation(k, n))
@@ -486,11 +488,11 @@ def _fit_sequences(params, x, y, m, config: DistillConfig, key: jax.Array):
                 mb = m[idx, t : t + seq]
                 if not mb.any():
                     break  # masks only end: every later piece is empty too
-                params, opt_state, loss, h = update(params, opt_state, jnp.asarray(x[idx, t : t + seq]),
-                                                    jnp.asarray(y[idx, t : t + seq]), jnp.asarray(mb), h)  # fmt: skip
-                losses.append(float(loss))
-                if not np.isfinite(losses[-1]):
-                    raise FloatingPointError(f"student fit diverged: loss {losses[-1]} at batch {i}, step {t}")
+                xb, yb = jnp.asarray(x[idx, t : t + seq]), jnp.asarray(y[idx, t : t + seq])
+                params, opt_state, total, loss, h = update(params, opt_state, xb, yb, jnp.asarray(mb), h)
+                losses.append(float(loss))  # the actions' (a memory head's is only fitted)
+                if not np.isfinite(float(total)):
+                    raise FloatingPointError(f"student fit diverged: loss {float(total)} at batch {i}, step {t}")
     _check_finite(params)
     return params, float(np.mean(losses)) if losses else float("nan")
 
@@ -501,8 +503,9 @@ def _check_finite(params) -> None:
 
 
 def fit(params, x: np.ndarray, y: np.ndarray, config: DistillConfig, key: jax.Array, mask: np.ndarray | None = None):
-    """Refit the student on (x, y) for `epochs`; returns (params, final mean loss). A recurrent
-    student's samples are episodes with their `mask` (`run_round`), fitted by `_fit_sequences`."""
+    """Refit the student on (x, y) for `epochs`; returns (params, the last epoch's mean MSE of the
+    actions). A recurrent student's samples are episodes with their `mask` (`run_round`), fitted by
+    `_fit_sequences` (with the memory head's MSE, `memory_weight`, when it has one)."""
     if recurrent(params):
         n_y = 12 + config.student.memory_targets
         if mask is None or x.ndim != 3 or mask.shape != x.shape[:2] or y.shape != (*x.shape[:2], n_y):
@@ -697,8 +700,9 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
                "success_teacher_driven": float(won[drove].mean()) if drove.any() else None,
                "success_student_driven": float(won[~drove].mean()) if (~drove).any() else None,
                "seconds": time.perf_counter() - t0}  # fmt: skip
-        if memory_before is not None:
+        if memory_before is not None:  # the memory head's MSE on this round's samples before and after its fit
             row["memory_loss_before"] = memory_before
+            row["memory_loss"] = memory_loss(params, x, y, mask)
         history.append(row)
         if run_dir is not None:
             _save_round(run_dir, config, r, params, history)
