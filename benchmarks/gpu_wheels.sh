@@ -7,5 +7,6 @@ cd "$(dirname "$0")/.."
 mkdir -p .whl
 python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
   --platform manylinux_2_28_x86_64 --platform manylinux2014_x86_64 --platform manylinux_2_17_x86_64 -d .whl \
-  "mujoco==4.0.1" "mujoco-core==4.0.1" "mujoco-mjx==3.17.0" trimesh "brax==0.14.2" jaxopt glfw pyopengl
+  "mujoco==4.0.1" "mujoco-core==4.0.1" "mujoco-mjx==3.17.0" trimesh "brax==0.14.2" jaxopt glfw pyopengl \
+  ml_collections  # Brax's PPO trainer imports it (train_speed.py's Brax half failed without it)
 du -sh .whl
