@@ -475,9 +475,10 @@ def test_a_recurrent_dagger_keeps_whole_episodes_resumes_exactly_and_drives_the_
     """DAgger with the GRU student: a round keeps the whole episodes of every 2nd scene with their
     masks, the state carried through them, and the teacher's memory after each step as the memory
     head's targets (here a counter beside the heuristic's: its step count / 10); the run with its
-    newest student removed (as if cut off after round 0) resumes to the same student, also from a
-    config written before a field with its default existed; the exported artefact (no memory head)
-    drives the hardware loop against the simulated robot with its memory."""
+    newest student removed (as if cut off in round 1's fit) resumes from that round's kept samples
+    to the same student, also from a config written before a field with its default existed; the
+    exported artefact (no memory head) drives the hardware loop against the simulated robot with its
+    memory."""
     import shutil
 
     hcfg = heuristic.make_heuristic(env)
@@ -651,6 +652,12 @@ def test_distill_cli_reuses_kept_evaluations_and_refuses_another_experiment(tmp_
     checkpoints.save(run / "checkpoint", 1, {"params": [{"b": np.zeros(2)}]}, dcfg)
     (run / "checkpoint" / "manifest.json").write_text(json.dumps({"teacher": "runs/exp/ppo"}))
     argv = ["distill", "--teacher", "heuristic", "--config", "experiment_smoke", "--out", str(run), "--cache-dir", ""]
+    assert main(argv) == 2
+    assert "holds a distillation from another teacher or experiment ('runs/exp/ppo')" in capsys.readouterr().err
+    # a call that ran there before but saved no student (cut off in round 0, its samples kept) counts too
+    import shutil
+
+    shutil.rmtree(run / "checkpoint" / "checkpoints")
     assert main(argv) == 2
     assert "holds a distillation from another teacher or experiment ('runs/exp/ppo')" in capsys.readouterr().err
 
