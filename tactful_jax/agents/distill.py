@@ -541,25 +541,25 @@ def fit(params, x: np.ndarray, y: np.ndarray, config: DistillConfig, key: jax.Ar
     return params, float(np.mean(losses))
 
 
-def imitation_loss(params, x, y, mask=None) -> float:
-    """Mean squared error of the actions on (x, y); a recurrent student's on its episodes from the
-    zero state (labels beyond the 12 actions are memory targets: `memory_loss`)."""
-    if recurrent(params):
-        return _recurrent_losses(params, x, y, mask)[0]
-    return float(jnp.mean((apply(params, jnp.asarray(x)) - jnp.asarray(y)) ** 2))
-
-
-def memory_loss(params, x, y, mask) -> float | None:
-    """The memory head's MSE on the teacher-memory targets (y[..., 12:]) of episodes from the zero
-    state; None for a student without one."""
-    return _recurrent_losses(params, x, y, mask)[1] if recurrent(params) and "memory" in params else None
-
-
-def _recurrent_losses(params, x, y, mask) -> tuple[float, float]:
+def sample_losses(params, x, y, mask=None) -> tuple[float, float | None]:
+    """(actions' MSE, the memory head's MSE on the teacher-memory targets y[..., 12:], None for a
+    student without one) on (x, y), in one pass; a recurrent student's on its episodes from the zero state."""
+    if not recurrent(params):
+        return float(jnp.mean((apply(params, jnp.asarray(x)) - jnp.asarray(y)) ** 2)), None
     n_h = params["gru"]["gru_wh"].shape[0]
     loss, memory, _ = jax.jit(_sequence_losses)(params, jnp.asarray(x), jnp.asarray(y), jnp.asarray(mask),
                                                 jnp.zeros((len(x), n_h)))  # fmt: skip
-    return float(loss), float(memory)
+    return float(loss), float(memory) if "memory" in params else None
+
+
+def imitation_loss(params, x, y, mask=None) -> float:
+    """The actions' MSE of `sample_losses`."""
+    return sample_losses(params, x, y, mask)[0]
+
+
+def memory_loss(params, x, y, mask) -> float | None:
+    """The memory head's MSE of `sample_losses` (None without one)."""
+    return sample_losses(params, x, y, mask)[1]
 
 
 RESUME_FREE = ("rounds", "eval_envs", "eval_steps")
@@ -685,8 +685,7 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
                                             record_every=config.record_every)  # fmt: skip
             if run_dir is not None:
                 _save_samples(run_dir, config, r, x, y, mask, metrics)
-        loss_before = imitation_loss(params, x, y, mask)  # on the states this student (mix) visited
-        memory_before = memory_loss(params, x, y, mask)
+        loss_before, memory_before = sample_losses(params, x, y, mask)  # on the states this student (mix) visited
         xs.append(x)
         ys.append(y)
         ms.append(mask)
@@ -784,4 +783,4 @@ def export(path, env: BinSearchEnv, student: Student, params, provenance: dict |
 
 __all__ = ["DistillConfig", "Rollout", "Student", "StudentConfig", "act", "apply", "apply_sequence",
            "cloud_features", "distill", "evaluate", "export", "gru_cell", "hardware_frame", "imitation_loss",
-           "init_params", "make_student", "memory_loss", "run_round"]  # fmt: skip
+           "init_params", "make_student", "memory_loss", "run_round", "sample_losses"]  # fmt: skip

@@ -256,6 +256,12 @@ def palm_direction(sin_cos: jax.Array) -> jax.Array:
     return euler_matrix(sin_cos)[:2, 1]  # the second column's x and y rows
 
 
+def probe_phase(config: HeuristicConfig, timer: jax.Array):
+    """(probe index, ring cycle, fraction of the probe done) `timer` steps into an exploration."""
+    per_probe = max(config.explore_steps // config.probes, 1)
+    return (timer // per_probe) % config.probes, timer // (per_probe * config.probes), (timer % per_probe) / per_probe
+
+
 def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     """One step: (memory, obs["state"] [k*D + k]) -> (action [12] in [-1, 1], memory)."""
     waypoints = jnp.asarray(raster(config))
@@ -287,10 +293,7 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
 
     # Explore target: probe i on a ring around the object, descending within each probe; the ring
     # is cycled (each cycle turned by half a probe and alternately at 0.6 of the radius).
-    per_probe = max(config.explore_steps // config.probes, 1)
-    probe = (timer // per_probe) % config.probes
-    cycle = timer // (per_probe * config.probes)
-    frac = (timer % per_probe) / per_probe
+    probe, cycle, frac = probe_phase(config, timer)
     ang = 2 * jnp.pi * (probe + 0.5 * (cycle % 2)) / config.probes
     radius = config.probe_radius_m * jnp.where((cycle // 2) % 2 == 1, 0.6, 1.0)
     heights = jnp.asarray(config.probe_heights_m)
@@ -391,10 +394,8 @@ def memory_features(config: HeuristicConfig, state: HeuristicState) -> jax.Array
     sin and cos of the probe's place on the ring; the ring cycle's two bits (half-probe turn, 0.6
     radius); the ring's centre x, y and the sweep's waypoint x, y, z (workspace box to [-1, 1]);
     the fractions of explored slots used and of explorations started (out of max_explored)."""
-    per_probe = max(config.explore_steps // config.probes, 1)
     t = state.timer
-    probe, cycle = (t // per_probe) % config.probes, t // (per_probe * config.probes)
-    frac = (t % per_probe) / per_probe
+    probe, cycle, frac = probe_phase(config, t)
     ang = 2 * jnp.pi * probe / config.probes
     lo, hi = jnp.asarray(config.workspace_lower), jnp.asarray(config.workspace_upper)
     box = lambda p, d: 2 * (p - lo[:d]) / (hi[:d] - lo[:d]) - 1  # noqa: E731

@@ -504,7 +504,7 @@ def test_a_recurrent_dagger_keeps_whole_episodes_resumes_exactly_and_drives_the_
     assert x.shape == (2, 10, student.input_size) and m.dtype == bool and m.all()
     assert y.shape == (2, 10, 13)
     np.testing.assert_allclose(y[..., 12], np.broadcast_to(np.arange(1, 11) / 10, (2, 10)), atol=1e-6)
-    # the head learnt the count (its MSE from the fresh student's ~0.3, a constant's 0.0825)
+    # the head learnt the count: its MSE at most half the fresh student's (a constant's would be 0.0825)
     assert ds.memory_loss(trained, x, y, m) < 0.5 * history[0]["memory_loss_before"]
     # its state matters: the last step's action after the episode is not the one from a fresh state
     n_h = RECURRENT.recurrent
