@@ -456,7 +456,51 @@ def _sequence_loss(params, x, y, m, h0, memory_weight: float = 1.0):
     return loss + memory_weight * memory, (h, loss)
 
 
-def _fit_sequences(params, x, y, m, config: DistillConfig, key: jax.Array):
+FIT_SAVE_EVERY_S = 30.0
+"""A fit with a progress file saves its state at the end of an epoch at most this often."""
+
+
+class _FitProgress:
+    """A fit's state (parameters, optimiser state, epochs done) kept at `path` at the end of its
+    epochs, at most every FIT_SAVE_EVERY_S seconds (written whole, then renamed), so a fit cut off
+    (a GPU call's time limit) goes on from its last saved epoch with the result of one that never
+    stopped: each epoch's key is drawn from the fit's key up front. The file names the fit it
+    belongs to (its config, samples' shapes and key); another fit's is refused. None: nothing kept."""
+
+    def __init__(self, path: Path | None, config: DistillConfig, x: np.ndarray, key: jax.Array):
+        self.path = None if path is None else Path(path)
+        self.tag = json.dumps({"config": _resume_key(config), "samples": list(x.shape),
+                               "key": np.asarray(jax.random.key_data(key)).tolist()})  # fmt: skip
+        self.saved = time.monotonic()
+
+    def load(self, state):
+        """(epochs done, state) kept for this fit, or (0, state) if none is."""
+        if self.path is None or not self.path.is_file():
+            return 0, state
+        leaves, tree = jax.tree.flatten(state)
+        with np.load(self.path) as z:
+            if str(z["tag"]) != self.tag:
+                raise ValueError(f"{self.path} holds the progress of another fit (config, samples or key "
+                                 "differ); remove it or use another --out")  # fmt: skip
+            kept = [z[f"leaf_{i}"] for i in range(int(z["leaves"]))]
+            done = int(z["epochs_done"])
+        if len(kept) != len(leaves) or any(a.shape != np.shape(b) for a, b in zip(kept, leaves, strict=True)):
+            raise ValueError(f"{self.path} holds a fit state of another student (its parameters' shapes differ)")
+        return done, jax.tree.unflatten(tree, [jnp.asarray(a, np.asarray(b).dtype) for a, b in zip(kept, leaves)])
+
+    def save(self, done: int, epochs: int, state) -> None:
+        """After epoch `done` of `epochs` (not after the last: the round's checkpoint follows)."""
+        if self.path is None or done >= epochs or time.monotonic() - self.saved < FIT_SAVE_EVERY_S:
+            return
+        leaves = jax.tree.leaves(state)
+        tmp = self.path.with_name(self.path.name + ".tmp.npz")
+        np.savez(tmp, tag=self.tag, epochs_done=done, leaves=len(leaves),
+                 **{f"leaf_{i}": np.asarray(a) for i, a in enumerate(leaves)})  # fmt: skip
+        tmp.replace(self.path)
+        self.saved = time.monotonic()
+
+
+def _fit_sequences(params, x, y, m, config: DistillConfig, key: jax.Array, progress: Path | None = None):
     """Truncated backpropagation through time: each minibatch of episodes runs from the zero state
     in pieces of `sequence` steps, one update a piece, the state carried (not differentiated)
     into the next; pieces past every episode's end are skipped. A minibatch holds
@@ -470,6 +514,8 @@ def _fit_sequences(params, x, y, m, config: DistillConfig, key: jax.Array):
     if pad:
         x, y, m = (np.pad(a, [(0, 0), (0, pad)] + [(0, 0)] * (a.ndim - 2)) for a in (x, y, m))
     n_h = params["gru"]["gru_wh"].shape[0]
+    kept = _FitProgress(progress, config, x, key)
+    done, (params, opt_state) = kept.load((params, opt_state))
 
     @jax.jit
     def update(params, opt_state, xb, yb, mb, h):
@@ -478,7 +524,7 @@ def _fit_sequences(params, x, y, m, config: DistillConfig, key: jax.Array):
         updates, opt_state = opt.update(g, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, total, loss, jax.lax.stop_gradient(h)
 
-    for k in jax.random.split(key, config.epochs):
+    for e, k in enumerate(jax.random.split(key, config.epochs)[done:], done):
         perm = np.asarray(jax.random.permutation(k, n))
         losses = []
         for i in range(n // bs):
@@ -493,6 +539,7 @@ def _fit_sequences(params, x, y, m, config: DistillConfig, key: jax.Array):
                 losses.append(float(loss))  # the actions' (a memory head's is only fitted)
                 if not np.isfinite(float(total)):
                     raise FloatingPointError(f"student fit diverged: loss {float(total)} at batch {i}, step {t}")
+        kept.save(e + 1, config.epochs, (params, opt_state))
     _check_finite(params)
     return params, float(np.mean(losses)) if losses else float("nan")
 
@@ -502,10 +549,13 @@ def _check_finite(params) -> None:
         raise FloatingPointError("student fit diverged: its last update left non-finite parameters")
 
 
-def fit(params, x: np.ndarray, y: np.ndarray, config: DistillConfig, key: jax.Array, mask: np.ndarray | None = None):
+def fit(params, x: np.ndarray, y: np.ndarray, config: DistillConfig, key: jax.Array, mask: np.ndarray | None = None,
+        progress: Path | None = None):  # fmt: skip
     """Refit the student on (x, y) for `epochs`; returns (params, the last epoch's mean MSE of the
     actions). A recurrent student's samples are episodes with their `mask` (`run_round`), fitted by
-    `_fit_sequences` (with the memory head's MSE, `memory_weight`, when it has one)."""
+    `_fit_sequences` (with the memory head's MSE, `memory_weight`, when it has one). With
+    `progress` (a file), the fit's state is kept there as it goes and a fit cut off goes on from it
+    (`_FitProgress`)."""
     if recurrent(params):
         n_y = 12 + config.student.memory_targets
         if mask is None or x.ndim != 3 or mask.shape != x.shape[:2] or y.shape != (*x.shape[:2], n_y):
@@ -516,11 +566,13 @@ def fit(params, x: np.ndarray, y: np.ndarray, config: DistillConfig, key: jax.Ar
         if ("memory" in params) != bool(config.student.memory_targets):
             raise ValueError(f"the student's parameters {'have' if 'memory' in params else 'lack'} a memory head, "
                              f"its config asks for memory_targets={config.student.memory_targets}")  # fmt: skip
-        return _fit_sequences(params, x, y, mask, config, key)
+        return _fit_sequences(params, x, y, mask, config, key, progress)
     opt = optax.adam(config.learning_rate)
     opt_state = opt.init(params)
     n = len(x)
     bs = min(config.batch_size, n)
+    kept = _FitProgress(progress, config, x, key)
+    done, (params, opt_state) = kept.load((params, opt_state))
 
     @jax.jit
     def update(params, opt_state, xb, yb):
@@ -528,7 +580,7 @@ def fit(params, x: np.ndarray, y: np.ndarray, config: DistillConfig, key: jax.Ar
         updates, opt_state = opt.update(g, opt_state, params)
         return optax.apply_updates(params, updates), opt_state, loss
 
-    for k in jax.random.split(key, config.epochs):
+    for e, k in enumerate(jax.random.split(key, config.epochs)[done:], done):
         perm = np.asarray(jax.random.permutation(k, n))
         losses = []
         for i in range(n // bs):
@@ -537,6 +589,7 @@ def fit(params, x: np.ndarray, y: np.ndarray, config: DistillConfig, key: jax.Ar
             losses.append(float(loss))
             if not np.isfinite(losses[-1]):
                 raise FloatingPointError(f"student fit diverged: loss {losses[-1]} at batch {i} of {n // bs}")
+        kept.save(e + 1, config.epochs, (params, opt_state))
     _check_finite(params)
     return params, float(np.mean(losses))
 
@@ -690,8 +743,9 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
         ys.append(y)
         ms.append(mask)
         seqs = mask is not None
+        progress = run_dir / "rounds" / f"{r:03d}.fit.npz" if run_dir is not None else None
         params, loss = fit(params, np.concatenate(xs), np.concatenate(ys), config, k_fit,
-                           np.concatenate(ms) if seqs else None)  # fmt: skip
+                           np.concatenate(ms) if seqs else None, progress)  # fmt: skip
         samples = int(sum(a.sum() for a in ms)) if seqs else int(sum(len(a) for a in xs))
         drove, won = metrics["teacher_drove"], metrics["success"]
         row = {"round": r, "beta": beta, "samples": samples, "loss_before": loss_before,
@@ -705,6 +759,7 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
         history.append(row)
         if run_dir is not None:
             _save_round(run_dir, config, r, params, history)
+            progress.unlink(missing_ok=True)  # the round's student is saved: its fit is done
         log(row)
     return student, params, history
 

@@ -250,13 +250,15 @@ def test_the_loop_acts_at_the_students_control_rate_and_refuses_another(env, rob
         rt.ControlLoop(s, robot.arm, robot.hand, robot.tactile, robot.kinematics, rate_hz=50.0, clock=robot.clock)
 
 
-def test_dagger_fits_the_teacher_exports_and_resumes_exactly(env, tmp_path):
+def test_dagger_fits_the_teacher_exports_and_resumes_exactly(env, tmp_path, monkeypatch):
+    monkeypatch.setattr(ds, "FIT_SAVE_EVERY_S", 0.0)  # each fit keeps its progress; a saved round drops it
     hcfg = heuristic.make_heuristic(env)
     teacher = lambda s, obs, key: heuristic.act(hcfg, s, obs)  # noqa: E731
     cfg = dataclasses.replace(ds.DistillConfig(student=SMALL), rounds=2, envs=2, steps=10, epochs=15,
                               batch_size=16, eval_envs=2)  # fmt: skip
     run = lambda c, folder: ds.distill(env, teacher, heuristic.init_state(hcfg), c, lambda r: None, folder)  # noqa: E731
     student, params, history = run(cfg, tmp_path / "whole")
+    assert sorted(f.name for f in (tmp_path / "whole" / "rounds").iterdir()) == ["000.npz", "001.npz"]
     assert [h["beta"] for h in history] == [1.0, 0.5]
     # Success split by who drove each scene: the teacher drives all of round 0 (beta 1).
     assert history[0]["teacher_driven"] == 2 and history[0]["success_student_driven"] is None
@@ -469,6 +471,49 @@ def test_recurrent_fit_learns_what_no_window_shows(env):
     per_action = float(np.var(np.tanh(2 * np.random.default_rng(2).normal(size=100_000)))) / 12  # 1 of 12 moves
     assert losses["mlp"] > 0.5 * per_action  # x[t] says nothing of x[t-3]
     assert losses["gru"] < 0.05 * losses["mlp"], losses
+
+
+@pytest.mark.parametrize("kind", ["mlp", "gru"])
+def test_a_fit_cut_off_goes_on_from_its_last_saved_epoch(env, student, tmp_path, monkeypatch, kind):
+    """A fit keeping its progress, stopped after its 3rd of 5 epochs was saved, runs only epochs
+    4 and 5 when called again and ends where a fit that never stopped does; the progress of
+    another fit (another key) is refused."""
+    monkeypatch.setattr(ds, "FIT_SAVE_EVERY_S", 0.0)
+    rng = np.random.default_rng(0)
+    if kind == "gru":
+        student = ds.make_student(env, dataclasses.replace(RECURRENT, hidden=(16,)))
+        x = rng.normal(size=(6, 12, student.input_size)).astype(np.float32)
+        y = np.tanh(rng.normal(size=(6, 12, 12))).astype(np.float32)
+        m = np.arange(12)[None] < rng.integers(6, 13, 6)[:, None]
+    else:
+        x = rng.normal(size=(40, student.input_size)).astype(np.float32)
+        y, m = np.tanh(rng.normal(size=(40, 12))).astype(np.float32), None
+    cfg = ds.DistillConfig(student=student.config, epochs=5, batch_size=8, learning_rate=3e-3)
+    params, key, path = ds.init_params(student, jax.random.PRNGKey(0)), jax.random.PRNGKey(1), tmp_path / "fit.npz"
+    want, want_loss = ds.fit(params, x, y, cfg, key, m)
+    save, load, resumed_at = ds._FitProgress.save, ds._FitProgress.load, []
+
+    def save_then_stop(self, done, epochs, state):
+        save(self, done, epochs, state)
+        if done == 3:
+            raise KeyboardInterrupt  # as a call's time limit would
+
+    def load_and_note(self, state):
+        done, state = load(self, state)
+        resumed_at.append(done)
+        return done, state
+
+    monkeypatch.setattr(ds._FitProgress, "save", save_then_stop)
+    with pytest.raises(KeyboardInterrupt):
+        ds.fit(params, x, y, cfg, key, m, path)
+    monkeypatch.setattr(ds._FitProgress, "save", save)
+    monkeypatch.setattr(ds._FitProgress, "load", load_and_note)
+    got, loss = ds.fit(params, x, y, cfg, key, m, path)
+    assert resumed_at == [3] and loss == want_loss
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    with pytest.raises(ValueError, match="fit.npz holds the progress of another fit"):
+        ds.fit(params, x, y, cfg, jax.random.PRNGKey(2), m, path)
 
 
 def test_a_recurrent_dagger_keeps_whole_episodes_resumes_exactly_and_drives_the_robot(env, tmp_path):
