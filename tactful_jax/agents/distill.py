@@ -486,7 +486,7 @@ class _FitProgress:
             done = int(z["epochs_done"])
         if len(kept) != len(leaves) or any(a.shape != np.shape(b) for a, b in zip(kept, leaves, strict=True)):
             raise ValueError(f"{self.path} holds a fit state of another student (its parameters' shapes differ)")
-        return done, jax.tree.unflatten(tree, [jnp.asarray(a, np.asarray(b).dtype) for a, b in zip(kept, leaves)])
+        return done, jax.tree.unflatten(tree, [jnp.asarray(a, b.dtype) for a, b in zip(kept, leaves, strict=True)])
 
     def save(self, done: int, epochs: int, state) -> None:
         """After epoch `done` of `epochs` (not after the last: the round's checkpoint follows)."""
