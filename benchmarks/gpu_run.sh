@@ -56,6 +56,7 @@ for what in "$@"; do
     heuristic) timeout ${HEURISTIC_S:-420} python3 benchmarks/task_quality.py --run heuristic --config experiment_paper --envs 768 \
         --steps 2000 --eval-out /tmp/eval --out "$OUT/task_quality.jsonl"
         cp /tmp/eval/eval_heuristic.json /tmp/eval/chamfer_heuristic.png "$OUT/" ;;
+    fitspeed) timeout ${FITSPEED_S:-200} python3 benchmarks/distill_fit_speed.py --out "$OUT/distill_fit_speed.jsonl" ;;
     profile) for t in physics task; do timeout ${PROFILE_S:-200} python3 benchmarks/step_profile.py --target $t --config paper \
         --batch 4096 --out "$OUT/step_profile.jsonl"; done ;;
     # the run folder and the cache stay on a warm machine: the same call again resumes after the last
