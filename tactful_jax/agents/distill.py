@@ -24,9 +24,10 @@ With a run folder, every round leaves its samples (`rounds/<r>.npz`, as soon as 
 and then the student (orbax, `checkpoint/` at step = rounds done) there, and `distill` on a folder
 that holds them resumes after the last saved round (from the samples of a round cut off in its
 fit, and from the fit's last kept epoch, `_FitProgress`), with the result of a run that never
-stopped (a GPU call cut off at its time limit loses at most the rollout or the fit's last ~30 s). `history.json` holds the rounds' log: once every round is
-done, `checkpoint/` and it are all a folder needs to be evaluated and exported (the round samples,
-~0.7 GB a round, only serve further rounds), so a finished run moves between machines small.
+stopped (a GPU call cut off at its time limit loses at most the rollout or the fit's last ~30 s).
+`history.json` holds the rounds' log: once every round is done, `checkpoint/` and it are all a
+folder needs to be evaluated and exported (the round samples, ~0.7 GB a round, only serve further
+rounds), so a finished run moves between machines small.
 
 Evaluation (`evaluate`) keeps nothing but the final metrics: the rounds' rollouts bring every
 step's inputs to the host (~3.5 MB a step for 256 scenes, 3.5 GB for 128 scenes x 2000 steps),
