@@ -745,6 +745,7 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
         ms.append(mask)
         seqs = mask is not None
         progress = run_dir / "rounds" / f"{r:03d}.fit.npz" if run_dir is not None else None
+        t_fit = time.perf_counter()
         params, loss = fit(params, np.concatenate(xs), np.concatenate(ys), config, k_fit,
                            np.concatenate(ms) if seqs else None, progress)  # fmt: skip
         samples = int(sum(a.sum() for a in ms)) if seqs else int(sum(len(a) for a in xs))
@@ -753,7 +754,7 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
                "train_loss": loss, "success": float(won.mean()), "teacher_driven": int(drove.sum()),
                "success_teacher_driven": float(won[drove].mean()) if drove.any() else None,
                "success_student_driven": float(won[~drove].mean()) if (~drove).any() else None,
-               "seconds": time.perf_counter() - t0}  # fmt: skip
+               "seconds": time.perf_counter() - t0, "fit_seconds": time.perf_counter() - t_fit}  # fmt: skip
         if memory_before is not None:  # the memory head's MSE on this round's samples before and after its fit
             row["memory_loss_before"] = memory_before
             row["memory_loss"] = memory_loss(params, x, y, mask)

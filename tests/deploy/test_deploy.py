@@ -564,8 +564,9 @@ def test_a_recurrent_dagger_keeps_whole_episodes_resumes_exactly_and_drives_the_
     (tmp_path / "checkpoint" / "config.json").write_text(json.dumps(saved))
     notes = []
     _, resumed, again = ds.distill(env, teacher, tstate, cfg, notes.append, tmp_path, count)
-    assert notes[:2] == [{"resumed_after_round": 0, "samples": 20}, {"resumed_round_samples": 1}] and again == [
-        dict(h, seconds=a["seconds"]) for h, a in zip(history, again, strict=True)]  # fmt: skip
+    timings = [{k: a[k] for k in ("seconds", "fit_seconds")} for a in again]
+    assert notes[:2] == [{"resumed_after_round": 0, "samples": 20}, {"resumed_round_samples": 1}]
+    assert again == [dict(h, **t) for h, t in zip(history, timings, strict=True)]
     for a, b in zip(jax.tree.leaves(resumed), jax.tree.leaves(trained), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     # round 0's samples with no student saved (cut off in its fit) are another config's: refused
