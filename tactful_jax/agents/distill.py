@@ -494,6 +494,7 @@ class _FitProgress:
         if self.path is None or done >= epochs or time.monotonic() - self.saved < FIT_SAVE_EVERY_S:
             return
         leaves = jax.tree.leaves(state)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
         tmp = self.path.with_name(self.path.name + ".tmp.npz")
         np.savez(tmp, tag=self.tag, epochs_done=done, leaves=len(leaves),
                  **{f"leaf_{i}": np.asarray(a) for i, a in enumerate(leaves)})  # fmt: skip

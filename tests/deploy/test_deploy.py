@@ -489,7 +489,8 @@ def test_a_fit_cut_off_goes_on_from_its_last_saved_epoch(env, student, tmp_path,
         x = rng.normal(size=(40, student.input_size)).astype(np.float32)
         y, m = np.tanh(rng.normal(size=(40, 12))).astype(np.float32), None
     cfg = ds.DistillConfig(student=student.config, epochs=5, batch_size=8, learning_rate=3e-3)
-    params, key, path = ds.init_params(student, jax.random.PRNGKey(0)), jax.random.PRNGKey(1), tmp_path / "fit.npz"
+    params, key = ds.init_params(student, jax.random.PRNGKey(0)), jax.random.PRNGKey(1)
+    path = tmp_path / "rounds" / "fit.npz"  # its folder is made
     want, want_loss = ds.fit(params, x, y, cfg, key, m)
     save, load, resumed_at = ds._FitProgress.save, ds._FitProgress.load, []
 
