@@ -23,7 +23,7 @@ backpropagation through time over them (`_fit_sequences`).
 With a run folder, every round leaves its samples (`rounds/<r>.npz`, as soon as its rollout ends)
 and then the student (orbax, `checkpoint/` at step = rounds done) there, and `distill` on a folder
 that holds them resumes after the last saved round (from the samples of a round cut off in its
-fit, and from the fit's last kept epoch, `_FitProgress`), with the result of a run that never
+fit, and from the fit's last kept epoch in `rounds/<r>.fit/`, `_FitProgress`), with the result of a run that never
 stopped (a GPU call cut off at its time limit loses at most the rollout or the fit's last ~30 s).
 `history.json` holds the rounds' log: once every round is done, `checkpoint/` and it are all a
 folder needs to be evaluated and exported (the round samples, ~0.7 GB a round, only serve further
@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -462,43 +463,32 @@ FIT_SAVE_EVERY_S = 30.0
 
 
 class _FitProgress:
-    """A fit's state (parameters, optimiser state, epochs done) kept at `path` at the end of its
-    epochs, at most every FIT_SAVE_EVERY_S seconds (written whole, then renamed), so a fit cut off
-    (a GPU call's time limit) goes on from its last saved epoch with the result of one that never
-    stopped: each epoch's key is drawn from the fit's key up front. The file names the fit it
-    belongs to (its config, samples' shapes and key); another fit's is refused. None: nothing kept."""
+    """A fit's state (parameters, optimiser state) kept in the folder `path` (`checkpoints`, step =
+    epochs done) at the end of its epochs, at most every FIT_SAVE_EVERY_S seconds, so a fit cut off
+    (a GPU call's time limit) goes on from its last kept epoch with the result of one that never
+    stopped: each epoch's key is drawn from the fit's key up front. Its manifest names the fit it
+    belongs to (its config, samples' shape and key); another fit's is refused. None: nothing kept."""
 
     def __init__(self, path: Path | None, config: DistillConfig, x: np.ndarray, key: jax.Array):
         self.path = None if path is None else Path(path)
-        self.tag = json.dumps({"config": _resume_key(config), "samples": list(x.shape),
-                               "key": np.asarray(jax.random.key_data(key)).tolist()})  # fmt: skip
+        self.tag = {"config": _resume_key(config), "samples": list(x.shape),
+                    "key": np.asarray(jax.random.key_data(key)).tolist()}  # fmt: skip
         self.saved = time.monotonic()
 
     def load(self, state):
         """(epochs done, state) kept for this fit, or (0, state) if none is."""
-        if self.path is None or not self.path.is_file():
+        if self.path is None or checkpoints.latest_step(self.path) is None:
             return 0, state
-        leaves, tree = jax.tree.flatten(state)
-        with np.load(self.path) as z:
-            if str(z["tag"]) != self.tag:
-                raise ValueError(f"{self.path} holds the progress of another fit (config, samples or key "
-                                 "differ); remove it or use another --out")  # fmt: skip
-            kept = [z[f"leaf_{i}"] for i in range(int(z["leaves"]))]
-            done = int(z["epochs_done"])
-        if len(kept) != len(leaves) or any(a.shape != np.shape(b) for a, b in zip(kept, leaves, strict=True)):
-            raise ValueError(f"{self.path} holds a fit state of another student (its parameters' shapes differ)")
-        return done, jax.tree.unflatten(tree, [jnp.asarray(a, b.dtype) for a, b in zip(kept, leaves, strict=True)])
+        if checkpoints.read_manifest(self.path) != self.tag:
+            raise ValueError(f"{self.path} holds the progress of another fit (config, samples or key "
+                             "differ); remove it or use another --out")  # fmt: skip
+        return checkpoints.restore_latest(self.path, state)
 
     def save(self, done: int, epochs: int, state) -> None:
         """After epoch `done` of `epochs` (not after the last: the round's checkpoint follows)."""
         if self.path is None or done >= epochs or time.monotonic() - self.saved < FIT_SAVE_EVERY_S:
             return
-        leaves = jax.tree.leaves(state)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_name(self.path.name + ".tmp.npz")
-        np.savez(tmp, tag=self.tag, epochs_done=done, leaves=len(leaves),
-                 **{f"leaf_{i}": np.asarray(a) for i, a in enumerate(leaves)})  # fmt: skip
-        tmp.replace(self.path)
+        checkpoints.save(self.path, done, state, max_to_keep=1, extra=self.tag)
         self.saved = time.monotonic()
 
 
@@ -745,7 +735,7 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
         ys.append(y)
         ms.append(mask)
         seqs = mask is not None
-        progress = run_dir / "rounds" / f"{r:03d}.fit.npz" if run_dir is not None else None
+        progress = run_dir / "rounds" / f"{r:03d}.fit" if run_dir is not None else None
         t_fit = time.perf_counter()
         params, loss = fit(params, np.concatenate(xs), np.concatenate(ys), config, k_fit,
                            np.concatenate(ms) if seqs else None, progress)  # fmt: skip
@@ -755,14 +745,14 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
                "train_loss": loss, "success": float(won.mean()), "teacher_driven": int(drove.sum()),
                "success_teacher_driven": float(won[drove].mean()) if drove.any() else None,
                "success_student_driven": float(won[~drove].mean()) if (~drove).any() else None,
-               "seconds": time.perf_counter() - t0, "fit_seconds": time.perf_counter() - t_fit}  # fmt: skip
+               "seconds": (t_end := time.perf_counter()) - t0, "fit_seconds": t_end - t_fit}  # fmt: skip
         if memory_before is not None:  # the memory head's MSE on this round's samples before and after its fit
             row["memory_loss_before"] = memory_before
             row["memory_loss"] = memory_loss(params, x, y, mask)
         history.append(row)
         if run_dir is not None:
             _save_round(run_dir, config, r, params, history)
-            progress.unlink(missing_ok=True)  # the round's student is saved: its fit is done
+            shutil.rmtree(progress, ignore_errors=True)  # the round's student is saved: its fit is done
         log(row)
     return student, params, history
 

@@ -490,7 +490,7 @@ def test_a_fit_cut_off_goes_on_from_its_last_saved_epoch(env, student, tmp_path,
         y, m = np.tanh(rng.normal(size=(40, 12))).astype(np.float32), None
     cfg = ds.DistillConfig(student=student.config, epochs=5, batch_size=8, learning_rate=3e-3)
     params, key = ds.init_params(student, jax.random.PRNGKey(0)), jax.random.PRNGKey(1)
-    path = tmp_path / "rounds" / "fit.npz"  # its folder is made
+    path = tmp_path / "rounds" / "000.fit"
     want, want_loss = ds.fit(params, x, y, cfg, key, m)
     save, load, resumed_at = ds._FitProgress.save, ds._FitProgress.load, []
 
@@ -513,7 +513,7 @@ def test_a_fit_cut_off_goes_on_from_its_last_saved_epoch(env, student, tmp_path,
     assert resumed_at == [3] and loss == want_loss
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
-    with pytest.raises(ValueError, match="fit.npz holds the progress of another fit"):
+    with pytest.raises(ValueError, match="000.fit holds the progress of another fit"):
         ds.fit(params, x, y, cfg, jax.random.PRNGKey(2), m, path)
 
 
