@@ -518,7 +518,7 @@ def _fit_sequences(params, x, y, m, config: DistillConfig, key: jax.Array, progr
 
     for e, k in enumerate(jax.random.split(key, config.epochs)[done:], done):
         perm = np.asarray(jax.random.permutation(k, n))
-        losses = []
+        losses, totals, where = [], [], []
         for i in range(n // bs):
             idx = np.sort(perm[i * bs : (i + 1) * bs])
             h = jnp.zeros((bs, n_h))
@@ -528,12 +528,25 @@ def _fit_sequences(params, x, y, m, config: DistillConfig, key: jax.Array, progr
                     break  # masks only end: every later piece is empty too
                 xb, yb = jnp.asarray(x[idx, t : t + seq]), jnp.asarray(y[idx, t : t + seq])
                 params, opt_state, total, loss, h = update(params, opt_state, xb, yb, jnp.asarray(mb), h)
-                losses.append(float(loss))  # the actions' (a memory head's is only fitted)
-                if not np.isfinite(float(total)):
-                    raise FloatingPointError(f"student fit diverged: loss {float(total)} at batch {i}, step {t}")
+                losses.append(loss)  # the actions' (a memory head's is only fitted)
+                totals.append(total)
+                where.append(f"batch {i}, step {t}")
+        losses = _epoch_losses(losses, totals, where)
         kept.save(e + 1, config.epochs, (params, opt_state))
     _check_finite(params)
     return params, float(np.mean(losses)) if losses else float("nan")
+
+
+def _epoch_losses(losses: list, totals: list, where: list[str]) -> list[float]:
+    """An epoch's update losses (device scalars) as floats, read once the epoch is queued: reading
+    each as it comes would stop the host from gathering the next minibatch while the device runs
+    the update. The first non-finite `totals` (what was differentiated) fails the fit, named by
+    its `where`, before the epoch's state can be kept."""
+    totals = np.asarray(jax.device_get(totals), np.float64)
+    bad = np.flatnonzero(~np.isfinite(totals))
+    if bad.size:
+        raise FloatingPointError(f"student fit diverged: loss {totals[bad[0]]} at {where[bad[0]]}")
+    return [float(v) for v in jax.device_get(losses)]
 
 
 def _check_finite(params) -> None:
@@ -578,9 +591,8 @@ def fit(params, x: np.ndarray, y: np.ndarray, config: DistillConfig, key: jax.Ar
         for i in range(n // bs):
             idx = perm[i * bs : (i + 1) * bs]
             params, opt_state, loss = update(params, opt_state, jnp.asarray(x[idx]), jnp.asarray(y[idx]))
-            losses.append(float(loss))
-            if not np.isfinite(losses[-1]):
-                raise FloatingPointError(f"student fit diverged: loss {losses[-1]} at batch {i} of {n // bs}")
+            losses.append(loss)
+        losses = _epoch_losses(losses, losses, [f"batch {i} of {n // bs}" for i in range(len(losses))])
         kept.save(e + 1, config.epochs, (params, opt_state))
     _check_finite(params)
     return params, float(np.mean(losses))

@@ -709,7 +709,7 @@ def test_distill_cli_reuses_kept_evaluations_and_refuses_another_experiment(tmp_
     assert "holds a distillation from another teacher or experiment ('runs/exp/ppo')" in capsys.readouterr().err
 
 
-def test_non_finite_samples_and_a_diverging_fit_are_refused(student):
+def test_non_finite_samples_and_a_diverging_fit_are_refused(env, student):
     """A NaN or huge input, a NaN label, or a fit whose loss stops being finite would make every
     later student NaN (a GPU run trained five rounds on NaN): each is an error naming where it is."""
     x = np.zeros((5, student.input_size), np.float32)
@@ -741,3 +741,13 @@ def test_non_finite_samples_and_a_diverging_fit_are_refused(student):
     assert ds.imitation_loss(pos, huge[:4], np.zeros((4, 12), np.float32)) == 1.0
     with pytest.raises(FloatingPointError, match="last update left non-finite parameters"):
         ds.fit(pos, huge[:4], np.zeros((4, 12), np.float32), cfg, jax.random.PRNGKey(1))
+    # The GRU's fit reads its losses once an epoch is queued: the first update that diverged is
+    # named (episodes finite for 4 steps, the second 4-step piece overflows; every later update is
+    # NaN too), and nothing of that epoch is kept.
+    gru = ds.make_student(env, dataclasses.replace(RECURRENT, hidden=(8,)))
+    x = np.zeros((4, 8, gru.input_size), np.float32)
+    x[:, 4:] = 3e38
+    cfg = dataclasses.replace(ds.DistillConfig(student=gru.config), epochs=1, batch_size=8)  # 2 episodes an update
+    with pytest.raises(FloatingPointError, match=r"fit diverged: loss nan at batch 0, step 4$"):
+        ds.fit(ds.init_params(gru, jax.random.PRNGKey(0)), x, np.zeros((4, 8, 12), np.float32), cfg,
+               jax.random.PRNGKey(1), np.ones((4, 8), bool))  # fmt: skip
