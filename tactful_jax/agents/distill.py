@@ -531,22 +531,23 @@ def _fit_sequences(params, x, y, m, config: DistillConfig, key: jax.Array, progr
                 losses.append(loss)  # the actions' (a memory head's is only fitted)
                 totals.append(total)
                 where.append(f"batch {i}, step {t}")
-        losses = _epoch_losses(losses, totals, where)
+        losses = _epoch_losses(losses, where, totals)
         kept.save(e + 1, config.epochs, (params, opt_state))
     _check_finite(params)
     return params, float(np.mean(losses)) if losses else float("nan")
 
 
-def _epoch_losses(losses: list, totals: list, where: list[str]) -> list[float]:
+def _epoch_losses(losses: list, where: list[str], totals: list | None = None) -> list[float]:
     """An epoch's update losses (device scalars) as floats, read once the epoch is queued: reading
     each as it comes would stop the host from gathering the next minibatch while the device runs
-    the update. The first non-finite `totals` (what was differentiated) fails the fit, named by
-    its `where`, before the epoch's state can be kept."""
-    totals = np.asarray(jax.device_get(totals), np.float64)
-    bad = np.flatnonzero(~np.isfinite(totals))
+    the update. The first non-finite of `totals` (what was differentiated; the losses themselves if
+    None) fails the fit, named by its `where`, before the epoch's state can be kept."""
+    got = np.asarray(jax.device_get(losses if totals is None else losses + totals), np.float64)
+    checked = got[len(losses) :] if totals is not None else got
+    bad = np.flatnonzero(~np.isfinite(checked))
     if bad.size:
-        raise FloatingPointError(f"student fit diverged: loss {totals[bad[0]]} at {where[bad[0]]}")
-    return [float(v) for v in jax.device_get(losses)]
+        raise FloatingPointError(f"student fit diverged: loss {checked[bad[0]]} at {where[bad[0]]}")
+    return got[: len(losses)].tolist()
 
 
 def _check_finite(params) -> None:
@@ -592,7 +593,7 @@ def fit(params, x: np.ndarray, y: np.ndarray, config: DistillConfig, key: jax.Ar
             idx = perm[i * bs : (i + 1) * bs]
             params, opt_state, loss = update(params, opt_state, jnp.asarray(x[idx]), jnp.asarray(y[idx]))
             losses.append(loss)
-        losses = _epoch_losses(losses, losses, [f"batch {i} of {n // bs}" for i in range(len(losses))])
+        losses = _epoch_losses(losses, [f"batch {i} of {n // bs}" for i in range(len(losses))])
         kept.save(e + 1, config.epochs, (params, opt_state))
     _check_finite(params)
     return params, float(np.mean(losses))

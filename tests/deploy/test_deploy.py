@@ -709,7 +709,7 @@ def test_distill_cli_reuses_kept_evaluations_and_refuses_another_experiment(tmp_
     assert "holds a distillation from another teacher or experiment ('runs/exp/ppo')" in capsys.readouterr().err
 
 
-def test_non_finite_samples_and_a_diverging_fit_are_refused(env, student):
+def test_non_finite_samples_and_a_diverging_fit_are_refused(env, student, tmp_path, monkeypatch):
     """A NaN or huge input, a NaN label, or a fit whose loss stops being finite would make every
     later student NaN (a GPU run trained five rounds on NaN): each is an error naming where it is."""
     x = np.zeros((5, student.input_size), np.float32)
@@ -747,7 +747,10 @@ def test_non_finite_samples_and_a_diverging_fit_are_refused(env, student):
     gru = ds.make_student(env, dataclasses.replace(RECURRENT, hidden=(8,)))
     x = np.zeros((4, 8, gru.input_size), np.float32)
     x[:, 4:] = 3e38
-    cfg = dataclasses.replace(ds.DistillConfig(student=gru.config), epochs=1, batch_size=8)  # 2 episodes an update
+    cfg = dataclasses.replace(ds.DistillConfig(student=gru.config), epochs=2, batch_size=8)  # 2 episodes an update
+    monkeypatch.setattr(ds, "FIT_SAVE_EVERY_S", 0.0)  # epoch 1 would be kept, were it finite
+    progress = tmp_path / "000.fit"
     with pytest.raises(FloatingPointError, match=r"fit diverged: loss nan at batch 0, step 4$"):
         ds.fit(ds.init_params(gru, jax.random.PRNGKey(0)), x, np.zeros((4, 8, 12), np.float32), cfg,
-               jax.random.PRNGKey(1), np.ones((4, 8), bool))  # fmt: skip
+               jax.random.PRNGKey(1), np.ones((4, 8), bool), progress)  # fmt: skip
+    assert ds.checkpoints.latest_step(progress) is None
