@@ -7,6 +7,7 @@ Prints one JSON line per (depth, stage) with the jitted stage's compile and run 
 import os
 import sys
 import time
+from importlib.metadata import version
 
 sys.path.insert(0, os.path.dirname(__file__))
 
@@ -55,7 +56,8 @@ def main() -> None:
             jax.block_until_ready(out)
             run_ms = (time.perf_counter() - t0) * 1e3
             emit("chain_depth_ops", "stage_ms", round(run_ms, 3), "ms", out_path, compile_s=round(compile_s, 2),
-                 stage=name, depth=depth, xla_flags=os.environ.get("XLA_FLAGS", ""))  # fmt: skip
+                 stage=name, depth=depth, xla_flags=os.environ.get("XLA_FLAGS", ""),
+                 mujoco=mujoco.__version__, mujoco_mjx=version("mujoco-mjx"))  # fmt: skip
 
 
 if __name__ == "__main__":
