@@ -63,7 +63,9 @@ for what in "$@"; do
     # round and evaluation kept (tactful distill), so the job may span several calls. Once its rounds
     # are done, the folder's small part (no round samples) comes back as $OUT/distill_run.tar (one
     # file: a call returns at most 8, two folders deep): put it at runs/distill_gpu.tar and carry
-    # that, and a fresh machine goes on with the evaluations left
+    # that, and a fresh machine goes on with the evaluations left. A round cut off in its fit sends
+    # its fit's progress (rounds/<r>.fit, a few MB) in the tar too, not its samples (2.4 GB a round
+    # for distill_recurrent_long): a fresh machine rolls round 0 out again and goes on with its fit
     # DISTILL_WARP=1: the task under MuJoCo Warp (after `warp`'s parts are in /tmp/warp, see below);
     # DISTILL_CONFIG=distill_memory: the student that sees 2 s back (its own folder, /tmp/distill_run_memory,
     # and runs/distill_gpu_memory.tar); DISTILL_CONFIG=distill_recurrent: the GRU student (likewise _recurrent);
@@ -76,7 +78,7 @@ for what in "$@"; do
         JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache timeout ${DISTILL_S:-560} python3 benchmarks/distill_quality.py --teacher heuristic --config experiment_paper \
         --distill-config ${DISTILL_CONFIG:-distill} --distill-set "${DISTILL_SET:-}" --set "$SET" --run $R --out "$OUT/distill_quality.jsonl"
         (cd $R && tar -cf "$OUT/distill_run.tar" $(ls -d checkpoint student experiment.json history.json \
-          distill_metrics.jsonl distill_eval_parts distill_eval.json 2>/dev/null)) ;;
+          distill_metrics.jsonl distill_eval_parts distill_eval.json rounds/*.fit 2>/dev/null)) ;;
     # the scene under MuJoCo Warp (SceneConfig(impl="warp"); parts: benchmarks/gpu_warp_parts.sh), with
     # WARP_TASK=1 the task step under Warp too, with WARP_JAX=1 MJX-JAX's physics step, same machine
     # WARP_GRAPH="warp jax ...": the CUDA graph modes to time (SceneConfig.warp_graph_mode; the task

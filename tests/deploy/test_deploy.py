@@ -267,7 +267,7 @@ def test_dagger_fits_the_teacher_exports_and_resumes_exactly(env, tmp_path, monk
         split = [(n_t, h["success_teacher_driven"]), (cfg.envs - n_t, h["success_student_driven"])]
         assert sum(n * (s or 0.0) for n, s in split) == pytest.approx(cfg.envs * h["success"])
     # Cut off after round 0, then the same folder with the whole config: the same student.
-    run(dataclasses.replace(cfg, rounds=1), tmp_path / "cut")
+    _, first, _ = run(dataclasses.replace(cfg, rounds=1), tmp_path / "cut")
     notes = []
     _, resumed, again = ds.distill(env, teacher, heuristic.init_state(hcfg), cfg, notes.append, tmp_path / "cut")
     assert notes[0] == {"resumed_after_round": 0, "samples": history[0]["samples"]}
@@ -276,6 +276,32 @@ def test_dagger_fits_the_teacher_exports_and_resumes_exactly(env, tmp_path, monk
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     with pytest.raises(ValueError, match="another config .*envs"):
         run(dataclasses.replace(cfg, envs=3), tmp_path / "cut")
+    # Cut off in round 0's fit, and only the fit's progress taken to another machine (not the
+    # round's samples, 2.4 GB for distill_recurrent_long): the round is rolled out again and the
+    # fit goes on from its kept epoch, to the student of the unbroken round.
+    save, load, resumed_at = ds._FitProgress.save, ds._FitProgress.load, []
+
+    def save_then_stop(self, done, epochs, state):
+        save(self, done, epochs, state)
+        if done == 6:
+            raise KeyboardInterrupt  # as a call's time limit would
+
+    def load_and_note(self, state):
+        done, state = load(self, state)
+        resumed_at.append(done)
+        return done, state
+
+    monkeypatch.setattr(ds._FitProgress, "save", save_then_stop)
+    with pytest.raises(KeyboardInterrupt):
+        run(dataclasses.replace(cfg, rounds=1), tmp_path / "moved")
+    monkeypatch.setattr(ds._FitProgress, "save", save)
+    monkeypatch.setattr(ds._FitProgress, "load", load_and_note)
+    (tmp_path / "moved" / "rounds" / "000.npz").unlink()
+    assert (tmp_path / "moved" / "rounds" / "000.fit").is_dir()
+    _, moved, _ = run(dataclasses.replace(cfg, rounds=1), tmp_path / "moved")
+    assert resumed_at == [6]
+    for a, b in zip(jax.tree.leaves(moved), jax.tree.leaves(first), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     with pytest.raises(ValueError, match="holds 2 DAgger rounds, more than the 1"):
         run(dataclasses.replace(cfg, rounds=1), tmp_path / "whole")
     assert history[-1]["samples"] > history[0]["samples"] > 0
