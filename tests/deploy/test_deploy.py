@@ -158,6 +158,30 @@ def robot_and_loop(env, student, tmp_path_factory):
     return path
 
 
+def _cut_fits(monkeypatch, epoch: int):
+    """Fits keeping their progress stop once their epoch `epoch` is saved (KeyboardInterrupt, as a
+    call's time limit would). Returns (resume: lets fits run on and has each note the epochs it
+    found done, that list)."""
+    save, load, resumed_at = ds._FitProgress.save, ds._FitProgress.load, []
+
+    def save_then_stop(self, done, epochs, state):
+        save(self, done, epochs, state)
+        if done == epoch:
+            raise KeyboardInterrupt
+
+    def load_and_note(self, state):
+        done, state = load(self, state)
+        resumed_at.append(done)
+        return done, state
+
+    def resume():
+        monkeypatch.setattr(ds._FitProgress, "save", save)
+        monkeypatch.setattr(ds._FitProgress, "load", load_and_note)
+
+    monkeypatch.setattr(ds._FitProgress, "save", save_then_stop)
+    return resume, resumed_at
+
+
 def _loop(env, path, key=0, action=None, student=None, **limits):
     if action is not None:
         path = ds.export(path.parent / f"const_{abs(hash(tuple(action)))}", env, student,
@@ -279,23 +303,10 @@ def test_dagger_fits_the_teacher_exports_and_resumes_exactly(env, tmp_path, monk
     # Cut off in round 0's fit, and only the fit's progress taken to another machine (not the
     # round's samples, 2.4 GB for distill_recurrent_long): the round is rolled out again and the
     # fit goes on from its kept epoch, to the student of the unbroken round.
-    save, load, resumed_at = ds._FitProgress.save, ds._FitProgress.load, []
-
-    def save_then_stop(self, done, epochs, state):
-        save(self, done, epochs, state)
-        if done == 6:
-            raise KeyboardInterrupt  # as a call's time limit would
-
-    def load_and_note(self, state):
-        done, state = load(self, state)
-        resumed_at.append(done)
-        return done, state
-
-    monkeypatch.setattr(ds._FitProgress, "save", save_then_stop)
+    resume, resumed_at = _cut_fits(monkeypatch, 6)
     with pytest.raises(KeyboardInterrupt):
         run(dataclasses.replace(cfg, rounds=1), tmp_path / "moved")
-    monkeypatch.setattr(ds._FitProgress, "save", save)
-    monkeypatch.setattr(ds._FitProgress, "load", load_and_note)
+    resume()
     (tmp_path / "moved" / "rounds" / "000.npz").unlink()
     assert (tmp_path / "moved" / "rounds" / "000.fit").is_dir()
     _, moved, _ = run(dataclasses.replace(cfg, rounds=1), tmp_path / "moved")
@@ -518,23 +529,10 @@ def test_a_fit_cut_off_goes_on_from_its_last_saved_epoch(env, student, tmp_path,
     params, key = ds.init_params(student, jax.random.PRNGKey(0)), jax.random.PRNGKey(1)
     path = tmp_path / "rounds" / "000.fit"
     want, want_loss = ds.fit(params, x, y, cfg, key, m)
-    save, load, resumed_at = ds._FitProgress.save, ds._FitProgress.load, []
-
-    def save_then_stop(self, done, epochs, state):
-        save(self, done, epochs, state)
-        if done == 3:
-            raise KeyboardInterrupt  # as a call's time limit would
-
-    def load_and_note(self, state):
-        done, state = load(self, state)
-        resumed_at.append(done)
-        return done, state
-
-    monkeypatch.setattr(ds._FitProgress, "save", save_then_stop)
+    resume, resumed_at = _cut_fits(monkeypatch, 3)
     with pytest.raises(KeyboardInterrupt):
         ds.fit(params, x, y, cfg, key, m, path)
-    monkeypatch.setattr(ds._FitProgress, "save", save)
-    monkeypatch.setattr(ds._FitProgress, "load", load_and_note)
+    resume()
     got, loss = ds.fit(params, x, y, cfg, key, m, path)
     assert resumed_at == [3] and loss == want_loss
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
