@@ -64,7 +64,7 @@ for what in "$@"; do
     # are done, the folder's small part (no round samples) comes back as $OUT/distill_run.tar (one
     # file: a call returns at most 8, two folders deep): put it at runs/distill_gpu.tar and carry
     # that, and a fresh machine goes on with the evaluations left. A round cut off in its fit sends
-    # its fit's progress (rounds/<r>.fit, a few MB) in the tar too, not its samples (2.4 GB a round
+    # its fit's progress (rounds/<r>.fit: parameters, optimiser state) in the tar too, not its samples (2.4 GB a round
     # for distill_recurrent_long): a fresh machine rolls round 0 out again and goes on with its fit
     # DISTILL_WARP=1: the task under MuJoCo Warp (after `warp`'s parts are in /tmp/warp, see below);
     # DISTILL_CONFIG=distill_memory: the student that sees 2 s back (its own folder, /tmp/distill_run_memory,
