@@ -53,8 +53,9 @@ for what in "$@"; do
         ${TRAIN_ARGS:-} --out "$OUT/train_speed.jsonl" ;;
     pspeed) timeout ${PSPEED_S:-150} python3 benchmarks/perception_quality.py --weights default --skip quality identification \
         --batch 4096 --out "$OUT/perception_quality.jsonl" ;;
+    # HEURISTIC_OBJECTS="sphere bottle torus": in a bin of held-out objects
     heuristic) timeout ${HEURISTIC_S:-420} python3 benchmarks/task_quality.py --run heuristic --config experiment_paper --envs ${HEURISTIC_ENVS:-768} \
-        --steps 2000 --eval-out /tmp/eval --out "$OUT/task_quality.jsonl"
+        --steps 2000 ${HEURISTIC_OBJECTS:+--objects $HEURISTIC_OBJECTS} --eval-out /tmp/eval --out "$OUT/task_quality.jsonl"
         cp /tmp/eval/eval_heuristic.json /tmp/eval/chamfer_heuristic.png "$OUT/" ;;
     fitspeed) timeout ${FITSPEED_S:-200} python3 benchmarks/distill_fit_speed.py --out "$OUT/distill_fit_speed.jsonl" ;;
     profile) for t in physics task; do timeout ${PROFILE_S:-200} python3 benchmarks/step_profile.py --target $t --config paper \

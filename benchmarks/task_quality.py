@@ -3,6 +3,9 @@ method (the heuristic, a BC folder or a PPO run), from `tactful eval`.
 
   python benchmarks/task_quality.py --run heuristic --config experiment_paper --envs 768 --steps 2000 --out r.jsonl
   python benchmarks/task_quality.py --run heuristic --config experiment_smoke --envs 4 --steps 20      # CPU
+  python benchmarks/task_quality.py --run heuristic --config experiment_paper --objects sphere bottle torus ...
+
+Rows name the bin's objects (`bin`) and whether the target is a held-out object (`held_out`).
 """
 
 from __future__ import annotations
@@ -36,6 +39,7 @@ def main() -> None:
     ap.add_argument("--envs", type=int, default=0)
     ap.add_argument("--steps", type=int, default=0)
     ap.add_argument("--seed", type=int, default=123)
+    ap.add_argument("--objects", nargs="+", default=None, help="the bin's objects (default: the run's task's)")
     ap.add_argument("--eval-out", default="", help="keep eval's tables and plots here (default: a temporary folder)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -46,6 +50,8 @@ def main() -> None:
            "--steps", str(args.steps), "--seed", str(args.seed), "--out", folder]  # fmt: skip
     if args.set:
         cmd += ["--set", args.set]
+    if args.objects:
+        cmd += ["--objects", *args.objects]
     t0 = time.perf_counter()
     if tactful(cmd) != 0:
         raise SystemExit("eval failed")
@@ -55,7 +61,7 @@ def main() -> None:
     for r in json.load(open(os.path.join(folder, path))):
         fields = dict(method=r["method"], object=r["object"], batch=r["episodes"], config=args.config,
                       steps=args.steps or None, seed=args.seed, eval_minutes=minutes, set=args.set or None,
-                      scoring=scoring)  # fmt: skip
+                      scoring=scoring, bin=r["bin"], held_out=r["held_out"])  # fmt: skip
         emit("task_quality", "success_rate", r["success_rate"], "fraction", args.out, **fields)
         emit("task_quality", "chamfer_m", r["chamfer_m"], "m", args.out, std=r["chamfer_std_m"], **fields)
         emit("task_quality", "init_distance_m", r["init_distance_m"], "m", args.out, **fields)

@@ -16,7 +16,9 @@ trained variant, `evals/<variant>.json` and `evals/chamfer_<variant>.npy`; and t
 variant) and, for trained variants, `training_chamfer.png` (episode Chamfer per target object
 over training). A stage already done is kept and reused: a stopped ablation continues where it
 stopped (a partly trained variant resumes from its newest checkpoint); pass `--fresh-eval` to
-evaluate again with other `--envs` / `--steps`.
+evaluate again with other `--envs` / `--steps`. With `--objects` (another bin: the held-out
+objects, say) the same variants (trained in the config's bin, reused) are evaluated in that bin,
+and its evaluations, tables and plots go into `evals_<name>+<name>.../` instead.
 """
 
 from __future__ import annotations
@@ -121,17 +123,26 @@ def _stage(what: str, where: Path) -> None:
     print(f"[ablate] {what} -> {where}", file=sys.stderr, flush=True)
 
 
+def eval_dir(out: Path, objects) -> Path:
+    """Where the evaluations go: `evals/` in the config's bin, `evals_<a>+<b>.../` in the bin `objects`
+    (`--objects`, whose tables and plots go there too)."""
+    from tactful_jax.sim.objects import check_object_names
+
+    return out / ("evals_" + "+".join(check_object_names(objects)) if objects else "evals")
+
+
 def _evaluate(args, out: Path, v: Variant, run: str) -> list[dict]:
     import numpy as np
 
     from tactful_jax.cli import learn
 
-    path, curve_path = out / "evals" / f"{v.name}.json", out / "evals" / f"chamfer_{v.name}.npy"
+    folder = eval_dir(out, args.objects)
+    path, curve_path = folder / f"{v.name}.json", folder / f"chamfer_{v.name}.npy"
     if path.is_file() and curve_path.is_file() and not args.fresh_eval:
         return json.loads(path.read_text())
     _stage("eval", path)
-    env, results, _ = learn.evaluate(run, _namespace(args, set=_set(args, v.overrides)), args.envs, args.steps,
-                                     args.seed)  # fmt: skip
+    ns = _namespace(args, set=_set(args, v.overrides), objects=args.objects)
+    env, results, _ = learn.evaluate(run, ns, args.envs, args.steps, args.seed)
     rows = learn.evaluation_table(env, results, v.name)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(rows, indent=2))
@@ -202,6 +213,9 @@ def run_ablation(args) -> dict:
     if args.envs < 0 or args.steps < 0:
         raise ValueError("--envs and --steps must be >= 0 (0: the config's)")
     out = Path(args.out)
+    evals_dir = eval_dir(out, args.objects)  # checks the names before anything is trained
+    tables_dir = evals_dir if args.objects else out
+    bin_note = f" (bin: {', '.join(args.objects)})" if args.objects else ""
     out.mkdir(parents=True, exist_ok=True)
     per_table = {t: variants(t) for t in tables}
     needed = list({v.name: v for vs in per_table.values() for v in vs}.values())
@@ -210,15 +224,15 @@ def run_ablation(args) -> dict:
     written = {}
     for t, vs in per_table.items():
         rows = table_rows({v.name: evals[v.name] for v in vs}, {v.name: v.label for v in vs})
-        md, csv_path = write_table(rows, out / f"table_{t}.md", TITLES[t])
-        curves = {v.name: np.load(out / "evals" / f"chamfer_{v.name}.npy") for v in vs}
+        md, csv_path = write_table(rows, tables_dir / f"table_{t}.md", TITLES[t] + bin_note)
+        curves = {v.name: np.load(evals_dir / f"chamfer_{v.name}.npy") for v in vs}
         written[t] = {"markdown": str(md), "csv": str(csv_path),
-                      "chamfer": str(plots.chamfer_bands(curves, out / f"chamfer_{t}.png"))}  # fmt: skip
+                      "chamfer": str(plots.chamfer_bands(curves, tables_dir / f"chamfer_{t}.png"))}  # fmt: skip
     trained = {v.name: out / v.name / "metrics.jsonl" for v in needed if v.kind == "ppo"}
     if trained:
         series = {n: plots.read_jsonl(p) for n, p in trained.items() if p.is_file()}
         written["training_chamfer"] = str(plots.training_chamfer(series, out / "training_chamfer.png"))
-    (out / "ablation.json").write_text(json.dumps(written, indent=2))
+    (tables_dir / "ablation.json").write_text(json.dumps(written, indent=2))
     return written
 
 
@@ -237,6 +251,9 @@ def add_parsers(sub, cache_arg) -> None:
     a.add_argument("--steps", type=int, default=0, help="steps per evaluation episode (default: eval_steps)")
     a.add_argument("--seed", type=int, default=123, help="evaluation seed (the same scenes for every variant)")
     a.add_argument("--fresh-eval", action="store_true", help="evaluate again even where evals/ has a result")
+    a.add_argument("--objects", nargs="+", default=None, metavar="NAME",
+                   help="evaluate the variants (trained in the config's bin) in a bin of these objects, e.g. the "
+                        "held-out sphere bottle torus; evaluations and tables go into evals_<names>/")  # fmt: skip
     a.add_argument("--devices", type=int, default=0, help="shard the scenes over this many devices (0: all)")
     cache_arg(a)
     a.set_defaults(fn=cmd_ablate)

@@ -248,14 +248,18 @@ def load_policy(run_arg: str, args):
     from tactful_jax.agents.ppo import make_ppo
 
     exp, is_bc = run_experiment(run_arg, args)
-    env = _env(exp)
+    objects = getattr(args, "objects", None)  # eval --objects: another bin (the held-out objects, say)
+    env = _env(exp, {"scene": {"objects": list(objects)}} if objects else None)
     if run_arg == HEURISTIC:
         policy, pstate = _heuristic_policy(env)
         return exp, env, policy, pstate, HEURISTIC
     from tactful_jax.envs.bin_search import OBS_SIZE
 
-    nets = _networks(env, exp)
-    ppo = make_ppo(env, exp.ppo, env.config.history, OBS_SIZE)  # the template matches the run
+    # A PPO checkpoint holds its training scenes (every object's bodies): restore it with the run's
+    # own env and act in `env`, whose observations have the same shapes whatever objects are in the bin.
+    run_env = _env(exp) if objects else env
+    nets = _networks(run_env, exp)
+    ppo = make_ppo(run_env, exp.ppo, run_env.config.history, OBS_SIZE)  # the template matches the run
     if is_bc:
         actor, norm = _bc_init(run_arg, nets)
         params = {**nets.init(jax.random.PRNGKey(0)), **actor}
@@ -306,7 +310,10 @@ def cmd_eval(args) -> int:
 
 
 def evaluation_table(env, results, method: str) -> list[dict]:
-    """Per target object: success rate, Chamfer mean/std over episodes that gathered points, Init Δ."""
+    """Per target object: success rate, Chamfer mean/std over episodes that gathered points, Init Δ;
+    with the bin's objects and whether the target is one of the library's held-out objects (which no
+    perception model or default config is trained on)."""
+    from tactful_jax.sim.objects import HELD_OUT_OBJECTS
 
     rows = []
     for i, name in enumerate(env.config.scene.objects):
@@ -324,6 +331,7 @@ def evaluation_table(env, results, method: str) -> list[dict]:
             "misidentified_rate": float(results.misidentified[sel].mean()),
             "safety_rate": float(results.safety[sel].mean()),
             "steps_mean": float(results.steps[sel].mean()),
+            "bin": list(env.config.scene.objects), "held_out": name in HELD_OUT_OBJECTS,
         })  # fmt: skip
     return rows
 
@@ -356,4 +364,7 @@ def add_parsers(sub, cache_arg) -> None:
     e.add_argument("--envs", type=int, default=0, help="episodes (default: the config's eval_envs)")
     e.add_argument("--steps", type=int, default=0, help="steps per episode at most (default: eval_steps)")
     e.add_argument("--seed", type=int, default=123)
+    e.add_argument("--objects", nargs="+", default=None, metavar="NAME",
+                   help="the bin's objects for this evaluation (default: the run's task's), e.g. the held-out "
+                        "sphere bottle torus; any library object")  # fmt: skip
     e.set_defaults(fn=cmd_eval)

@@ -9,6 +9,7 @@ import pytest
 from PIL import Image
 
 from tactful_jax.cli.main import main as _main
+from tactful_jax.sim.objects import PAPER_OBJECTS
 
 CACHE = jax.config.jax_compilation_cache_dir  # the tests' (set in conftest.py); the notebook's too
 
@@ -59,8 +60,16 @@ def test_demos_bc_ppo_resume_eval(tmp_path, capsys):
         assert rows and all(r["method"] == method and 0.0 <= r["success_rate"] <= 1.0 for r in rows)
         assert sum(r["episodes"] for r in rows) == 2
         assert all(math.isfinite(r["init_distance_m"]) for r in rows)
+        assert all(r["bin"] == list(PAPER_OBJECTS) and not r["held_out"] for r in rows)
         assert _image_size(f"{out}/chamfer_{method}.png")[0] > 300 and _image_size(f"{out}/eval_{method}.png")[0] > 100
         curve = np.load(f"{out}/chamfer_{method}.npy")
         assert curve.shape[0] == 2 and 1 <= curve.shape[1] <= 6  # [episodes, steps]
+    # The trained run in a bin of held-out objects (its own task otherwise): the rows name them.
+    assert main(["eval", "--run", run, "--objects", "sphere", "torus", "--out", f"{out}/held_out"]) == 0
+    rows = json.loads(capsys.readouterr().out)
+    assert {r["object"] for r in rows} <= {"sphere", "torus"} and sum(r["episodes"] for r in rows) == 2
+    assert all(r["bin"] == ["sphere", "torus"] and r["held_out"] for r in rows)
+    assert main(["eval", "--run", run, "--objects", "teapot"]) == 2
+    assert "unknown object name(s) ['teapot']" in capsys.readouterr().err
     assert main(["eval", "--run", str(tmp_path / "nothing")]) == 2
     assert "not a training or BC run" in capsys.readouterr().err

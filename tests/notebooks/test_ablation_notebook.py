@@ -78,5 +78,22 @@ def test_the_notebook_runs_the_small_ablation_and_reuses_it(tmp_path, capsys):
     capsys.readouterr()
     assert main(["ablate", "--set", small, "--tables", "main", "--out", str(out), "--cache-dir", ""]) == 0
     assert "[ablate]" not in capsys.readouterr().err
+    # The same variants in a bin of held-out objects: only evaluated (trained in the config's bin),
+    # into their own folder, whose table names those objects.
+    import jax
+
+    args = ["ablate", "--set", small, "--tables", "main", "--out", str(out), "--objects", "sphere", "torus"]
+    assert main([*args, "--cache-dir", jax.config.jax_compilation_cache_dir]) == 0
+    stages = [line for line in capsys.readouterr().err.splitlines() if line.startswith("[ablate]")]
+    assert len(stages) == 4 and all(line.startswith("[ablate] eval") for line in stages), stages
+    held = out / "evals_sphere+torus"
+    with (held / "table_main.csv").open() as fh:
+        rows = list(csv.DictReader(fh))
+    assert {r["variant"] for r in rows} == {"heuristic", "bc", "rl_no_bc", "ours"}
+    assert {r["object"] for r in rows} <= {"sphere", "torus", "all"}
+    assert (held / "table_main.md").read_text().startswith("### Table I: methods (bin: sphere, torus)")
+    assert json.loads((held / "ablation.json").read_text())["main"]["csv"] == str(held / "table_main.csv")
+    assert main(["ablate", "--tables", "main", "--out", str(out), "--objects", "teapot"]) == 2
+    assert "unknown object name(s) ['teapot']" in capsys.readouterr().err
     assert main(["ablate", "--tables", "main,nope", "--out", str(out)]) == 2
     assert "known ['main', 'rewards', 'completion']" in capsys.readouterr().err
