@@ -131,12 +131,12 @@ def eval_dir(out: Path, objects) -> Path:
     return out / ("evals_" + "+".join(check_object_names(objects)) if objects else "evals")
 
 
-def _evaluate(args, out: Path, v: Variant, run: str) -> list[dict]:
+def _evaluate(args, folder: Path, v: Variant, run: str) -> list[dict]:
+    """Variant `v` (loaded from `run`) evaluated into `folder` (`eval_dir`), or its result kept there."""
     import numpy as np
 
     from tactful_jax.cli import learn
 
-    folder = eval_dir(out, args.objects)
     path, curve_path = folder / f"{v.name}.json", folder / f"chamfer_{v.name}.npy"
     if path.is_file() and curve_path.is_file() and not args.fresh_eval:
         return json.loads(path.read_text())
@@ -220,7 +220,7 @@ def run_ablation(args) -> dict:
     per_table = {t: variants(t) for t in tables}
     needed = list({v.name: v for vs in per_table.values() for v in vs}.values())
     where = _prepare(args, out, needed)
-    evals = {v.name: _evaluate(args, out, v, where[v.name]) for v in needed}
+    evals = {v.name: _evaluate(args, evals_dir, v, where[v.name]) for v in needed}
     written = {}
     for t, vs in per_table.items():
         rows = table_rows({v.name: evals[v.name] for v in vs}, {v.name: v.label for v in vs})

@@ -255,11 +255,11 @@ def load_policy(run_arg: str, args):
         return exp, env, policy, pstate, HEURISTIC
     from tactful_jax.envs.bin_search import OBS_SIZE
 
-    # A PPO checkpoint holds its training scenes (every object's bodies): restore it with the run's
-    # own env and act in `env`, whose observations have the same shapes whatever objects are in the bin.
-    run_env = _env(exp) if objects else env
-    nets = _networks(run_env, exp)
-    ppo = make_ppo(run_env, exp.ppo, run_env.config.history, OBS_SIZE)  # the template matches the run
+    nets = _networks(env, exp)  # observation and action sizes do not depend on the bin's objects
+    # A PPO checkpoint holds its training scenes (every object's bodies): its template is built with
+    # the run's own env, and the policy acts in `env`.
+    run_env = _env(exp) if objects and not is_bc else env
+    ppo = make_ppo(run_env, exp.ppo, env.config.history, OBS_SIZE)  # the template matches the run
     if is_bc:
         actor, norm = _bc_init(run_arg, nets)
         params = {**nets.init(jax.random.PRNGKey(0)), **actor}

@@ -6,6 +6,7 @@ import math
 import os
 from pathlib import Path
 
+import jax
 import pytest
 
 from tactful_jax.cli import ablate
@@ -80,8 +81,6 @@ def test_the_notebook_runs_the_small_ablation_and_reuses_it(tmp_path, capsys):
     assert "[ablate]" not in capsys.readouterr().err
     # The same variants in a bin of held-out objects: only evaluated (trained in the config's bin),
     # into their own folder, whose table names those objects.
-    import jax
-
     args = ["ablate", "--set", small, "--tables", "main", "--out", str(out), "--objects", "sphere", "torus"]
     assert main([*args, "--cache-dir", jax.config.jax_compilation_cache_dir]) == 0
     stages = [line for line in capsys.readouterr().err.splitlines() if line.startswith("[ablate]")]
