@@ -167,6 +167,12 @@ class TaskConfig:
             chunk is None or chunk == "auto" or (isinstance(chunk, int) and not isinstance(chunk, bool) and chunk >= 1)
         ):
             errors.append(f"chamfer_chunk must be a tile size >= 1, None or 'auto', got {chunk!r}")
+        repeated = sorted({n for n in self.scene.objects if self.scene.objects.count(n) > 1})
+        if repeated:
+            errors.append(
+                f"the bin names {repeated} more than once ({list(self.scene.objects)}): a target is named by its "
+                "object, so the task's objects must be distinct"
+            )
         if self.target is not None and self.target not in self.scene.objects:
             errors.append(f"target {self.target!r} is not in the scene's objects {list(self.scene.objects)}")
         if errors:

@@ -258,6 +258,8 @@ def test_bad_configs_raise_clear_errors():
         load_config("smoke", {"scene": {"objects": ["cube", "kettle"]}})
     with pytest.raises(ValueError, match="not in the scene"):
         TaskConfig(target="sphere")
+    with pytest.raises(ValueError, match=r"names \['sphere'\] more than once"):
+        load_config("smoke", {"scene": {"objects": ["sphere", "cube", "sphere"]}})
     with pytest.raises(ValueError, match="identify_per_step"):
         TaskConfig(identify_per_step=0)
     for bad in (0, "fast", True):
