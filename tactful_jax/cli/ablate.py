@@ -126,9 +126,9 @@ def _stage(what: str, where: Path) -> None:
 def eval_dir(out: Path, objects) -> Path:
     """Where the evaluations go: `evals/` in the config's bin, `evals_<a>+<b>.../` in the bin `objects`
     (`--objects`, whose tables and plots go there too)."""
-    from tactful_jax.sim.objects import check_object_names
+    from tactful_jax.sim.objects import check_distinct
 
-    return out / ("evals_" + "+".join(check_object_names(objects)) if objects else "evals")
+    return out / ("evals_" + "+".join(check_distinct(objects)) if objects else "evals")
 
 
 def _evaluate(args, folder: Path, v: Variant, run: str) -> list[dict]:

@@ -73,7 +73,7 @@ from tactful_jax.sim import hand as hand_lib
 from tactful_jax.sim import scene as sim
 from tactful_jax.sim import taxels as tx
 from tactful_jax.sim import ur10e
-from tactful_jax.sim.objects import load_object
+from tactful_jax.sim.objects import check_distinct, load_object
 
 OBS_SIZES = {"p": 9, "j": 6, "h": 6, "f": hand_lib.NUM_TAXELS, "c": 1088}
 OBS_SIZE = sum(OBS_SIZES.values())  # 2171
@@ -167,12 +167,10 @@ class TaskConfig:
             chunk is None or chunk == "auto" or (isinstance(chunk, int) and not isinstance(chunk, bool) and chunk >= 1)
         ):
             errors.append(f"chamfer_chunk must be a tile size >= 1, None or 'auto', got {chunk!r}")
-        repeated = sorted({n for n in self.scene.objects if self.scene.objects.count(n) > 1})
-        if repeated:
-            errors.append(
-                f"the bin names {repeated} more than once ({list(self.scene.objects)}): a target is named by its "
-                "object, so the task's objects must be distinct"
-            )
+        try:
+            check_distinct(self.scene.objects)
+        except ValueError as e:
+            errors.append(str(e))
         if self.target is not None and self.target not in self.scene.objects:
             errors.append(f"target {self.target!r} is not in the scene's objects {list(self.scene.objects)}")
         if errors:

@@ -221,6 +221,18 @@ def check_object_names(names) -> tuple[str, ...]:
     return names
 
 
+def check_distinct(names) -> tuple[str, ...]:
+    """Validate a task's bin: library names, none twice (a target is named by its object)."""
+    names = check_object_names(names)
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise ValueError(
+            f"the bin names {repeated} more than once ({list(names)}): a target is named by its object, so the "
+            "task's objects must be distinct"
+        )
+    return names
+
+
 def build_object(name: str) -> tuple[trimesh.Trimesh, list[Piece]]:
     """Ground-truth mesh and collision pieces of a library object, freshly built."""
     check_object_names([name])

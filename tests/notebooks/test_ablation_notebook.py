@@ -94,5 +94,7 @@ def test_the_notebook_runs_the_small_ablation_and_reuses_it(tmp_path, capsys):
     assert json.loads((held / "ablation.json").read_text())["main"]["csv"] == str(held / "table_main.csv")
     assert main(["ablate", "--tables", "main", "--out", str(out), "--objects", "teapot"]) == 2
     assert "unknown object name(s) ['teapot']" in capsys.readouterr().err
+    assert main(["ablate", "--tables", "main", "--out", str(out), "--objects", "sphere", "torus", "sphere"]) == 2
+    assert "names ['sphere'] more than once" in capsys.readouterr().err
     assert main(["ablate", "--tables", "main,nope", "--out", str(out)]) == 2
     assert "known ['main', 'rewards', 'completion']" in capsys.readouterr().err

@@ -165,6 +165,10 @@ def test_unknown_and_empty_object_names():
         objects.check_object_names(["cube", "teapot"])
     with pytest.raises(ValueError, match="empty"):
         objects.check_object_names([])
+    assert objects.check_object_names(["cube", "cube"]) == ("cube", "cube")  # a scene may hold two cubes
+    assert objects.check_distinct(["cube", "sphere"]) == ("cube", "sphere")
+    with pytest.raises(ValueError, match=r"names \['cube'\] more than once"):
+        objects.check_distinct(["cube", "sphere", "cube"])
 
 
 @pytest.mark.slow
