@@ -25,10 +25,34 @@ class CheckpointError(ValueError):
     """A checkpoint that should exist does not, or does not fit the template."""
 
 
+def _shape_dtype(x) -> tuple[tuple[int, ...], np.dtype]:
+    """Shape and dtype of an array or of an abstract one (`jax.ShapeDtypeStruct`, `jax.eval_shape`'s)."""
+    if _abstract(x):
+        return tuple(x.shape), np.dtype(x.dtype)
+    x = np.asarray(x) if not hasattr(x, "dtype") else x
+    return tuple(np.shape(x)), np.dtype(x.dtype)
+
+
+def _empty(x) -> bool:
+    return 0 in _shape_dtype(x)[0]
+
+
+def _abstract(x) -> bool:
+    return isinstance(x, jax.ShapeDtypeStruct)
+
+
+def _put_back(restored, template):
+    """A restored leaf as the template's: its empty array back; on the device where the template is
+    abstract (orbax then restores host arrays)."""
+    if _empty(template):
+        return np.zeros(*_shape_dtype(template)) if _abstract(template) else template
+    return jax.device_put(restored) if _abstract(template) else restored
+
+
 def _fill_empty(tree):
     """Orbax cannot store zero-size arrays (e.g. MJX's empty `act`): store a 1-element stand-in;
     `restore_latest` puts the template's empty array back."""
-    return jax.tree.map(lambda x: np.zeros((1,), np.asarray(x).dtype) if np.size(x) == 0 else x, tree)
+    return jax.tree.map(lambda x: np.zeros((1,), _shape_dtype(x)[1]) if _empty(x) else x, tree)
 
 
 def _manager(run_dir: Path, max_to_keep: int | None) -> ocp.CheckpointManager:
@@ -58,7 +82,9 @@ def latest_step(run_dir: str | Path) -> int | None:
 
 
 def restore_latest(run_dir: str | Path, template, step: int | None = None):
-    """(step, state) of the newest (or the given) checkpoint in `run_dir`."""
+    """(step, state) of the newest (or the given) checkpoint in `run_dir`. `template` gives the
+    structure, shapes and dtypes: arrays, or abstract ones (`jax.eval_shape(init, key)`, which builds
+    nothing)."""
     path = Path(run_dir) / "checkpoints"
     if not path.is_dir():
         raise CheckpointError(f"no checkpoints in {run_dir} (expected {path})")
@@ -71,7 +97,7 @@ def restore_latest(run_dir: str | Path, template, step: int | None = None):
             state = mngr.restore(step, args=ocp.args.StandardRestore(abstract))
         except (ValueError, KeyError) as e:
             raise CheckpointError(f"checkpoint {path / str(step)} does not fit this config: {e}") from e
-        state = jax.tree.map(lambda r, t: t if np.size(t) == 0 else r, state, template)
+        state = jax.tree.map(_put_back, state, template)
     return step, state
 
 

@@ -256,15 +256,15 @@ def load_policy(run_arg: str, args):
     from tactful_jax.envs.bin_search import OBS_SIZE
 
     nets = _networks(env, exp)  # observation and action sizes do not depend on the bin's objects
-    # A PPO checkpoint holds its training scenes (every object's bodies): its template is built with
-    # the run's own env, and the policy acts in `env`.
+    # A PPO checkpoint holds its training scenes (every object's bodies): its template (shapes only,
+    # `jax.eval_shape`: no scenes are reset) comes from the run's own env, and the policy acts in `env`.
     run_env = _env(exp) if objects and not is_bc else env
     ppo = make_ppo(run_env, exp.ppo, env.config.history, OBS_SIZE)  # the template matches the run
     if is_bc:
         actor, norm = _bc_init(run_arg, nets)
         params = {**nets.init(jax.random.PRNGKey(0)), **actor}
     else:
-        _, state = checkpoints.restore_latest(run_arg, ppo.init(jax.random.PRNGKey(0)))
+        _, state = checkpoints.restore_latest(run_arg, jax.eval_shape(ppo.init, jax.random.PRNGKey(0)))
         params, norm = state.params, state.normalizer
 
     def policy(s, obs, key):

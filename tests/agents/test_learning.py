@@ -135,6 +135,11 @@ def test_resume_from_checkpoint_gives_the_same_next_update(ppo, tmp_path):
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     assert float(ma["policy_loss"]) == float(mb["policy_loss"])
+    # an abstract template (nothing built: what `tactful eval` restores with) gives the same state
+    _, from_shapes = checkpoints.restore_latest(tmp_path, jax.eval_shape(ppo.init, jax.random.PRNGKey(99)))
+    for x, y in zip(jax.tree.leaves(restored), jax.tree.leaves(from_shapes), strict=True):
+        assert isinstance(y, jax.Array) and x.dtype == y.dtype
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
     with pytest.raises(checkpoints.CheckpointError, match="no checkpoints"):
         checkpoints.restore_latest(tmp_path / "missing", state)
 
