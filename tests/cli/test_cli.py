@@ -20,6 +20,7 @@ def test_help_lists_the_commands(capsys):
         (["rollout", "--set", '{"horizn": 3}'], "unknown config key 'horizn'"),
         (["rollout", "--config", "nope"], "named configs"),
         (["rollout", "--set", '{"target": "sphere"}'], "not in the scene"),
+        (["eval", "--run", "heuristic", "--objects", "torus", "sphere", "torus"], "names ['torus'] more than once"),
     ],
 )
 def test_bad_input_is_a_clear_error_not_a_trace(argv, message, capsys):
