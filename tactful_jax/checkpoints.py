@@ -25,34 +25,26 @@ class CheckpointError(ValueError):
     """A checkpoint that should exist does not, or does not fit the template."""
 
 
-def _shape_dtype(x) -> tuple[tuple[int, ...], np.dtype]:
-    """Shape and dtype of an array or of an abstract one (`jax.ShapeDtypeStruct`, `jax.eval_shape`'s)."""
-    if _abstract(x):
-        return tuple(x.shape), np.dtype(x.dtype)
-    x = np.asarray(x) if not hasattr(x, "dtype") else x
-    return tuple(np.shape(x)), np.dtype(x.dtype)
-
-
-def _empty(x) -> bool:
-    return 0 in _shape_dtype(x)[0]
-
-
 def _abstract(x) -> bool:
     return isinstance(x, jax.ShapeDtypeStruct)
 
 
+def _empty(x) -> bool:
+    return 0 in np.shape(x)  # arrays, scalars and abstract arrays alike
+
+
 def _put_back(restored, template):
-    """A restored leaf as the template's: its empty array back; on the device where the template is
-    abstract (orbax then restores host arrays)."""
-    if _empty(template):
-        return np.zeros(*_shape_dtype(template)) if _abstract(template) else template
-    return jax.device_put(restored) if _abstract(template) else restored
+    """A restored leaf as the template's: its empty array back; where the template is abstract
+    (orbax then restores host arrays), on the device like an array template's."""
+    if not _abstract(template):
+        return template if _empty(template) else restored
+    return jax.device_put(np.zeros(template.shape, template.dtype) if _empty(template) else restored)
 
 
 def _fill_empty(tree):
     """Orbax cannot store zero-size arrays (e.g. MJX's empty `act`): store a 1-element stand-in;
     `restore_latest` puts the template's empty array back."""
-    return jax.tree.map(lambda x: np.zeros((1,), _shape_dtype(x)[1]) if _empty(x) else x, tree)
+    return jax.tree.map(lambda x: np.zeros((1,), x.dtype) if _empty(x) else x, tree)
 
 
 def _manager(run_dir: Path, max_to_keep: int | None) -> ocp.CheckpointManager:

@@ -144,6 +144,19 @@ def test_resume_from_checkpoint_gives_the_same_next_update(ppo, tmp_path):
         checkpoints.restore_latest(tmp_path / "missing", state)
 
 
+def test_an_abstract_template_restores_every_leaf_as_a_device_array(tmp_path):
+    """Orbax keeps no zero-size arrays (MJX's empty `act`): the stand-in and its removal also work
+    from shapes alone, and every leaf comes back as a jax array of the saved shape and dtype."""
+    state = {"w": jnp.arange(6.0).reshape(2, 3), "act": jnp.zeros((4, 0), jnp.float32), "n": jnp.int32(7)}
+    checkpoints.save(tmp_path, 2, state)
+    step, restored = checkpoints.restore_latest(tmp_path, jax.eval_shape(lambda: state))
+    assert step == 2
+    for name, x in state.items():
+        y = restored[name]
+        assert isinstance(y, jax.Array) and y.shape == x.shape and y.dtype == x.dtype, name
+        np.testing.assert_array_equal(np.asarray(y), np.asarray(x))
+
+
 def test_a_longer_run_is_the_same_program_with_its_own_learning_rate(ppo, tmp_path):
     # The schedule is optax's linear decay to 0 over total_updates x epochs x minibatches steps.
     steps = CFG.total_updates * CFG.epochs * CFG.num_minibatches
