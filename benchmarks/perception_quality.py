@@ -118,6 +118,8 @@ def main():
         metavar=("LOW", "HIGH"),
         help="quality views' surface coverage, drawn uniformly (default 0.2-0.5, whatever the training range)",
     )
+    p.add_argument("--libraries", nargs="*", default=["paper", "all"], choices=["paper", "all"],
+                   help="identification libraries: the paper's 3 objects, all 8")  # fmt: skip
     p.add_argument("--groups", nargs="*", default=["paper", "held_out"], choices=["paper", "held_out"])
     p.add_argument("--out", default=None)
     args = p.parse_args()
@@ -126,7 +128,11 @@ def main():
     common = {"weights": weights, "out": args.out}
     if args.sampler_run:
         common["sampler"] = args.sampler_run
-    todo = [s for s in samplers(config, params, sampler) if args.methods is None or s[0] in args.methods]
+    every = samplers(config, params, sampler)
+    unknown = sorted(set(args.methods or ()) - {s[0] for s in every})
+    if unknown:
+        p.error(f"--methods: no sampler named {unknown} for these weights (they have {[s[0] for s in every]})")
+    todo = [s for s in every if args.methods is None or s[0] in args.methods]
     key = jax.random.PRNGKey(20261214)  # never the training stream (seeded by config.seed)
     if "quality" not in args.skip:
         groups = {"paper": PAPER_OBJECTS, "held_out": HELD_OUT_OBJECTS}
@@ -148,7 +154,8 @@ def main():
         for method, cfg, prm, steps in todo:
             if method.startswith("loop_"):
                 continue
-            for library, names in (("paper", PAPER_OBJECTS), ("all", OBJECT_NAMES)):
+            for library in args.libraries:
+                names = {"paper": PAPER_OBJECTS, "all": OBJECT_NAMES}[library]
                 res = identification(cfg, prm, names, names, args.views, steps, jax.random.fold_in(key, 7))
                 for name, r in res.items():
                     for kind, acc in r.items():
