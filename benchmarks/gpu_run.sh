@@ -3,8 +3,8 @@
 # Usage (device tool, carry .whl): TACTFUL_COMMIT=<sha> bash benchmarks/gpu_run.sh [scene|geometry|depth ...]
 set -uo pipefail
 [ $# -gt 0 ] || set -- scene depth taxel task scene_more geometry
-# every job named is one of the case's below, before anything is installed or run
-JOBS=" scene scene_more stages depth variants geometry task task_warm train pspeed ident heuristic fitspeed profile distill warp ik taxel "
+# every job named is one of the case's below (its labels, read from this file), before anything runs
+JOBS=" $(sed -nE 's/^    ([a-z_]+)\).*/\1/p' "$0" | tr '\n' ' ')"
 for what in "$@"; do
   [[ "$JOBS" == *" $what "* ]] || { echo "gpu_run.sh: unknown job '$what' (jobs:$JOBS)" >&2; exit 2; }
 done

@@ -41,6 +41,11 @@ from tactful_jax.perception import (  # noqa: E402
 from tactful_jax.perception.pretrained import load_run_or_weights, load_sampler, weights_path  # noqa: E402
 from tactful_jax.sim.objects import HELD_OUT_OBJECTS, OBJECT_NAMES, PAPER_OBJECTS  # noqa: E402
 
+GROUPS = {"paper": PAPER_OBJECTS, "held_out": HELD_OUT_OBJECTS}
+"""Completion quality's object groups."""
+LIBRARIES = {"paper": PAPER_OBJECTS, "all": OBJECT_NAMES}
+"""Identification's libraries: the paper's 3 objects, all 8."""
+
 
 def load(args):
     """(config, teacher params, sampler or None): a run/weights folder or shipped weights; the
@@ -118,9 +123,8 @@ def main():
         metavar=("LOW", "HIGH"),
         help="quality views' surface coverage, drawn uniformly (default 0.2-0.5, whatever the training range)",
     )
-    p.add_argument("--libraries", nargs="*", default=["paper", "all"], choices=["paper", "all"],
-                   help="identification libraries: the paper's 3 objects, all 8")  # fmt: skip
-    p.add_argument("--groups", nargs="*", default=["paper", "held_out"], choices=["paper", "held_out"])
+    p.add_argument("--libraries", nargs="*", default=list(LIBRARIES), choices=list(LIBRARIES))
+    p.add_argument("--groups", nargs="*", default=list(GROUPS), choices=list(GROUPS))
     p.add_argument("--out", default=None)
     args = p.parse_args()
     config, params, sampler = load(args)
@@ -135,13 +139,12 @@ def main():
     todo = [s for s in every if args.methods is None or s[0] in args.methods]
     key = jax.random.PRNGKey(20261214)  # never the training stream (seeded by config.seed)
     if "quality" not in args.skip:
-        groups = {"paper": PAPER_OBJECTS, "held_out": HELD_OUT_OBJECTS}
         for i, (method, cfg, prm, steps) in enumerate(todo):
             cov = tuple(args.coverage) if args.coverage else (0.2, 0.5)  # the issue's goal regime
             coverage = "-".join(f"{c:g}" for c in cov)
             for group in args.groups:
                 res = evaluate(
-                    cfg, prm, key, groups[group], args.views, steps, chunk=min(256, args.views), coverage=cov
+                    cfg, prm, key, GROUPS[group], args.views, steps, chunk=min(256, args.views), coverage=cov
                 )
                 for name, r in res.items():
                     f = {"object": name, "group": group, "views": args.views, "coverage": coverage}
@@ -155,7 +158,7 @@ def main():
             if method.startswith("loop_"):
                 continue
             for library in args.libraries:
-                names = {"paper": PAPER_OBJECTS, "all": OBJECT_NAMES}[library]
+                names = LIBRARIES[library]
                 res = identification(cfg, prm, names, names, args.views, steps, jax.random.fold_in(key, 7))
                 for name, r in res.items():
                     for kind, acc in r.items():
