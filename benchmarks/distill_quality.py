@@ -70,11 +70,26 @@ def main() -> None:
             continue
         # an evaluation kept from an earlier call (compare's parts) names the code and device it ran on
         measured = {k: r[k] for k in ("measured_commit", "measured_device") if k in r}
-        for metric, unit in (("success_rate", "fraction"), ("chamfer_m", "m")):
-            emit("distill_quality", metric, r[metric], unit, args.out, method=r["method"], sensor_randomisation=sr,
-                 batch=r["episodes"], steps=r["steps"], **measured, **fields)  # fmt: skip
+        emit_evaluation(r, args.out, method=r["method"], sensor_randomisation=sr, steps=r["steps"], **measured,
+                        **fields)  # fmt: skip
     emit("distill_quality", "imitation_mse", round(log[-1]["train_loss"], 5), "mse", args.out, method="student",
          **fields)  # fmt: skip
+
+
+OUTCOMES = ("misidentified_rate", "safety_rate", "timeout_rate", "steps_mean")
+"""How the episodes ended, beside each success row (`distill.episode_summary`; an evaluation kept by
+earlier code, such as the cbfc707 teacher's, has none of them and no per-object parts)."""
+
+
+def emit_evaluation(got: dict, out, **fields) -> None:
+    """Rows success_rate and chamfer_m of one evaluation (`distill.evaluate`): over all its episodes
+    (batch: their number; with how they ended) and per target object (`object`, batch its episodes)."""
+    for part in [got] + got.get("objects", []):
+        where = {"object": part["object"]} if "object" in part else {}
+        ended = {k: part[k] for k in OUTCOMES if k in part}
+        emit("distill_quality", "success_rate", part["success_rate"], "fraction", out, batch=part["episodes"],
+             **where, **ended, **fields)  # fmt: skip
+        emit("distill_quality", "chamfer_m", part["chamfer_m"], "m", out, batch=part["episodes"], **where, **fields)
 
 
 def evaluate_run(args) -> None:
@@ -100,19 +115,17 @@ def evaluate_run(args) -> None:
     rounds = checkpoints.latest_step(run / "checkpoint")  # the student's step is the rounds it had
     fields = dict(teacher="heuristic", task=exp.task, run_label=args.run_label, rounds=rounds,
                   student=dict(frames=student.config.frames, recurrent=student.config.recurrent),
-                  sensor_randomisation=args.randomised, batch=args.eval_envs, steps=steps, seed=args.seed)  # fmt: skip
+                  sensor_randomisation=args.randomised, steps=steps, seed=args.seed)  # fmt: skip
     success = {}
     for who in args.methods:
         t0 = time.perf_counter()
         got = ds.evaluate(rollout, params, tstate, steps, jax.random.PRNGKey(args.seed), drive_teacher=who == "teacher")
         success[who] = got["success_rate"]
-        for metric, unit in (("success_rate", "fraction"), ("chamfer_m", "m")):
-            emit("distill_quality", metric, got[metric], unit, args.out, method=who,
-                 seconds=round(time.perf_counter() - t0, 1), **fields)  # fmt: skip
+        emit_evaluation(got, args.out, method=who, seconds=round(time.perf_counter() - t0, 1), **fields)
     if len(success) == 2:
         t = success["teacher"]
         emit("distill_quality", "student_success_ratio", success["student"] / t if t > 0 else None, "ratio", args.out,
-             method="student", teacher_success_rate=t, **fields)  # fmt: skip
+             method="student", teacher_success_rate=t, batch=args.eval_envs, **fields)  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -314,6 +314,7 @@ class Rollout(NamedTuple):
     init: Callable  # (key, teacher_state, beta) -> carry
     step: Callable  # (params, carry, key) -> (carry, record)
     frame_size: int  # an input is `frames` frames of this size, oldest first
+    objects: tuple[str, ...] = ()  # the bin's objects (a scene's target indexes them)
 
 
 def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, latency: bool,
@@ -363,7 +364,7 @@ def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, la
         record = {"x": x, "label": label, "active": ~finished}
         return (nxt, tstate, ring, delay, drive, finished | (nxt.done > 0), memory), record
 
-    return Rollout(jax.jit(init), step, student.frame_size)
+    return Rollout(jax.jit(init), step, student.frame_size, tuple(env.config.scene.objects))
 
 
 def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, key: jax.Array,
@@ -788,10 +789,31 @@ def evaluate(rollout: Rollout, params, teacher_state, steps: int, key, drive_tea
     """Success and Chamfer of the student (or the teacher) on the episodes of `rollout`
     (`make_rollout`; one compile serves both, on the same scenes for the same key)."""
     *_, m = run_round(rollout, params, teacher_state, 1.0 if drive_teacher else 0.0, steps, key, record=False)
-    ch = m["chamfer_m"]
-    got = ch >= 0
-    return {"success_rate": float(m["success"].mean()), "chamfer_m": float(ch[got].mean()) if got.any() else None,
-            "episodes": int(len(ch))}  # fmt: skip
+    return episode_summary(m, rollout.objects)
+
+
+def episode_summary(metrics: dict, objects: tuple[str, ...]) -> dict:
+    """Success, Chamfer (over the episodes that gathered points) and how the others ended
+    (misidentified, safety stop, the task's horizon reached; an episode cut off by the evaluation's
+    own steps is none of these) and the mean episode length, over all episodes of an evaluation's
+    final `metrics` ({name: [B]}) and per target object (`objects`, which `target` indexes)."""
+
+    def summary(sel):
+        ch = metrics["chamfer_m"][sel]
+        got = ch >= 0
+        rate = lambda name: float(np.mean(metrics[name][sel] > 0))  # noqa: E731
+        return {"success_rate": rate("success"), "chamfer_m": float(ch[got].mean()) if got.any() else None,
+                "episodes": int(sel.sum()), "misidentified_rate": rate("failure_misidentified"),
+                "safety_rate": rate("failure_safety"), "timeout_rate": rate("timeout"),
+                "steps_mean": float(np.mean(metrics["steps"][sel]))}  # fmt: skip
+
+    target = np.asarray(metrics["target"]).astype(int)
+    if target.size and not 0 <= target.min() <= target.max() < len(objects):
+        raise ValueError(f"episode targets {sorted(set(target.tolist()))} do not index the bin's {len(objects)} "
+                         f"objects {list(objects)}")  # fmt: skip
+    out = summary(np.ones(len(target), bool))
+    out["objects"] = [{"object": name, **summary(target == i)} for i, name in enumerate(objects) if (target == i).any()]
+    return out
 
 
 # ----------------------------------------------------------------------------- export

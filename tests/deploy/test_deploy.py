@@ -323,6 +323,34 @@ def test_dagger_fits_the_teacher_exports_and_resumes_exactly(env, tmp_path, monk
                                atol=2e-5)  # fmt: skip
 
 
+def test_an_evaluation_says_how_its_episodes_ended_overall_and_per_target_object():
+    """`episode_summary` against hand-computed rates: five episodes with targets 0, 0, 1, 2, 2 of a bin
+    of four objects (the fourth never a target, so no row for it), one ending each way."""
+    f = lambda *v: np.asarray(v, np.float32)  # noqa: E731
+    metrics = {"target": f(0, 0, 1, 2, 2), "success": f(1, 0, 0, 1, 0), "failure_misidentified": f(0, 1, 0, 0, 0),
+               "failure_safety": f(0, 0, 1, 0, 0), "timeout": f(0, 0, 0, 0, 1),
+               "chamfer_m": f(0.01, -1, 0.05, 0.02, 0.04), "steps": f(100, 200, 300, 400, 2000)}  # fmt: skip
+    got = ds.episode_summary(metrics, ("cube", "cylinder", "cup", "sphere"))
+    want = {"success_rate": 0.4, "chamfer_m": 0.03, "episodes": 5, "misidentified_rate": 0.2, "safety_rate": 0.2,
+            "timeout_rate": 0.2, "steps_mean": 600.0}  # fmt: skip
+    assert got.keys() == want.keys() | {"objects"}
+    for k, v in want.items():
+        assert got[k] == pytest.approx(v), k
+    rows = {o["object"]: o for o in got["objects"]}
+    assert list(rows) == ["cube", "cylinder", "cup"]
+    hand = {"cube": (2, 0.5, 0.01, 0.5, 0.0, 0.0, 150), "cylinder": (1, 0.0, 0.05, 0.0, 1.0, 0.0, 300),
+            "cup": (2, 0.5, 0.03, 0.0, 0.0, 0.5, 1200)}  # fmt: skip
+    for name, (n, s, c, mis, safe, out, steps) in hand.items():
+        r = rows[name]
+        assert (r["episodes"], r["success_rate"], r["misidentified_rate"], r["safety_rate"], r["timeout_rate"]) == (
+            n, s, mis, safe, out), name  # fmt: skip
+        assert r["chamfer_m"] == pytest.approx(c) and r["steps_mean"] == pytest.approx(steps), name
+    # no episode gathered points: no Chamfer (None), not -1
+    assert ds.episode_summary({**metrics, "chamfer_m": f(-1, -1, -1, -1, -1)}, ("a", "b", "c"))["chamfer_m"] is None
+    with pytest.raises(ValueError, match=r"targets \[0, 1, 2\] do not index the bin's 2 objects"):
+        ds.episode_summary(metrics, ("cube", "cylinder"))
+
+
 def test_evaluation_equals_the_recording_rollout_and_a_finished_run_needs_no_samples(env, student, tmp_path):
     """Evaluation's rollout (record=False) brings back only the final metrics: they equal the
     recording rollout's with the same key. A finished run's folder without
@@ -346,6 +374,10 @@ def test_evaluation_equals_the_recording_rollout_and_a_finished_run_needs_no_sam
         assert len(x_all) == 24
         np.testing.assert_array_equal(x3, x_all.reshape(12, 2, -1)[::3].reshape(8, -1))
         np.testing.assert_array_equal(y3, y_all.reshape(12, 2, -1)[::3].reshape(8, -1))
+    # evaluate summarises the same episodes, named by the env's objects
+    summary = ds.evaluate(rollout, params, tstate, 12, key, drive_teacher=False)
+    assert summary == ds.episode_summary(got, tuple(env.config.scene.objects))
+    assert sum(o["episodes"] for o in summary["objects"]) == 2 == summary["episodes"]
 
     cfg = dataclasses.replace(ds.DistillConfig(student=SMALL), rounds=1, envs=2, steps=4, epochs=1,
                               batch_size=4, eval_envs=2)  # fmt: skip
