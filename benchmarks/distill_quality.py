@@ -76,7 +76,7 @@ def main() -> None:
          **fields)  # fmt: skip
 
 
-OUTCOMES = ("misidentified_rate", "safety_rate", "timeout_rate", "steps_mean")
+OUTCOMES = ("misidentified_rate", "safety_rate", "timeout_rate", "unstable_rate", "steps_mean")
 """How the episodes ended, beside each success row (`distill.episode_summary`; an evaluation kept by
 earlier code, such as the cbfc707 teacher's, has none of them and no per-object parts)."""
 

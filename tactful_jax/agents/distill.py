@@ -794,9 +794,10 @@ def evaluate(rollout: Rollout, params, teacher_state, steps: int, key, drive_tea
 
 def episode_summary(metrics: dict, objects: tuple[str, ...]) -> dict:
     """Success, Chamfer (over the episodes that gathered points) and how the others ended
-    (misidentified, safety stop, the task's horizon reached; an episode cut off by the evaluation's
-    own steps is none of these) and the mean episode length, over all episodes of an evaluation's
-    final `metrics` ({name: [B]}) and per target object (`objects`, which `target` indexes)."""
+    (misidentified, safety stop, the task's horizon reached, the physics unstable; an episode cut off
+    by the evaluation's own steps is none of these) and the mean episode length, over all episodes of
+    an evaluation's final `metrics` ({name: [B]}) and per target object (`objects`, which `target`
+    indexes)."""
 
     def summary(sel):
         ch = metrics["chamfer_m"][sel]
@@ -805,7 +806,7 @@ def episode_summary(metrics: dict, objects: tuple[str, ...]) -> dict:
         return {"success_rate": rate("success"), "chamfer_m": float(ch[got].mean()) if got.any() else None,
                 "episodes": int(sel.sum()), "misidentified_rate": rate("failure_misidentified"),
                 "safety_rate": rate("failure_safety"), "timeout_rate": rate("timeout"),
-                "steps_mean": float(np.mean(metrics["steps"][sel]))}  # fmt: skip
+                "unstable_rate": rate("unstable"), "steps_mean": float(np.mean(metrics["steps"][sel]))}  # fmt: skip
 
     target = np.asarray(metrics["target"]).astype(int)
     if target.size and not 0 <= target.min() <= target.max() < len(objects):

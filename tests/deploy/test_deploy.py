@@ -324,29 +324,31 @@ def test_dagger_fits_the_teacher_exports_and_resumes_exactly(env, tmp_path, monk
 
 
 def test_an_evaluation_says_how_its_episodes_ended_overall_and_per_target_object():
-    """`episode_summary` against hand-computed rates: five episodes with targets 0, 0, 1, 2, 2 of a bin
-    of four objects (the fourth never a target, so no row for it), one ending each way."""
+    """`episode_summary` against hand-computed rates: six episodes with targets 0, 0, 1, 2, 2, 1 of a
+    bin of four objects (the fourth never a target, so no row for it), one ending each way."""
     f = lambda *v: np.asarray(v, np.float32)  # noqa: E731
-    metrics = {"target": f(0, 0, 1, 2, 2), "success": f(1, 0, 0, 1, 0), "failure_misidentified": f(0, 1, 0, 0, 0),
-               "failure_safety": f(0, 0, 1, 0, 0), "timeout": f(0, 0, 0, 0, 1),
-               "chamfer_m": f(0.01, -1, 0.05, 0.02, 0.04), "steps": f(100, 200, 300, 400, 2000)}  # fmt: skip
+    metrics = {"target": f(0, 0, 1, 2, 2, 1), "success": f(1, 0, 0, 1, 0, 0),
+               "failure_misidentified": f(0, 1, 0, 0, 0, 0), "failure_safety": f(0, 0, 1, 0, 0, 0),
+               "timeout": f(0, 0, 0, 0, 1, 0), "unstable": f(0, 0, 0, 0, 0, 1),
+               "chamfer_m": f(0.01, -1, 0.05, 0.02, 0.04, -1), "steps": f(100, 200, 300, 400, 2000, 50)}  # fmt: skip
     got = ds.episode_summary(metrics, ("cube", "cylinder", "cup", "sphere"))
-    want = {"success_rate": 0.4, "chamfer_m": 0.03, "episodes": 5, "misidentified_rate": 0.2, "safety_rate": 0.2,
-            "timeout_rate": 0.2, "steps_mean": 600.0}  # fmt: skip
+    want = {"success_rate": 2 / 6, "chamfer_m": 0.03, "episodes": 6, "misidentified_rate": 1 / 6,
+            "safety_rate": 1 / 6, "timeout_rate": 1 / 6, "unstable_rate": 1 / 6, "steps_mean": 3050 / 6}  # fmt: skip
     assert got.keys() == want.keys() | {"objects"}
     for k, v in want.items():
         assert got[k] == pytest.approx(v), k
     rows = {o["object"]: o for o in got["objects"]}
     assert list(rows) == ["cube", "cylinder", "cup"]
-    hand = {"cube": (2, 0.5, 0.01, 0.5, 0.0, 0.0, 150), "cylinder": (1, 0.0, 0.05, 0.0, 1.0, 0.0, 300),
-            "cup": (2, 0.5, 0.03, 0.0, 0.0, 0.5, 1200)}  # fmt: skip
-    for name, (n, s, c, mis, safe, out, steps) in hand.items():
+    # episodes, success, Chamfer, misidentified, safety, time-out, unstable, mean steps
+    hand = {"cube": (2, 0.5, 0.01, 0.5, 0.0, 0.0, 0.0, 150), "cylinder": (2, 0.0, 0.05, 0.0, 0.5, 0.0, 0.5, 175),
+            "cup": (2, 0.5, 0.03, 0.0, 0.0, 0.5, 0.0, 1200)}  # fmt: skip
+    for name, (n, s, c, *rates, steps) in hand.items():
         r = rows[name]
-        assert (r["episodes"], r["success_rate"], r["misidentified_rate"], r["safety_rate"], r["timeout_rate"]) == (
-            n, s, mis, safe, out), name  # fmt: skip
+        assert r["episodes"] == n and r["success_rate"] == s, name
+        assert [r[k] for k in ("misidentified_rate", "safety_rate", "timeout_rate", "unstable_rate")] == rates, name
         assert r["chamfer_m"] == pytest.approx(c) and r["steps_mean"] == pytest.approx(steps), name
     # no episode gathered points: no Chamfer (None), not -1
-    assert ds.episode_summary({**metrics, "chamfer_m": f(-1, -1, -1, -1, -1)}, ("a", "b", "c"))["chamfer_m"] is None
+    assert ds.episode_summary({**metrics, "chamfer_m": f(-1, -1, -1, -1, -1, -1)}, ("a", "b", "c"))["chamfer_m"] is None
     with pytest.raises(ValueError, match=r"targets \[0, 1, 2\] do not index the bin's 2 objects"):
         ds.episode_summary(metrics, ("cube", "cylinder"))
 
