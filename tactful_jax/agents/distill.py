@@ -50,7 +50,7 @@ import numpy as np
 import optax
 
 from tactful_jax import checkpoints, sim
-from tactful_jax.agents.rollout import broadcast_batch, hold_finished
+from tactful_jax.agents.rollout import broadcast_batch, episode_results, hold_finished, summarise
 from tactful_jax.config_utils import build_config
 from tactful_jax.deploy import student as np_student
 from tactful_jax.envs.bin_search import BinSearchEnv
@@ -793,27 +793,16 @@ def evaluate(rollout: Rollout, params, teacher_state, steps: int, key, drive_tea
 
 
 def episode_summary(metrics: dict, objects: tuple[str, ...]) -> dict:
-    """Success, Chamfer (over the episodes that gathered points) and how the others ended
-    (misidentified, safety stop, the task's horizon reached, the physics unstable; an episode cut off
-    by the evaluation's own steps is none of these) and the mean episode length, over all episodes of
-    an evaluation's final `metrics` ({name: [B]}) and per target object (`objects`, which `target`
-    indexes)."""
-
-    def summary(sel):
-        ch = metrics["chamfer_m"][sel]
-        got = ch >= 0
-        rate = lambda name: float(np.mean(metrics[name][sel] > 0))  # noqa: E731
-        return {"success_rate": rate("success"), "chamfer_m": float(ch[got].mean()) if got.any() else None,
-                "episodes": int(sel.sum()), "misidentified_rate": rate("failure_misidentified"),
-                "safety_rate": rate("failure_safety"), "timeout_rate": rate("timeout"),
-                "unstable_rate": rate("unstable"), "steps_mean": float(np.mean(metrics["steps"][sel]))}  # fmt: skip
-
-    target = np.asarray(metrics["target"]).astype(int)
+    """`rollout.summarise` of an evaluation's final `metrics` ({name: [B]}) over all its episodes and
+    per target object (`objects`, which `target` indexes)."""
+    res = episode_results(metrics, metrics["target"])
+    target = res.target
     if target.size and not 0 <= target.min() <= target.max() < len(objects):
         raise ValueError(f"episode targets {sorted(set(target.tolist()))} do not index the bin's {len(objects)} "
                          f"objects {list(objects)}")  # fmt: skip
-    out = summary(np.ones(len(target), bool))
-    out["objects"] = [{"object": name, **summary(target == i)} for i, name in enumerate(objects) if (target == i).any()]
+    out = summarise(res, np.ones(len(target), bool))
+    out["objects"] = [{"object": name, **summarise(res, target == i)} for i, name in enumerate(objects)
+                      if (target == i).any()]  # fmt: skip
     return out
 
 

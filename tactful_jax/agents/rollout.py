@@ -35,6 +35,44 @@ class EpisodeResults:
     chamfer_curve: np.ndarray | None = None  # [num_envs, T] target Chamfer per step (NaN: no points / done)
     misidentified: jax.Array | None = None  # a distractor identified with confidence (part of failure)
     safety: jax.Array | None = None  # a safety violation ended it (part of failure)
+    timeout: jax.Array | None = None  # the task's horizon ended it
+    unstable: jax.Array | None = None  # the physics became unstable
+
+
+def episode_results(m: dict, target, chamfer_curve: np.ndarray | None = None) -> EpisodeResults:
+    """The outcome of each episode from the env's final metrics `m` ({name: [B]}) and targets [B]."""
+    return EpisodeResults(
+        success=np.asarray(m["success"]),
+        failure=np.asarray(m["failure_misidentified"] + m["failure_safety"]),
+        chamfer_m=np.asarray(m["chamfer_m"]),
+        init_distance_m=np.asarray(m["init_distance_m"]),
+        target=np.asarray(target).astype(int),
+        steps=np.asarray(m["steps"]),
+        points=np.asarray(m["points"]),
+        chamfer_curve=chamfer_curve,
+        misidentified=np.asarray(m["failure_misidentified"]),
+        safety=np.asarray(m["failure_safety"]),
+        timeout=np.asarray(m["timeout"]),
+        unstable=np.asarray(m["unstable"]),
+    )
+
+
+def summarise(results: EpisodeResults, sel: np.ndarray) -> dict:
+    """The episodes `sel` ([B] bool) of `results`: how many, success, Chamfer mean and std over those
+    that gathered points (None where none did), Init Δ, how the others ended (failure = misidentified
+    + safety stop; the horizon reached; unstable physics; an episode cut off by the caller's own
+    steps is none of these) and the mean episode length."""
+    ch = results.chamfer_m[sel]
+    ch = ch[ch >= 0]
+    rate = lambda x: float(np.mean(x[sel] > 0))  # noqa: E731
+    return {
+        "episodes": int(sel.sum()), "success_rate": rate(results.success),
+        "chamfer_m": float(ch.mean()) if len(ch) else None, "chamfer_std_m": float(ch.std()) if len(ch) else None,
+        "init_distance_m": float(results.init_distance_m[sel].mean()), "failure_rate": rate(results.failure),
+        "misidentified_rate": rate(results.misidentified), "safety_rate": rate(results.safety),
+        "timeout_rate": rate(results.timeout), "unstable_rate": rate(results.unstable),
+        "steps_mean": float(results.steps[sel].mean()),
+    }  # fmt: skip
 
 
 @struct.dataclass
@@ -132,19 +170,8 @@ def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.
             records.append(jax.device_get(rec))
         if not active.any():
             break
-    m = carry[3]
-    results = EpisodeResults(
-        success=np.asarray(m["success"]),
-        failure=np.asarray(m["failure_misidentified"] + m["failure_safety"]),
-        chamfer_m=np.asarray(m["chamfer_m"]),
-        init_distance_m=np.asarray(m["init_distance_m"]),
-        target=np.asarray(carry[0].pipeline_state.target),
-        steps=np.asarray(m["steps"]),
-        points=np.asarray(m["points"]),
-        chamfer_curve=np.stack(curve, axis=1) if curve else np.zeros((num_envs, 0)),
-        misidentified=np.asarray(m["failure_misidentified"]),
-        safety=np.asarray(m["failure_safety"]),
-    )
+    results = episode_results(carry[3], carry[0].pipeline_state.target,
+                              np.stack(curve, axis=1) if curve else np.zeros((num_envs, 0)))  # fmt: skip
     if not record:
         return results, None
     active = np.stack([r["active"] for r in records], axis=1)  # [B, T]

@@ -313,27 +313,13 @@ def evaluation_table(env, results, method: str) -> list[dict]:
     """Per target object: success rate, Chamfer mean/std over episodes that gathered points, Init Δ;
     with the bin's objects and whether the target is one of the library's held-out objects (which no
     perception model or default config is trained on)."""
+    from tactful_jax.agents.rollout import summarise
     from tactful_jax.sim.objects import HELD_OUT_OBJECTS
 
-    rows = []
-    for i, name in enumerate(env.config.scene.objects):
-        sel = results.target == i
-        if not sel.any():
-            continue
-        ch = results.chamfer_m[sel]
-        ch = ch[ch >= 0]
-        rows.append({
-            "method": method, "object": name, "episodes": int(sel.sum()),
-            "success_rate": float(results.success[sel].mean()),
-            "chamfer_m": float(ch.mean()) if len(ch) else None, "chamfer_std_m": float(ch.std()) if len(ch) else None,
-            "init_distance_m": float(results.init_distance_m[sel].mean()),
-            "failure_rate": float(results.failure[sel].mean()),
-            "misidentified_rate": float(results.misidentified[sel].mean()),
-            "safety_rate": float(results.safety[sel].mean()),
-            "steps_mean": float(results.steps[sel].mean()),
-            "bin": list(env.config.scene.objects), "held_out": name in HELD_OUT_OBJECTS,
-        })  # fmt: skip
-    return rows
+    objects = list(env.config.scene.objects)
+    return [{"method": method, "object": name, **summarise(results, results.target == i), "bin": objects,
+             "held_out": name in HELD_OUT_OBJECTS}
+            for i, name in enumerate(objects) if (results.target == i).any()]  # fmt: skip
 
 
 def add_parsers(sub, cache_arg) -> None:

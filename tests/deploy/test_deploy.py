@@ -330,10 +330,13 @@ def test_an_evaluation_says_how_its_episodes_ended_overall_and_per_target_object
     metrics = {"target": f(0, 0, 1, 2, 2, 1), "success": f(1, 0, 0, 1, 0, 0),
                "failure_misidentified": f(0, 1, 0, 0, 0, 0), "failure_safety": f(0, 0, 1, 0, 0, 0),
                "timeout": f(0, 0, 0, 0, 1, 0), "unstable": f(0, 0, 0, 0, 0, 1),
-               "chamfer_m": f(0.01, -1, 0.05, 0.02, 0.04, -1), "steps": f(100, 200, 300, 400, 2000, 50)}  # fmt: skip
+               "chamfer_m": f(0.01, -1, 0.05, 0.02, 0.04, -1), "steps": f(100, 200, 300, 400, 2000, 50),
+               "init_distance_m": f(0.1, 0.2, 0.3, 0.4, 0.5, 0.6), "points": f(5, 0, 7, 9, 4, 0)}  # fmt: skip
     got = ds.episode_summary(metrics, ("cube", "cylinder", "cup", "sphere"))
     want = {"success_rate": 2 / 6, "chamfer_m": 0.03, "episodes": 6, "misidentified_rate": 1 / 6,
-            "safety_rate": 1 / 6, "timeout_rate": 1 / 6, "unstable_rate": 1 / 6, "steps_mean": 3050 / 6}  # fmt: skip
+            "safety_rate": 1 / 6, "timeout_rate": 1 / 6, "unstable_rate": 1 / 6, "steps_mean": 3050 / 6,
+            "failure_rate": 2 / 6, "init_distance_m": 0.35,
+            "chamfer_std_m": np.std([0.01, 0.05, 0.02, 0.04])}  # fmt: skip
     assert got.keys() == want.keys() | {"objects"}
     for k, v in want.items():
         assert got[k] == pytest.approx(v), k
