@@ -109,7 +109,7 @@ def evaluate_run(args) -> None:
     if manifest.get("teacher") != "heuristic":
         raise SystemExit(f"--evaluate evaluates heuristic-taught runs; {run} was taught by {manifest.get('teacher')!r}")
     dcfg = build_config(ds.DistillConfig, checkpoints.read_config(run / "checkpoint"))
-    teacher, tstate = _heuristic_policy(_env(exp))  # its config does not depend on the sensor's randomisation
+    teacher, tstate = _heuristic_policy(_env(exp), exp)  # its config does not depend on the sensor's randomisation
     env, rollout = eval_rollout(exp, student, teacher, dcfg, args.eval_envs, args.randomised)
     steps = args.eval_steps or env.config.horizon
     rounds = checkpoints.latest_step(run / "checkpoint")  # the student's step is the rounds it had

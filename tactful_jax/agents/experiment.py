@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 
 from tactful_jax.agents.bc import BCConfig
+from tactful_jax.agents.heuristic import HeuristicTuning
 from tactful_jax.agents.ppo import PPOConfig
 from tactful_jax.networks import PolicyConfig
 
@@ -25,6 +26,9 @@ class ExperimentConfig:
     """Reward terms kept (Table II ablates pairs); the others get weight 0."""
     ppo: PPOConfig = PPOConfig()
     bc: BCConfig = BCConfig()
+    heuristic: HeuristicTuning = HeuristicTuning()
+    """The heuristic's knobs: the baseline's evaluation, the demonstrations it records, a
+    distillation it teaches."""
     demo_envs: int = 256
     demo_steps: int = 2000
     eval_envs: int = 256

@@ -13,7 +13,8 @@ and taxel readings) plus its own memory, never object poses or the privileged ob
    The ring is centred on the object's x, y as estimated from where the hand touches it (the
    running mean of the contact point: the active taxels' mean position by forward kinematics of
    the observed hand pose and angles), and cycled.
-3. After `explore_steps`, mark the place explored and resume the sweep where it left off; when the
+3. After `explore_steps` (or, with `stall_steps`, once the tactile cloud has not grown for that
+   many steps), mark the place explored and resume the sweep where it left off; when the
    raster ends it starts again (with `revisit`, exploring every object again). With
    `max_objects` the sweep stops once that many objects were found and the last is refined until
    the episode ends (for an env that scores the whole tactile cloud as one reconstruction, where
@@ -93,6 +94,12 @@ class HeuristicConfig:
     """Fraction of the largest step while a taxel reads contact. `make_heuristic` sets 0.2."""
     contact_threshold: float = 0.02
     explore_steps: int = 120
+    stall_steps: int = 0
+    """End an exploration early once the tactile cloud has not grown for this many steps (0: off):
+    no new point while the probes go round means the object is covered as far as this ring reaches
+    (or it rolled away), and the time is better spent finding the others. The heuristic sees the
+    cloud grow as a change of c_t between the history's two newest observations (the embedding is
+    a function of the stored points alone), so it needs a history of at least 2."""
     probes: int = 6
     probe_radius_m: float = 0.05
     probe_heights_m: tuple[float, float] = (0.03, 0.07)
@@ -145,6 +152,13 @@ class HeuristicConfig:
     """Range of each actuated hand angle (h_t is normalised to it)."""
 
     def __post_init__(self):
+        if self.stall_steps < 0:
+            raise ValueError(f"HeuristicConfig.stall_steps must be >= 0 (0: off), got {self.stall_steps}")
+        if self.stall_steps > 0 and self.history < 2:
+            raise ValueError("HeuristicConfig.stall_steps needs a history of at least 2 observations "
+                             f"(it compares the two newest clouds), got {self.history}")  # fmt: skip
+        if self.explore_steps < 1:
+            raise ValueError(f"HeuristicConfig.explore_steps must be >= 1, got {self.explore_steps}")
         if self.link_backoff > 0 and self.kinematics is None:
             raise ValueError("HeuristicConfig.link_backoff needs kinematics (the taxels' links)")
         if self.guarded_grasp and self.kinematics is None:
@@ -166,6 +180,7 @@ class HeuristicState:
     contact: jax.Array  # [3] where the explored contact was (m)
     centre: jax.Array  # [2] running mean of the contact's x, y while touching the object (m)
     touches: jax.Array  # [] int32 steps touching during this exploration
+    stall: jax.Array  # [] int32 steps of this exploration since the tactile cloud last grew
     objects: jax.Array  # [] int32 explorations started
     explored: jax.Array  # [max_explored, 3]
     explored_mask: jax.Array  # [max_explored] bool
@@ -210,6 +225,7 @@ def init_state(config: HeuristicConfig) -> HeuristicState:
         contact=jnp.zeros(3),
         centre=jnp.zeros(2),
         touches=jnp.int32(0),
+        stall=jnp.int32(0),
         objects=jnp.int32(0),
         explored=jnp.zeros((config.max_explored, 3)),
         explored_mask=jnp.zeros(config.max_explored, bool),
@@ -223,6 +239,15 @@ def _newest(config: HeuristicConfig, policy_obs: jax.Array):
     taxels = o[config.taxel_offset : config.taxel_offset + config.num_taxels]
     hand = o[config.taxel_offset - len(config.hand_ranges) : config.taxel_offset]  # h_t, just before f_t
     return ee, taxels, palm_direction(o[3:9]), _contact_point(config, o, ee, taxels, hand), hand
+
+
+def cloud_grew(config: HeuristicConfig, policy_obs: jax.Array) -> jax.Array:
+    """[] bool: the tactile cloud's embedding c_t differs between the history's two newest
+    observations (new points were stored), or the older one is not yet valid."""
+    d, k = config.obs_size, config.history
+    start = config.taxel_offset + config.num_taxels  # c_t follows f_t
+    new, old = policy_obs[(k - 1) * d + start : k * d], policy_obs[(k - 2) * d + start : (k - 1) * d]
+    return jnp.any(new != old) | (policy_obs[k * d + k - 2] <= 0)
 
 
 def _contact_point(config: HeuristicConfig, o: jax.Array, ee: jax.Array, taxels: jax.Array, h: jax.Array) -> jax.Array:
@@ -284,6 +309,11 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     touches = jnp.where(start, 1, state.touches + learn.astype(jnp.int32))
     centre = jnp.where(start, touch[:2],
                        jnp.where(learn, state.centre + (touch[:2] - state.centre) / touches, state.centre))  # fmt: skip
+
+    # Steps since the cloud last grew, while exploring (from the exploration's start).
+    stall = state.stall
+    if config.stall_steps > 0:
+        stall = jnp.where(start | (phase != EXPLORE) | cloud_grew(config, policy_obs), 0, stall + 1)
 
     # Sweep target: the current waypoint; advance when reached.
     wp = waypoints[state.waypoint % n_wp]
@@ -369,6 +399,8 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
 
     timer = jnp.where(phase == EXPLORE, timer + 1, 0)
     finished = (phase == EXPLORE) & (timer >= config.explore_steps)
+    if config.stall_steps > 0:
+        finished = finished | ((phase == EXPLORE) & (stall >= config.stall_steps))
     if config.max_objects > 0:
         finished = finished & (objects < config.max_objects)
     slot = jnp.argmin(state.explored_mask)  # first free slot (or 0 when full: overwrite oldest)
@@ -378,7 +410,7 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     explored_mask = explored_mask & ~forget
     phase = jnp.where(finished, SWEEP, phase)
     new = HeuristicState(phase.astype(jnp.int32), waypoint.astype(jnp.int32), timer.astype(jnp.int32), contact,
-                         centre, touches, objects, explored, explored_mask)  # fmt: skip
+                         centre, touches, stall.astype(jnp.int32), objects, explored, explored_mask)  # fmt: skip
     return jnp.clip(action, -1.0, 1.0), new
 
 
@@ -415,14 +447,29 @@ def memory_features(config: HeuristicConfig, state: HeuristicState) -> jax.Array
     ]).astype(jnp.float32)  # fmt: skip
 
 
-def make_heuristic(env) -> HeuristicConfig:
-    """The heuristic's static config for a `BinSearchEnv` (workspace box, history, step size).
+@dataclasses.dataclass(frozen=True)
+class HeuristicTuning:
+    """The heuristic's knobs an experiment sets (`ExperimentConfig.heuristic`, e.g. `--set
+    '{"heuristic": {"stall_steps": 160}}'`); `make_heuristic` derives the rest from the env."""
+
+    explore_steps: int | None = None
+    """Steps of one exploration (None: 480 scored per object, 240 as a whole cloud)."""
+    stall_steps: int = 0
+    """`HeuristicConfig.stall_steps`: end an exploration once the cloud has not grown for this many
+    steps (0: off; a probe of the ring is explore_steps / probes steps)."""
+
+
+def make_heuristic(env, tuning: HeuristicTuning | None = None) -> HeuristicConfig:
+    """The heuristic's static config for a `BinSearchEnv` (workspace box, history, step size),
+    with `tuning`'s knobs.
 
     Scored per object, it explores every object it finds (`explore_steps` each) and revisits
     them on the next pass of the raster; scored as a whole cloud, it refines the first object it
     finds until the episode ends."""
     cfg = env.config
+    tuning = tuning or HeuristicTuning()
     per_object = bool(getattr(cfg, "per_object", False))
+    explore_steps = tuning.explore_steps if tuning.explore_steps is not None else (480 if per_object else 240)
     return HeuristicConfig(
         workspace_lower=tuple(float(x) for x in env.workspace_lower),
         workspace_upper=tuple(float(x) for x in env.workspace_upper),
@@ -449,6 +496,7 @@ def make_heuristic(env) -> HeuristicConfig:
         low_speed=0.25,
         touch_speed=0.2,
         max_rotation_rad=float(cfg.scene.max_rotation_rad),
-        explore_steps=480 if per_object else 240,
+        explore_steps=explore_steps,
+        stall_steps=tuning.stall_steps,
         kinematics=make_hand_kinematics(env.scene.mj_model),
     )

@@ -105,7 +105,7 @@ def cmd_distill(args) -> int:
             log.flush()
         print(json.dumps(row), flush=True)
 
-    memory = heuristic_memory(env) if kind == HEURISTIC and dcfg.student.memory_targets else None
+    memory = heuristic_memory(env, exp) if kind == HEURISTIC and dcfg.student.memory_targets else None
     student, params, history = ds.distill(env, teacher, tstate, dcfg, log=record, run_dir=out, teacher_memory=memory)
     log.close()
     # the saved rounds are the record: a call cut off between saving a round and logging it left a gap

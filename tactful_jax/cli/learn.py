@@ -48,20 +48,20 @@ def _save_config(out: Path, exp) -> None:
     (out / "experiment.json").write_text(json.dumps(config_to_dict(exp), indent=2))
 
 
-def _heuristic_policy(env):
+def _heuristic_policy(env, exp):
     from tactful_jax.agents import heuristic
 
-    hcfg = heuristic.make_heuristic(env)
+    hcfg = heuristic.make_heuristic(env, exp.heuristic)
     return (lambda s, obs, key: heuristic.act(hcfg, s, obs)), heuristic.init_state(hcfg)
 
 
-def heuristic_memory(env):
+def heuristic_memory(env, exp):
     """The heuristic's memory as a student's targets: state -> [heuristic.MEMORY_FEATURES]."""
     from functools import partial
 
     from tactful_jax.agents import heuristic
 
-    return partial(heuristic.memory_features, heuristic.make_heuristic(env))
+    return partial(heuristic.memory_features, heuristic.make_heuristic(env, exp.heuristic))
 
 
 def cmd_collect_demos(args) -> int:
@@ -73,7 +73,7 @@ def cmd_collect_demos(args) -> int:
     out = Path(args.out)
     _save_config(out, exp)
     env = _env(exp)
-    policy, pstate = _heuristic_policy(env)
+    policy, pstate = _heuristic_policy(env, exp)
     t0 = time.perf_counter()
     results, demos = run_episodes(env, policy, pstate, exp.demo_envs, exp.demo_steps, jax.random.PRNGKey(exp.seed),
                                   record=True, mesh=_mesh(args))  # fmt: skip
@@ -251,7 +251,7 @@ def load_policy(run_arg: str, args):
     objects = getattr(args, "objects", None)  # eval --objects: another bin (the held-out objects, say)
     env = _env(exp, {"scene": {"objects": list(objects)}} if objects else None)
     if run_arg == HEURISTIC:
-        policy, pstate = _heuristic_policy(env)
+        policy, pstate = _heuristic_policy(env, exp)
         return exp, env, policy, pstate, HEURISTIC
     from tactful_jax.envs.bin_search import OBS_SIZE
 
