@@ -35,21 +35,29 @@ def eval_rollout(exp, student, teacher, dcfg, envs: int, randomised: bool):
 def compare(exp, student, params, teacher, tstate, dcfg, seed: int = 7, parts: Path | None = None) -> list[dict]:
     """Student vs teacher success and Chamfer, with and without sensor randomisation (same scenes).
     With `parts`, each evaluation's row is kept there as it ends (`sensor_randomisation_<r>_<who>.json`)
-    and reused by a later call for the same evaluation (eval_envs, eval_steps, seed) and,
-    for the student's, the same student (rounds), so a cut-off run evaluates only what is missing.
+    and reused by a later call for the same evaluation (eval_envs, eval_steps, seed, and the
+    experiment's heuristic tuning where it is not the default) and, for the student's, the same
+    student (rounds), so a cut-off run evaluates only what is missing.
     Each row names the code and device that measured it (`measured_commit`, `measured_device`)."""
+    import dataclasses
+
     import jax
 
     from tactful_jax.agents import distill as ds
+    from tactful_jax.agents.heuristic import HeuristicTuning
     from tactful_jax.provenance import code_revision, device_name
 
+    # a heuristic teacher's knobs change its episodes (the default's are left out of the tag, so
+    # parts kept before the knobs existed still count)
+    tuning = getattr(exp, "heuristic", None)
+    tuned = {"heuristic": dataclasses.asdict(tuning)} if tuning not in (None, HeuristicTuning()) else {}
     measured = {"measured_commit": code_revision(), "measured_device": device_name()}
     rows = []
     for randomised in (False, True):
         env = rollout = None
         res = {}
         for who in ("teacher", "student"):
-            tag = {"eval_envs": dcfg.eval_envs, "eval_steps": dcfg.eval_steps, "seed": seed}
+            tag = {"eval_envs": dcfg.eval_envs, "eval_steps": dcfg.eval_steps, "seed": seed, **tuned}
             if who == "student":  # the teacher's episodes do not depend on the student
                 tag["rounds"] = dcfg.rounds
             name = f"sensor_randomisation_{str(randomised).lower()}_{who}.json"
@@ -78,6 +86,7 @@ def compare(exp, student, params, teacher, tstate, dcfg, seed: int = 7, parts: P
 def cmd_distill(args) -> int:
     from tactful_jax import checkpoints
     from tactful_jax.agents import distill as ds
+    from tactful_jax.cli.config import config_from_dict
     from tactful_jax.cli.learn import HEURISTIC, heuristic_memory, load_policy
 
     out = Path(args.out)
@@ -90,6 +99,8 @@ def cmd_distill(args) -> int:
     if resuming:
         saved = checkpoints.read_manifest(out / "checkpoint")
         saved_exp = json.loads((out / "experiment.json").read_text()) if (out / "experiment.json").is_file() else None
+        if saved_exp is not None:  # through today's config: a field added since (with its default) is no change
+            saved_exp = checkpoints.config_to_dict(config_from_dict(type(exp), saved_exp))
         if saved.get("teacher") != args.teacher or saved_exp != checkpoints.config_to_dict(exp):
             raise ValueError(f"{out} holds a distillation from another teacher or experiment "
                              f"({saved.get('teacher')!r}); use another --out")  # fmt: skip

@@ -498,6 +498,80 @@ def test_make_heuristic_explores_every_object_when_scored_per_object():
                                            workspace_lower=lo, workspace_upper=hi))  # fmt: skip
     assert (whole.max_objects, whole.revisit) == (1, False)
     assert (per.max_objects, per.revisit) == (0, True) and per.explore_steps > whole.explore_steps
+    # an experiment's tuning reaches the heuristic: `--set '{"heuristic": {...}}'`; unknown knobs are refused
+    from tactful_jax.agents.experiment import ExperimentConfig
+
+    exp = load_config("experiment_smoke", {"heuristic": {"stall_steps": 160}}, cls=ExperimentConfig)
+    tuned = h.make_heuristic(SimpleNamespace(config=dataclasses.replace(cfg, per_object=True), scene=scene,
+                                             workspace_lower=lo, workspace_upper=hi), exp.heuristic)  # fmt: skip
+    assert (tuned.stall_steps, tuned.explore_steps, per.stall_steps) == (160, per.explore_steps, 0)
+    exp = load_config("experiment_smoke", {"heuristic": {"explore_steps": 200}}, cls=ExperimentConfig)
+    assert h.make_heuristic(SimpleNamespace(config=cfg, scene=scene, workspace_lower=lo, workspace_upper=hi),
+                            exp.heuristic).explore_steps == 200  # fmt: skip
+    with pytest.raises(ValueError, match="unknown config key heuristic.'stall'"):
+        load_config("experiment_smoke", {"heuristic": {"stall": 1}}, cls=ExperimentConfig)
+
+
+def _cloud_obs(ee, c_new, c_old, touch=0.0):
+    """`_obs` with both history slots valid and the clouds' embeddings c_t set (the older slot's
+    to `c_old`, the newest's to `c_new`)."""
+    obs = np.array(_obs(ee, touch))
+    start = CFG.taxel_offset + CFG.num_taxels
+    obs[start:OBS_SIZE] = c_old
+    obs[OBS_SIZE + start : 2 * OBS_SIZE] = c_new
+    obs[-2:] = [1, 1]
+    return jnp.asarray(obs)
+
+
+def test_cloud_grew_compares_the_two_newest_embeddings():
+    c = np.linspace(-1, 1, OBS_SIZE - CFG.taxel_offset - CFG.num_taxels)
+    assert not bool(h.cloud_grew(CFG, _cloud_obs((0.6, 0, 0.1), c, c)))
+    c2 = c.copy()
+    c2[-1] += 1e-3  # the last of c_t's values: the slice reaches the observation's end
+    assert bool(h.cloud_grew(CFG, _cloud_obs((0.6, 0, 0.1), c2, c)))
+    older_invalid = np.array(_cloud_obs((0.6, 0, 0.1), c, c))
+    older_invalid[-2] = 0
+    assert bool(h.cloud_grew(CFG, jnp.asarray(older_invalid)))  # nothing to compare with: counted as growth
+    # taxels and pose changing do not count: only the cloud's embedding does
+    assert not bool(h.cloud_grew(CFG, _cloud_obs((0.7, 0.1, 0.2), c, c, touch=0.5)))
+
+
+def _steps_to_end_exploration(cfg, grows=()):
+    """act calls after the one that starts an exploration until it ends, with the cloud growing at
+    the steps in `grows`."""
+    import jax
+
+    act = jax.jit(lambda s, o: h.act(cfg, s, o))
+    contact, c = np.array([0.6, 0.0, 0.05]), np.zeros(OBS_SIZE - CFG.taxel_offset - CFG.num_taxels)
+    _, s = act(h.init_state(cfg), _cloud_obs(contact, c + 1, c, touch=0.5))
+    assert int(s.phase) == h.EXPLORE
+    for n in range(1, 2 * cfg.explore_steps):
+        grown = n in grows
+        _, s = act(s, _cloud_obs(contact, c + n if grown else c, c))
+        c = c + n if grown else c
+        if int(s.phase) == h.SWEEP:
+            assert bool(s.explored_mask[0])
+            return n
+    raise AssertionError("the exploration never ended")
+
+
+def test_a_stalled_exploration_ends_early():
+    """With `stall_steps`, an exploration whose cloud stops growing ends `stall_steps` steps after
+    the last growth, not after `explore_steps`; one whose cloud keeps growing (at shorter
+    intervals) runs its course, as every exploration does without it."""
+    import dataclasses
+
+    cfg = dataclasses.replace(CFG, explore_steps=120, stall_steps=30)
+    # the start's step counts 1 of explore_steps; the stall counts from the start
+    assert _steps_to_end_exploration(cfg) == 30
+    assert _steps_to_end_exploration(cfg, grows=range(25, 240, 25)) == 119
+    assert _steps_to_end_exploration(cfg, grows=(25, 50, 75)) == 105  # the last growth at 75, then 30 stalled
+    assert _steps_to_end_exploration(cfg, grows=(25, 50, 75, 100)) == 119  # 100 + 30 is past explore_steps
+    assert _steps_to_end_exploration(dataclasses.replace(cfg, stall_steps=0)) == 119
+    for bad, why in (({"stall_steps": -1}, "stall_steps must be >= 0"), ({"history": 1}, "history of at least 2"),
+                     ({"explore_steps": 0}, "explore_steps must be >= 1")):  # fmt: skip
+        with pytest.raises(ValueError, match=why):
+            dataclasses.replace(cfg, **bad)
 
 
 def test_backs_off_when_one_links_taxels_sum_past_link_backoff():

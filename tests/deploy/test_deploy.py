@@ -755,6 +755,17 @@ def test_distill_cli_reuses_kept_evaluations_and_refuses_another_experiment(tmp_
         (parts / "sensor_randomisation_true_teacher.json").unlink()
         deploy.compare(None, None, None, None, None, dataclasses.replace(dcfg, rounds=3), parts=parts)
         assert evaluated == [(True, "teacher")]
+        # A tuned heuristic teacher is another teacher: both are evaluated again; the default tuning
+        # is the parts' own (kept before the tuning existed)
+        from types import SimpleNamespace
+
+        from tactful_jax.agents.heuristic import HeuristicTuning
+
+        evaluated.clear()
+        for tuning in (HeuristicTuning(), HeuristicTuning(stall_steps=160)):
+            deploy.compare(SimpleNamespace(heuristic=tuning), None, None, None, None,
+                           dataclasses.replace(dcfg, rounds=3), parts=parts)  # fmt: skip
+        assert len(evaluated) == 4
 
     run = tmp_path / "run"
     checkpoints.save(run / "checkpoint", 1, {"params": [{"b": np.zeros(2)}]}, dcfg)
@@ -768,6 +779,25 @@ def test_distill_cli_reuses_kept_evaluations_and_refuses_another_experiment(tmp_
     shutil.rmtree(run / "checkpoint" / "checkpoints")
     assert main(argv) == 2
     assert "holds a distillation from another teacher or experiment ('runs/exp/ppo')" in capsys.readouterr().err
+    # A run saved before a config field existed (its experiment.json lacks it) goes on: the check
+    # reads the saved experiment through today's ExperimentConfig; another experiment is still refused
+    from tactful_jax.agents.experiment import ExperimentConfig
+    from tactful_jax.cli.config import load_config
+
+    saved = checkpoints.config_to_dict(load_config("experiment_smoke", cls=ExperimentConfig))
+    del saved["heuristic"]
+    (run / "experiment.json").write_text(json.dumps(saved))
+    (run / "checkpoint" / "manifest.json").write_text(json.dumps({"teacher": "heuristic"}))
+
+    class Resumed(Exception):
+        pass
+
+    monkeypatch.setattr(ds, "distill", lambda *a, **k: (_ for _ in ()).throw(Resumed()))
+    with pytest.raises(Resumed):
+        main(argv)
+    (run / "experiment.json").write_text(json.dumps({**saved, "seed": saved["seed"] + 1}))
+    assert main(argv) == 2
+    assert "holds a distillation from another teacher or experiment ('heuristic')" in capsys.readouterr().err
 
 
 def test_non_finite_samples_and_a_diverging_fit_are_refused(env, student, tmp_path, monkeypatch):
