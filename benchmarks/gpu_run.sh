@@ -63,10 +63,13 @@ for what in "$@"; do
     ident) timeout ${IDENT_S:-300} python3 benchmarks/perception_quality.py --weights ${IDENT_WEIGHTS:-default} \
         --skip quality speed --methods ${IDENT_METHODS:-distilled_1 eval_64} --views ${IDENT_VIEWS:-64} \
         --libraries ${IDENT_LIBRARIES:-paper all} --out "$OUT/perception_identification.jsonl" ;;
-    # HEURISTIC_OBJECTS="sphere bottle torus": in a bin of held-out objects
-    heuristic) timeout ${HEURISTIC_S:-420} python3 benchmarks/task_quality.py --run heuristic --config experiment_paper --envs ${HEURISTIC_ENVS:-768} \
-        --steps 2000 ${HEURISTIC_OBJECTS:+--objects $HEURISTIC_OBJECTS} --eval-out /tmp/eval --out "$OUT/task_quality.jsonl"
-        cp /tmp/eval/eval_heuristic.json /tmp/eval/chamfer_heuristic.png "$OUT/" ;;
+    # HEURISTIC_OBJECTS="sphere bottle torus": in a bin of held-out objects; HEURISTIC_SET: experiment
+    # overrides, e.g. '{"heuristic": {"stall_steps": 160}}' (eval names the method heuristic_stall_steps_160)
+    heuristic) E=$(mktemp -d /tmp/eval_XXXX)
+        timeout ${HEURISTIC_S:-420} python3 benchmarks/task_quality.py --run heuristic --config experiment_paper --envs ${HEURISTIC_ENVS:-768} \
+        --steps 2000 ${HEURISTIC_OBJECTS:+--objects $HEURISTIC_OBJECTS} ${HEURISTIC_SET:+--set "$HEURISTIC_SET"} \
+        --eval-out "$E" --out "$OUT/task_quality.jsonl"
+        cp "$E"/eval_heuristic*.json "$E"/chamfer_heuristic*.png "$OUT/" ;;
     fitspeed) timeout ${FITSPEED_S:-200} python3 benchmarks/distill_fit_speed.py --out "$OUT/distill_fit_speed.jsonl" ;;
     profile) for t in physics task; do timeout ${PROFILE_S:-200} python3 benchmarks/step_profile.py --target $t --config paper \
         --batch 4096 --out "$OUT/step_profile.jsonl"; done ;;

@@ -459,6 +459,14 @@ class HeuristicTuning:
     steps (0: off; a probe of the ring is explore_steps / probes steps)."""
 
 
+def label(tuning: HeuristicTuning) -> str:
+    """The method's name in evaluations: 'heuristic', or with its knobs that differ from the
+    defaults, e.g. 'heuristic_stall_steps_160' (so a tuned baseline is never read as the baseline)."""
+    changed = [f"{f.name}_{getattr(tuning, f.name)}" for f in dataclasses.fields(tuning)
+               if getattr(tuning, f.name) != f.default]  # fmt: skip
+    return "_".join(["heuristic", *changed])
+
+
 def make_heuristic(env, tuning: HeuristicTuning | None = None) -> HeuristicConfig:
     """The heuristic's static config for a `BinSearchEnv` (workspace box, history, step size),
     with `tuning`'s knobs.

@@ -290,8 +290,10 @@ def evaluate(run: str, args, envs: int, steps: int, seed: int):
 
 
 def cmd_eval(args) -> int:
+    from tactful_jax.agents import heuristic
+
     env, results, kind = evaluate(args.run, args, args.envs, args.steps, args.seed)
-    method = HEURISTIC if kind == HEURISTIC else args.method
+    method = heuristic.label(run_experiment(args.run, args)[0].heuristic) if kind == HEURISTIC else args.method
     rows = evaluation_table(env, results, method)
     out = Path(args.out) if args.out else None
     if out:

@@ -505,6 +505,7 @@ def test_make_heuristic_explores_every_object_when_scored_per_object():
     tuned = h.make_heuristic(SimpleNamespace(config=dataclasses.replace(cfg, per_object=True), scene=scene,
                                              workspace_lower=lo, workspace_upper=hi), exp.heuristic)  # fmt: skip
     assert (tuned.stall_steps, tuned.explore_steps, per.stall_steps) == (160, per.explore_steps, 0)
+    assert (h.label(h.HeuristicTuning()), h.label(exp.heuristic)) == ("heuristic", "heuristic_stall_steps_160")
     exp = load_config("experiment_smoke", {"heuristic": {"explore_steps": 200}}, cls=ExperimentConfig)
     assert h.make_heuristic(SimpleNamespace(config=cfg, scene=scene, workspace_lower=lo, workspace_upper=hi),
                             exp.heuristic).explore_steps == 200  # fmt: skip
