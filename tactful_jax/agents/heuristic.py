@@ -458,6 +458,12 @@ class HeuristicTuning:
     """`HeuristicConfig.stall_steps`: end an exploration once the cloud has not grown for this many
     steps (0: off; a probe of the ring is explore_steps / probes steps)."""
 
+    def __post_init__(self):  # refused when the experiment is loaded, before anything runs
+        if self.explore_steps is not None and self.explore_steps < 1:
+            raise ValueError(f"heuristic.explore_steps must be >= 1 (or null: the default), got {self.explore_steps}")
+        if self.stall_steps < 0:
+            raise ValueError(f"heuristic.stall_steps must be >= 0 (0: off), got {self.stall_steps}")
+
 
 def label(tuning: HeuristicTuning) -> str:
     """The method's name in evaluations: 'heuristic', or with its knobs that differ from the

@@ -511,6 +511,10 @@ def test_make_heuristic_explores_every_object_when_scored_per_object():
                             exp.heuristic).explore_steps == 200  # fmt: skip
     with pytest.raises(ValueError, match="unknown config key heuristic.'stall'"):
         load_config("experiment_smoke", {"heuristic": {"stall": 1}}, cls=ExperimentConfig)
+    for bad, why in (({"stall_steps": -5}, "heuristic.stall_steps must be >= 0"),
+                     ({"explore_steps": 0}, "heuristic.explore_steps must be >= 1")):  # fmt: skip
+        with pytest.raises(ValueError, match=why):
+            load_config("experiment_smoke", {"heuristic": bad}, cls=ExperimentConfig)
 
 
 def _cloud_obs(ee, c_new, c_old, touch=0.0):
