@@ -142,7 +142,7 @@ def _evaluate(args, folder: Path, v: Variant, run: str) -> list[dict]:
         return json.loads(path.read_text())
     _stage("eval", path)
     ns = _namespace(args, set=_set(args, v.overrides), objects=args.objects)
-    env, results, _ = learn.evaluate(run, ns, args.envs, args.steps, args.seed)
+    env, results, _, _ = learn.evaluate(run, ns, args.envs, args.steps, args.seed)
     rows = learn.evaluation_table(env, results, v.name)
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(rows, indent=2))

@@ -275,7 +275,7 @@ def load_policy(run_arg: str, args):
 
 
 def evaluate(run: str, args, envs: int, steps: int, seed: int):
-    """(env, episode results, policy kind) of `envs` episodes of at most `steps` steps (0: the
+    """(env, episode results, experiment, policy kind) of `envs` episodes of at most `steps` steps (0: the
     config's eval sizes) of a run, a BC folder or the heuristic (configured by args.config/set)."""
     import jax
 
@@ -286,14 +286,14 @@ def evaluate(run: str, args, envs: int, steps: int, seed: int):
     exp, env, policy, pstate, kind = load_policy(run, args)
     results, _ = run_episodes(env, policy, pstate, envs or exp.eval_envs, steps or exp.eval_steps,
                               jax.random.PRNGKey(seed), mesh=_mesh(args))  # fmt: skip
-    return env, results, kind
+    return env, results, exp, kind
 
 
 def cmd_eval(args) -> int:
     from tactful_jax.agents import heuristic
 
-    env, results, kind = evaluate(args.run, args, args.envs, args.steps, args.seed)
-    method = heuristic.label(run_experiment(args.run, args)[0].heuristic) if kind == HEURISTIC else args.method
+    env, results, exp, kind = evaluate(args.run, args, args.envs, args.steps, args.seed)
+    method = heuristic.label(exp.heuristic) if kind == HEURISTIC else args.method
     rows = evaluation_table(env, results, method)
     out = Path(args.out) if args.out else None
     if out:
