@@ -159,6 +159,9 @@ class HeuristicConfig:
                              f"(it compares the two newest clouds), got {self.history}")  # fmt: skip
         if self.explore_steps < 1:
             raise ValueError(f"HeuristicConfig.explore_steps must be >= 1, got {self.explore_steps}")
+        if not 0 < self.sweep_height_m < self.wall_height_m:
+            raise ValueError(f"HeuristicConfig.sweep_height_m {self.sweep_height_m} must lie between the floor (0) and "
+                             f"the walls' top ({self.wall_height_m} m): the sweep searches inside the bin")  # fmt: skip
         if self.link_backoff > 0 and self.kinematics is None:
             raise ValueError("HeuristicConfig.link_backoff needs kinematics (the taxels' links)")
         if self.guarded_grasp and self.kinematics is None:
@@ -457,8 +460,13 @@ class HeuristicTuning:
     stall_steps: int = 0
     """`HeuristicConfig.stall_steps`: end an exploration once the cloud has not grown for this many
     steps (0: off; a probe of the ring is explore_steps / probes steps)."""
+    sweep_height_m: float | None = None
+    """Fingertip height of the sweep (None: 0.035 m). The paper's objects stand 6-10 cm tall; the
+    held-out torus 2.4 cm, under the default sweep."""
 
     def __post_init__(self):  # refused when the experiment is loaded, before anything runs
+        if self.sweep_height_m is not None and not self.sweep_height_m > 0:
+            raise ValueError(f"heuristic.sweep_height_m must be > 0 (or null: the default), got {self.sweep_height_m}")
         if self.explore_steps is not None and self.explore_steps < 1:
             raise ValueError(f"heuristic.explore_steps must be >= 1 (or null: the default), got {self.explore_steps}")
         if self.stall_steps < 0:
@@ -497,7 +505,7 @@ def make_heuristic(env, tuning: HeuristicTuning | None = None) -> HeuristicConfi
         open_sweep=True,
         guarded_grasp=True,
         tip_offset_m=float(FINGER_REACH_M - EE_OFFSET_M[2]),
-        sweep_height_m=0.035,
+        sweep_height_m=tuning.sweep_height_m if tuning.sweep_height_m is not None else 0.035,
         probe_heights_m=(0.02, 0.05),
         travel_clearance_m=0.05,
         backoff_threshold=0.3,
