@@ -460,13 +460,13 @@ class HeuristicTuning:
     stall_steps: int = 0
     """`HeuristicConfig.stall_steps`: end an exploration once the cloud has not grown for this many
     steps (0: off; a probe of the ring is explore_steps / probes steps)."""
-    sweep_height_m: float | None = None
-    """Fingertip height of the sweep (None: 0.035 m). The paper's objects stand 6-10 cm tall; the
-    held-out torus 2.4 cm, under the default sweep."""
+    sweep_height_m: float = 0.035
+    """Fingertip height of the sweep (m). The paper's objects stand 6-10 cm tall; the held-out torus
+    2.4 cm, under the default sweep."""
 
     def __post_init__(self):  # refused when the experiment is loaded, before anything runs
-        if self.sweep_height_m is not None and not self.sweep_height_m > 0:
-            raise ValueError(f"heuristic.sweep_height_m must be > 0 (or null: the default), got {self.sweep_height_m}")
+        if not isinstance(self.sweep_height_m, (int, float)) or not self.sweep_height_m > 0:
+            raise ValueError(f"heuristic.sweep_height_m must be a height > 0 (m), got {self.sweep_height_m!r}")
         if self.explore_steps is not None and self.explore_steps < 1:
             raise ValueError(f"heuristic.explore_steps must be >= 1 (or null: the default), got {self.explore_steps}")
         if self.stall_steps < 0:
@@ -505,7 +505,7 @@ def make_heuristic(env, tuning: HeuristicTuning | None = None) -> HeuristicConfi
         open_sweep=True,
         guarded_grasp=True,
         tip_offset_m=float(FINGER_REACH_M - EE_OFFSET_M[2]),
-        sweep_height_m=tuning.sweep_height_m if tuning.sweep_height_m is not None else 0.035,
+        sweep_height_m=float(tuning.sweep_height_m),
         probe_heights_m=(0.02, 0.05),
         travel_clearance_m=0.05,
         backoff_threshold=0.3,

@@ -515,7 +515,8 @@ def test_make_heuristic_explores_every_object_when_scored_per_object():
                            exp.heuristic)  # fmt: skip
     z_low, z_def = h.raster(low)[:, 2], h.raster(whole)[:, 2]
     swept = z_def < whole.wall_height_m + whole.tip_offset_m
-    np.testing.assert_allclose(z_def[swept] - z_low[swept], 0.035 - 0.02, atol=1e-6)
+    assert swept.any() and (~swept).any()
+    np.testing.assert_allclose(z_def[swept] - z_low[swept], h.HeuristicTuning().sweep_height_m - 0.02, atol=1e-6)
     np.testing.assert_array_equal(z_low[~swept], z_def[~swept])
     assert h.label(exp.heuristic) == "heuristic_sweep_height_m_0.02"
     with pytest.raises(ValueError, match="sweep_height_m 0.2 must lie between the floor"):
@@ -525,7 +526,8 @@ def test_make_heuristic_explores_every_object_when_scored_per_object():
         load_config("experiment_smoke", {"heuristic": {"stall": 1}}, cls=ExperimentConfig)
     for bad, why in (({"stall_steps": -5}, "heuristic.stall_steps must be >= 0"),
                      ({"explore_steps": 0}, "heuristic.explore_steps must be >= 1"),
-                     ({"sweep_height_m": 0}, "heuristic.sweep_height_m must be > 0")):  # fmt: skip
+                     ({"sweep_height_m": 0}, "heuristic.sweep_height_m must be a height > 0"),
+                     ({"sweep_height_m": None}, "heuristic.sweep_height_m must be a height > 0")):  # fmt: skip
         with pytest.raises(ValueError, match=why):
             load_config("experiment_smoke", {"heuristic": bad}, cls=ExperimentConfig)
 
