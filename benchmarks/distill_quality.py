@@ -76,7 +76,8 @@ def main() -> None:
          **fields)  # fmt: skip
 
 
-OUTCOMES = ("misidentified_rate", "safety_rate", "timeout_rate", "unstable_rate", "steps_mean")
+OUTCOMES = ("misidentified_rate", "safety_rate", "timeout_rate", "unstable_rate", "steps_mean",
+            "safety_workspace_rate", "safety_arm_bin_rate", "safety_force_rate")  # fmt: skip
 """How the episodes ended, beside each success row (`distill.episode_summary`; an evaluation kept by
 earlier code, such as the cbfc707 teacher's, has none of them and no per-object parts)."""
 

@@ -43,6 +43,7 @@ def main() -> None:
     ap.add_argument("--eval-out", default="", help="keep eval's tables and plots here (default: a temporary folder)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
+    from tactful_jax.agents.rollout import SAFETY_CAUSES
     from tactful_jax.cli.main import main as tactful
 
     folder = args.eval_out or tempfile.mkdtemp(prefix="eval_")
@@ -66,7 +67,8 @@ def main() -> None:
         emit("task_quality", "chamfer_m", r["chamfer_m"], "m", args.out, std=r["chamfer_std_m"], **fields)
         emit("task_quality", "init_distance_m", r["init_distance_m"], "m", args.out, **fields)
         emit("task_quality", "failure_rate", r["failure_rate"], "fraction", args.out,
-             misidentified_rate=r["misidentified_rate"], safety_rate=r["safety_rate"], **fields)  # fmt: skip
+             misidentified_rate=r["misidentified_rate"], safety_rate=r["safety_rate"],
+             **{f"safety_{k}_rate": r[f"safety_{k}_rate"] for k in SAFETY_CAUSES}, **fields)  # fmt: skip
         emit("task_quality", "episode_steps", r["steps_mean"], "steps", args.out, **fields)
 
 

@@ -37,6 +37,15 @@ class EpisodeResults:
     safety: jax.Array | None = None  # a safety violation ended it (part of failure)
     timeout: jax.Array | None = None  # the task's horizon ended it
     unstable: jax.Array | None = None  # the physics became unstable
+    # which safety rule held at the stop (more than one may): the tool outside the workspace box, an
+    # arm link into the bin's walls, a hand link's force over the limit
+    safety_workspace: jax.Array | None = None
+    safety_arm_bin: jax.Array | None = None
+    safety_force: jax.Array | None = None
+
+
+SAFETY_CAUSES = ("workspace", "arm_bin", "force")
+"""The env's safety rules (`safety_<cause>` metrics, `safety_<cause>_rate` in a summary)."""
 
 
 def episode_results(m: dict, target, chamfer_curve: np.ndarray | None = None) -> EpisodeResults:
@@ -54,6 +63,7 @@ def episode_results(m: dict, target, chamfer_curve: np.ndarray | None = None) ->
         safety=np.asarray(m["failure_safety"]),
         timeout=np.asarray(m["timeout"]),
         unstable=np.asarray(m["unstable"]),
+        **{f"safety_{k}": np.asarray(m[f"safety_{k}"]) for k in SAFETY_CAUSES},
     )
 
 
@@ -61,7 +71,8 @@ def summarise(results: EpisodeResults, sel: np.ndarray) -> dict:
     """The episodes `sel` ([B] bool) of `results`: how many, success, Chamfer mean and std over those
     that gathered points (None where none did), Init Δ, how the others ended (failure = misidentified
     + safety stop; the horizon reached; unstable physics; an episode cut off by the caller's own
-    steps is none of these) and the mean episode length."""
+    steps is none of these), which safety rules stopped them (`safety_<cause>_rate`, of all the
+    episodes; a stop may break several) and the mean episode length."""
     ch = results.chamfer_m[sel]
     ch = ch[ch >= 0]
     rate = lambda x: float(np.mean(x[sel] > 0))  # noqa: E731
@@ -72,6 +83,7 @@ def summarise(results: EpisodeResults, sel: np.ndarray) -> dict:
         "misidentified_rate": rate(results.misidentified), "safety_rate": rate(results.safety),
         "timeout_rate": rate(results.timeout), "unstable_rate": rate(results.unstable),
         "steps_mean": float(results.steps[sel].mean()),
+        **{f"safety_{k}_rate": rate(getattr(results, f"safety_{k}")) for k in SAFETY_CAUSES},
     }  # fmt: skip
 
 

@@ -358,11 +358,11 @@ class BinSearchEnv(Env):
                 folded=jnp.zeros((), jnp.int32),
             ),
         )
-        ts, _, _, counts, _ = self._sense_and_accumulate(ts)
+        ts, _, _, counts, link_force = self._sense_and_accumulate(ts)
         ts = self._push_observation(ts, counts)
-        zero = jnp.zeros(())
-        metrics = self._metrics(ts, zero, zero, zero, zero, jnp.zeros((), bool), jnp.zeros((), bool),
-                                jnp.zeros((), bool), jnp.zeros((), bool), jnp.zeros((), bool))  # fmt: skip
+        zero, no = jnp.zeros(()), jnp.zeros((), bool)
+        metrics = self._metrics(ts, zero, zero, zero, zero, no, no, no, no, no,
+                                {"workspace": no, "arm_bin": no, "force": no}, link_force)  # fmt: skip
         return State(pipeline_state=ts, obs=self._obs(ts), reward=zero, done=zero, metrics=metrics)
 
     def step(self, state: State, action: jax.Array) -> State:
@@ -390,7 +390,8 @@ class BinSearchEnv(Env):
         success_count = jnp.where(target_chamfer < cfg.success_chamfer_m, ts.success_count + 1, 0)
         wrong_count = jnp.where(confident_wrong, ts.wrong_count + 1, 0)
         reward_terms = tactile_reward(self.weights, ts.step, cfg.horizon, new_points, new_voxels, target_chamfer)
-        safety = self._safety_violation(ts, link_force)
+        causes = self._safety_violation(ts, link_force)
+        safety = causes["workspace"] | causes["arm_bin"] | causes["force"]
         success = success_count >= cfg.success_steps
         failure = (wrong_count >= cfg.success_steps) | safety
         timeout = ts.step >= cfg.horizon
@@ -407,7 +408,8 @@ class BinSearchEnv(Env):
         ts = self._push_observation(ts, counts)
         reward = jnp.where(unstable, 0.0, reward_terms.total)
         outcome = (success, failure & ~safety, safety, timeout & ~success & ~failure, unstable)
-        metrics = self._metrics(ts, reward_terms.contact, reward_terms.explore, reward_terms.recon, reward, *outcome)
+        metrics = self._metrics(ts, reward_terms.contact, reward_terms.explore, reward_terms.recon, reward, *outcome,
+                                causes, link_force)  # fmt: skip
         return state.replace(
             pipeline_state=ts, obs=self._obs(ts), reward=reward, done=done.astype(jnp.float32), metrics=metrics
         )
@@ -543,7 +545,10 @@ class BinSearchEnv(Env):
         mistaken = (chamfer < cfg.success_chamfer_m) & (own - chamfer > cfg.identify_margin_m)
         return jnp.any(distractor & mistaken)
 
-    def _safety_violation(self, ts: TaskState, link_force_n: jax.Array) -> jax.Array:
+    def _safety_violation(self, ts: TaskState, link_force_n: jax.Array) -> dict[str, jax.Array]:
+        """Each safety rule's [] bool this step: the end-effector centre outside the workspace box
+        (`workspace`), an arm link's capsule into the bin's walls (`arm_bin`), a hand link's normal
+        contact force above `max_contact_force_n` (`force`)."""
         ee = sim.ee_center(self.scene, ts.sim)
         outside = jnp.any(ee < self.workspace_lower) | jnp.any(ee > self.workspace_upper)
         start, end, radius = ur10e.link_capsules(ts.sim.arm_q)
@@ -553,7 +558,7 @@ class BinSearchEnv(Env):
         d = tx.bin_sdf(self.config.scene.bin, samples.reshape(-1, 3), floor_plane=False).reshape(5, 8)
         arm_hits_bin = jnp.any(d < radius[:5, None])
         force = jnp.max(link_force_n) > self.config.max_contact_force_n
-        return outside | arm_hits_bin | force
+        return {"workspace": outside, "arm_bin": arm_hits_bin, "force": force}
 
     def _observation(self, ts: TaskState, counts: jax.Array) -> jax.Array:
         s = ts.sim
@@ -624,9 +629,15 @@ class BinSearchEnv(Env):
         policy = jnp.concatenate([ts.history.reshape(-1), ts.history_mask.astype(jnp.float32)])
         return {"state": policy, "privileged_state": jnp.concatenate([policy, ts.target_pose_noisy])}
 
-    def _metrics(self, ts, contact, explore, recon, reward, success, failure, safety, timeout, unstable):
+    def _metrics(self, ts, contact, explore, recon, reward, success, failure, safety, timeout, unstable, causes,
+                 link_force_n):  # fmt: skip
+        """This step's metrics. `causes` ({rule: [] bool}, `_safety_violation`) say which safety rules
+        held (more than one may) and `link_force_max_n` is the step's largest hand-link force: an
+        episode's last step says what stopped it."""
         f32 = lambda x: jnp.asarray(x, jnp.float32)  # noqa: E731
         return {
+            **{f"safety_{k}": f32(v) for k, v in causes.items()},
+            "link_force_max_n": f32(jnp.max(link_force_n)),
             "reward": f32(reward),
             "r_contact": f32(contact),
             "r_explore": f32(explore),

@@ -330,12 +330,16 @@ def test_an_evaluation_says_how_its_episodes_ended_overall_and_per_target_object
     metrics = {"target": f(0, 0, 1, 2, 2, 1), "success": f(1, 0, 0, 1, 0, 0),
                "failure_misidentified": f(0, 1, 0, 0, 0, 0), "failure_safety": f(0, 0, 1, 0, 0, 0),
                "timeout": f(0, 0, 0, 0, 1, 0), "unstable": f(0, 0, 0, 0, 0, 1),
+               # the safety stop broke two rules at once: a link's force, and an arm link in a wall
+               "safety_workspace": f(0, 0, 0, 0, 0, 0), "safety_arm_bin": f(0, 0, 1, 0, 0, 0),
+               "safety_force": f(0, 0, 1, 0, 0, 0),
                "chamfer_m": f(0.01, -1, 0.05, 0.02, 0.04, -1), "steps": f(100, 200, 300, 400, 2000, 50),
                "init_distance_m": f(0.1, 0.2, 0.3, 0.4, 0.5, 0.6), "points": f(5, 0, 7, 9, 4, 0)}  # fmt: skip
     got = ds.episode_summary(metrics, ("cube", "cylinder", "cup", "sphere"))
     want = {"success_rate": 2 / 6, "chamfer_m": 0.03, "episodes": 6, "misidentified_rate": 1 / 6,
             "safety_rate": 1 / 6, "timeout_rate": 1 / 6, "unstable_rate": 1 / 6, "steps_mean": 3050 / 6,
             "failure_rate": 2 / 6, "init_distance_m": 0.35,
+            "safety_workspace_rate": 0.0, "safety_arm_bin_rate": 1 / 6, "safety_force_rate": 1 / 6,
             "chamfer_std_m": np.std([0.01, 0.05, 0.02, 0.04])}  # fmt: skip
     assert got.keys() == want.keys() | {"objects"}
     for k, v in want.items():
@@ -350,6 +354,8 @@ def test_an_evaluation_says_how_its_episodes_ended_overall_and_per_target_object
         assert r["episodes"] == n and r["success_rate"] == s, name
         assert [r[k] for k in ("misidentified_rate", "safety_rate", "timeout_rate", "unstable_rate")] == rates, name
         assert r["chamfer_m"] == pytest.approx(c) and r["steps_mean"] == pytest.approx(steps), name
+        stopped = {"cylinder": 0.5}.get(name, 0.0)  # the cylinder's two episodes hold the safety stop
+        assert [r[f"safety_{k}_rate"] for k in ("workspace", "arm_bin", "force")] == [0.0, stopped, stopped], name
     # no episode gathered points: no Chamfer (None), not -1
     assert ds.episode_summary({**metrics, "chamfer_m": f(-1, -1, -1, -1, -1, -1)}, ("a", "b", "c"))["chamfer_m"] is None
     with pytest.raises(ValueError, match=r"targets \[0, 1, 2\] do not index the bin's 2 objects"):

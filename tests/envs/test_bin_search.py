@@ -191,7 +191,12 @@ def test_leaving_the_workspace_is_a_safety_failure(env, fns):
     failed = np.zeros(B, bool)
     for _ in range(30):
         s = step(s, up)
-        failed |= (np.asarray(s.metrics["failure_safety"]) > 0) & (np.asarray(s.done) > 0)
+        stop = (np.asarray(s.metrics["failure_safety"]) > 0) & (np.asarray(s.done) > 0)
+        # the metrics name the rule it broke: the tool left the box, nothing pressed, no arm in a wall
+        assert (np.asarray(s.metrics["safety_workspace"])[stop] == 1).all()
+        assert (np.asarray(s.metrics["safety_force"])[stop] == 0).all()
+        assert (np.asarray(s.metrics["safety_arm_bin"])[stop] == 0).all()
+        failed |= stop
     assert failed.all()
 
 
