@@ -42,6 +42,7 @@ class EpisodeResults:
     safety_workspace: jax.Array | None = None
     safety_arm_bin: jax.Array | None = None
     safety_force: jax.Array | None = None
+    link_force_max_n: jax.Array | None = None  # the largest hand-link force at the episode's last step (N)
 
 
 SAFETY_CAUSES = ("workspace", "arm_bin", "force")
@@ -64,7 +65,30 @@ def episode_results(m: dict, target, chamfer_curve: np.ndarray | None = None) ->
         timeout=np.asarray(m["timeout"]),
         unstable=np.asarray(m["unstable"]),
         **{f"safety_{k}": np.asarray(m[f"safety_{k}"]) for k in SAFETY_CAUSES},
+        link_force_max_n=np.asarray(m["link_force_max_n"]),
     )
+
+
+ENDINGS = ("success", "misidentified", "safety", "timeout", "unstable")
+
+
+def episode_rows(results: EpisodeResults, objects: tuple[str, ...]) -> list[dict]:
+    """One row per episode (scene): its target object, how it ended (`ended`: the outcomes that
+    held at its last step, usually one; none for an episode cut off by the caller's steps), the
+    safety rules a stop broke, its length, the target's Chamfer (None: no points), points, Init Δ
+    and the largest hand-link force at its last step."""
+    flag = lambda name, i: bool(np.asarray(getattr(results, name))[i] > 0)  # noqa: E731
+    rows = []
+    for i, t in enumerate(np.asarray(results.target).astype(int)):
+        chamfer = float(results.chamfer_m[i])
+        rows.append({
+            "episode": i, "target": objects[t], "ended": [e for e in ENDINGS if flag(e, i)],
+            "safety_rules": [k for k in SAFETY_CAUSES if flag(f"safety_{k}", i)], "steps": int(results.steps[i]),
+            "chamfer_m": chamfer if chamfer >= 0 else None, "points": int(results.points[i]),
+            "init_distance_m": float(results.init_distance_m[i]),
+            "link_force_max_n": float(results.link_force_max_n[i]),
+        })  # fmt: skip
+    return rows
 
 
 def summarise(results: EpisodeResults, sel: np.ndarray) -> dict:

@@ -290,7 +290,7 @@ def evaluate(run: str, args, envs: int, steps: int, seed: int):
 
 
 def cmd_eval(args) -> int:
-    from tactful_jax.agents import heuristic
+    from tactful_jax.agents import heuristic, rollout
 
     env, results, exp, kind = evaluate(args.run, args, args.envs, args.steps, args.seed)
     method = heuristic.label(exp.heuristic) if kind == HEURISTIC else args.method
@@ -303,6 +303,8 @@ def cmd_eval(args) -> int:
 
         out.mkdir(parents=True, exist_ok=True)
         (out / f"eval_{method}.json").write_text(json.dumps(rows, indent=2))
+        episodes = rollout.episode_rows(results, tuple(env.config.scene.objects))
+        (out / f"episodes_{method}.jsonl").write_text("".join(json.dumps(r) + "\n" for r in episodes))
         np.save(out / f"chamfer_{method}.npy", results.chamfer_curve)
         plots.chamfer_bands({method: results.chamfer_curve}, out / f"chamfer_{method}.png",
                             env.config.scene.control_dt_s)  # fmt: skip

@@ -64,6 +64,10 @@ def test_demos_bc_ppo_resume_eval(tmp_path, capsys):
         assert _image_size(f"{out}/chamfer_{method}.png")[0] > 300 and _image_size(f"{out}/eval_{method}.png")[0] > 100
         curve = np.load(f"{out}/chamfer_{method}.npy")
         assert curve.shape[0] == 2 and 1 <= curve.shape[1] <= 6  # [episodes, steps]
+        episodes = [json.loads(x) for x in open(f"{out}/episodes_{method}.jsonl")]
+        assert [e["episode"] for e in episodes] == [0, 1] and all(e["target"] in PAPER_OBJECTS for e in episodes)
+        assert sorted(e["target"] for e in episodes) == sorted(r["object"] for r in rows for _ in range(r["episodes"]))
+        assert all(1 <= e["steps"] <= 6 and math.isfinite(e["link_force_max_n"]) for e in episodes)
     # The trained run in a bin of held-out objects (its own task otherwise): the rows name them.
     assert main(["eval", "--run", run, "--objects", "sphere", "torus", "--out", f"{out}/held_out"]) == 0
     rows = json.loads(capsys.readouterr().out)

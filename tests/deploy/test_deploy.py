@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from tactful_jax.agents import distill as ds
-from tactful_jax.agents import heuristic
+from tactful_jax.agents import heuristic, rollout
 from tactful_jax.cli.config import load_config
 from tactful_jax.deploy import runtime as rt
 from tactful_jax.deploy import student as nps
@@ -332,7 +332,7 @@ def test_an_evaluation_says_how_its_episodes_ended_overall_and_per_target_object
                "timeout": f(0, 0, 0, 0, 1, 0), "unstable": f(0, 0, 0, 0, 0, 1),
                # the safety stop broke two rules at once: a link's force, and an arm link in a wall
                "safety_workspace": f(0, 0, 0, 0, 0, 0), "safety_arm_bin": f(0, 0, 1, 0, 0, 0),
-               "safety_force": f(0, 0, 1, 0, 0, 0),
+               "safety_force": f(0, 0, 1, 0, 0, 0), "link_force_max_n": f(3, 0, 52.5, 8, 1, 0),
                "chamfer_m": f(0.01, -1, 0.05, 0.02, 0.04, -1), "steps": f(100, 200, 300, 400, 2000, 50),
                "init_distance_m": f(0.1, 0.2, 0.3, 0.4, 0.5, 0.6), "points": f(5, 0, 7, 9, 4, 0)}  # fmt: skip
     got = ds.episode_summary(metrics, ("cube", "cylinder", "cup", "sphere"))
@@ -356,6 +356,21 @@ def test_an_evaluation_says_how_its_episodes_ended_overall_and_per_target_object
         assert r["chamfer_m"] == pytest.approx(c) and r["steps_mean"] == pytest.approx(steps), name
         stopped = {"cylinder": 0.5}.get(name, 0.0)  # the cylinder's two episodes hold the safety stop
         assert [r[f"safety_{k}_rate"] for k in ("workspace", "arm_bin", "force")] == [0.0, stopped, stopped], name
+    # one row per episode, as the evaluation's episodes_<method>.jsonl has them
+    objects = ("cube", "cylinder", "cup", "sphere")
+    ep = rollout.episode_rows(rollout.episode_results(metrics, metrics["target"]), objects)
+    assert [(r["episode"], r["target"], r["ended"], r["steps"], r["points"]) for r in ep] == [
+        (0, "cube", ["success"], 100, 5),
+        (1, "cube", ["misidentified"], 200, 0),
+        (2, "cylinder", ["safety"], 300, 7),
+        (3, "cup", ["success"], 400, 9),
+        (4, "cup", ["timeout"], 2000, 4),
+        (5, "cylinder", ["unstable"], 50, 0),
+    ]
+    assert [r["safety_rules"] for r in ep] == [[], [], ["arm_bin", "force"], [], [], []]
+    assert [r["chamfer_m"] for r in ep] == pytest.approx([0.01, None, 0.05, 0.02, 0.04, None])
+    assert [r["link_force_max_n"] for r in ep] == [3, 0, 52.5, 8, 1, 0]
+    assert ep[3]["init_distance_m"] == pytest.approx(0.4)
     # no episode gathered points: no Chamfer (None), not -1
     assert ds.episode_summary({**metrics, "chamfer_m": f(-1, -1, -1, -1, -1, -1)}, ("a", "b", "c"))["chamfer_m"] is None
     with pytest.raises(ValueError, match=r"targets \[0, 1, 2\] do not index the bin's 2 objects"):
