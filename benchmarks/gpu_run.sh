@@ -69,7 +69,7 @@ for what in "$@"; do
         timeout ${HEURISTIC_S:-420} python3 benchmarks/task_quality.py --run heuristic --config experiment_paper --envs ${HEURISTIC_ENVS:-768} \
         --steps 2000 ${HEURISTIC_OBJECTS:+--objects $HEURISTIC_OBJECTS} ${HEURISTIC_SET:+--set "$HEURISTIC_SET"} \
         --eval-out "$E" --out "$OUT/task_quality.jsonl"
-        cp "$E"/eval_heuristic*.json "$E"/chamfer_heuristic*.png "$OUT/" ;;
+        cp "$E"/eval_heuristic*.json "$E"/episodes_heuristic*.jsonl "$E"/chamfer_heuristic*.png "$OUT/" ;;
     fitspeed) timeout ${FITSPEED_S:-200} python3 benchmarks/distill_fit_speed.py --out "$OUT/distill_fit_speed.jsonl" ;;
     profile) for t in physics task; do timeout ${PROFILE_S:-200} python3 benchmarks/step_profile.py --target $t --config paper \
         --batch 4096 --out "$OUT/step_profile.jsonl"; done ;;
