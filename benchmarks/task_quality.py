@@ -43,8 +43,8 @@ def main() -> None:
     ap.add_argument("--eval-out", default="", help="keep eval's tables and plots here (default: a temporary folder)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
-    from tactful_jax.agents.rollout import SAFETY_CAUSES
     from tactful_jax.cli.main import main as tactful
+    from tactful_jax.envs.bin_search import SAFETY_RULES
 
     folder = args.eval_out or tempfile.mkdtemp(prefix="eval_")
     cmd = ["eval", "--run", args.run, "--method", args.method, "--config", args.config, "--envs", str(args.envs),
@@ -68,7 +68,7 @@ def main() -> None:
         emit("task_quality", "init_distance_m", r["init_distance_m"], "m", args.out, **fields)
         emit("task_quality", "failure_rate", r["failure_rate"], "fraction", args.out,
              misidentified_rate=r["misidentified_rate"], safety_rate=r["safety_rate"],
-             **{f"safety_{k}_rate": r[f"safety_{k}_rate"] for k in SAFETY_CAUSES}, **fields)  # fmt: skip
+             **{f"safety_{k}_rate": r[f"safety_{k}_rate"] for k in SAFETY_RULES}, **fields)  # fmt: skip
         emit("task_quality", "episode_steps", r["steps_mean"], "steps", args.out, **fields)
 
 

@@ -18,7 +18,7 @@ import numpy as np
 from flax import struct
 
 from tactful_jax import sim
-from tactful_jax.envs.bin_search import OBS_SIZE
+from tactful_jax.envs.bin_search import OBS_SIZE, SAFETY_RULES
 
 
 @struct.dataclass
@@ -45,10 +45,6 @@ class EpisodeResults:
     link_force_max_n: jax.Array | None = None  # the largest hand-link force at the episode's last step (N)
 
 
-SAFETY_CAUSES = ("workspace", "arm_bin", "force")
-"""The env's safety rules (`safety_<cause>` metrics, `safety_<cause>_rate` in a summary)."""
-
-
 def episode_results(m: dict, target, chamfer_curve: np.ndarray | None = None) -> EpisodeResults:
     """The outcome of each episode from the env's final metrics `m` ({name: [B]}) and targets [B]."""
     return EpisodeResults(
@@ -64,7 +60,7 @@ def episode_results(m: dict, target, chamfer_curve: np.ndarray | None = None) ->
         safety=np.asarray(m["failure_safety"]),
         timeout=np.asarray(m["timeout"]),
         unstable=np.asarray(m["unstable"]),
-        **{f"safety_{k}": np.asarray(m[f"safety_{k}"]) for k in SAFETY_CAUSES},
+        **{f"safety_{k}": np.asarray(m[f"safety_{k}"]) for k in SAFETY_RULES},
         link_force_max_n=np.asarray(m["link_force_max_n"]),
     )
 
@@ -83,7 +79,7 @@ def episode_rows(results: EpisodeResults, objects: tuple[str, ...]) -> list[dict
         chamfer = float(results.chamfer_m[i])
         rows.append({
             "episode": i, "target": objects[t], "ended": [e for e in ENDINGS if flag(e, i)],
-            "safety_rules": [k for k in SAFETY_CAUSES if flag(f"safety_{k}", i)], "steps": int(results.steps[i]),
+            "safety_rules": [k for k in SAFETY_RULES if flag(f"safety_{k}", i)], "steps": int(results.steps[i]),
             "chamfer_m": chamfer if chamfer >= 0 else None, "points": int(results.points[i]),
             "init_distance_m": float(results.init_distance_m[i]),
             "link_force_max_n": float(results.link_force_max_n[i]),
@@ -95,7 +91,7 @@ def summarise(results: EpisodeResults, sel: np.ndarray) -> dict:
     """The episodes `sel` ([B] bool) of `results`: how many, success, Chamfer mean and std over those
     that gathered points (None where none did), Init Δ, how the others ended (failure = misidentified
     + safety stop; the horizon reached; unstable physics; an episode cut off by the caller's own
-    steps is none of these), which safety rules stopped them (`safety_<cause>_rate`, of all the
+    steps is none of these), which safety rules stopped them (`safety_<rule>_rate`, of all the
     episodes; a stop may break several) and the mean episode length."""
     ch = results.chamfer_m[sel]
     ch = ch[ch >= 0]
@@ -107,7 +103,7 @@ def summarise(results: EpisodeResults, sel: np.ndarray) -> dict:
         "misidentified_rate": rate(results.misidentified), "safety_rate": rate(results.safety),
         "timeout_rate": rate(results.timeout), "unstable_rate": rate(results.unstable),
         "steps_mean": float(results.steps[sel].mean()),
-        **{f"safety_{k}_rate": rate(getattr(results, f"safety_{k}")) for k in SAFETY_CAUSES},
+        **{f"safety_{k}_rate": rate(getattr(results, f"safety_{k}")) for k in SAFETY_RULES},
     }  # fmt: skip
 
 

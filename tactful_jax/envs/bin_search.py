@@ -79,6 +79,10 @@ OBS_SIZES = {"p": 9, "j": 6, "h": 6, "f": hand_lib.NUM_TAXELS, "c": 1088}
 OBS_SIZE = sum(OBS_SIZES.values())  # 2171
 TAXEL_OFFSET = OBS_SIZES["p"] + OBS_SIZES["j"] + OBS_SIZES["h"]  # 21: where f_t starts in o_t
 ACTION_SIZE = 12
+SAFETY_RULES = ("workspace", "arm_bin", "force")
+"""The safety rules (`_safety_violation`): the tool outside the workspace box, an arm link into the
+bin's walls, a hand link's force over the limit; metrics `safety_<rule>`, `safety_<rule>_rate` in a
+summary (`agents.rollout.summarise`)."""
 Embedder = Callable[[jax.Array, jax.Array, jax.Array, jax.Array], jax.Array]
 """(points [N, 3], mask [N], workspace_lower [3], workspace_upper [3]) -> c_t [1088]."""
 Completer = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
@@ -361,8 +365,8 @@ class BinSearchEnv(Env):
         ts, _, _, counts, link_force = self._sense_and_accumulate(ts)
         ts = self._push_observation(ts, counts)
         zero, no = jnp.zeros(()), jnp.zeros((), bool)
-        metrics = self._metrics(ts, zero, zero, zero, zero, no, no, no, no, no,
-                                {"workspace": no, "arm_bin": no, "force": no}, link_force)  # fmt: skip
+        metrics = self._metrics(ts, zero, zero, zero, zero, no, no, no, no, no, dict.fromkeys(SAFETY_RULES, no),
+                                link_force)  # fmt: skip
         return State(pipeline_state=ts, obs=self._obs(ts), reward=zero, done=zero, metrics=metrics)
 
     def step(self, state: State, action: jax.Array) -> State:
@@ -391,7 +395,7 @@ class BinSearchEnv(Env):
         wrong_count = jnp.where(confident_wrong, ts.wrong_count + 1, 0)
         reward_terms = tactile_reward(self.weights, ts.step, cfg.horizon, new_points, new_voxels, target_chamfer)
         causes = self._safety_violation(ts, link_force)
-        safety = causes["workspace"] | causes["arm_bin"] | causes["force"]
+        safety = jnp.any(jnp.stack([causes[k] for k in SAFETY_RULES]))
         success = success_count >= cfg.success_steps
         failure = (wrong_count >= cfg.success_steps) | safety
         timeout = ts.step >= cfg.horizon
