@@ -154,15 +154,23 @@ TABLE_FIELDS = ("variant", "setting", "object", "episodes", "success_rate", "cha
                 "init_distance_m", "failure_rate", "misidentified_rate", "safety_rate")  # fmt: skip
 
 
+def table_fields() -> tuple[str, ...]:
+    """TABLE_FIELDS, then each safety rule's rate (of all episodes, those a safety stop ended that broke
+    the rule; a stop may break several). The env is imported here, not at the top: `ablate` stays light."""
+    from tactful_jax.envs.bin_search import SAFETY_RULES
+
+    return TABLE_FIELDS + tuple(f"safety_{rule}_rate" for rule in SAFETY_RULES)
+
+
 def table_rows(rows_by_variant: dict[str, list[dict]], labels: dict[str, str]) -> list[dict]:
     """One row per (variant, target object) plus an `all` row per variant (episode-weighted)."""
-    out = []
+    out, fields = [], table_fields()
     for name, rows in rows_by_variant.items():
         for r in rows:
-            out.append({"variant": name, "setting": labels[name], **{k: r.get(k) for k in TABLE_FIELDS[2:]}})
+            out.append({"variant": name, "setting": labels[name], **{k: r.get(k) for k in fields[2:]}})
         n = sum(r["episodes"] for r in rows)
         if n and len(rows) > 1:
-            summary = {k: _weighted_mean(rows, k) for k in TABLE_FIELDS[4:] if k != "chamfer_std_m"}
+            summary = {k: _weighted_mean(rows, k) for k in fields[4:] if k != "chamfer_std_m"}
             out.append({"variant": name, "setting": labels[name], "object": "all", "episodes": n, **summary,
                         "chamfer_std_m": None})  # fmt: skip
     return out
@@ -181,17 +189,21 @@ def write_table(rows: list[dict], path_md: Path, title: str) -> tuple[Path, Path
     def f(v, d=3):
         return "-" if v is None else f"{v:.{d}f}"
 
+    fields = table_fields()
+    by_rule_fields = fields[len(TABLE_FIELDS) :]
+    rules = " / ".join(k.removeprefix("safety_").removesuffix("_rate").replace("_", "-") for k in by_rule_fields)
     lines = [f"### {title}", "", "| Variant | Object | Episodes | Success | Chamfer-L2 (m) | Init Δ (m) | Failure "
-             "(misid. / safety) |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+             f"(misid. / safety) | Safety stops ({rules}) |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
         ch = f(r["chamfer_m"]) + ("" if r["chamfer_std_m"] is None else f" ± {f(r['chamfer_std_m'])}")
         fail = f"{f(r['failure_rate'], 2)} ({f(r['misidentified_rate'], 2)} / {f(r['safety_rate'], 2)})"
+        by_rule = " / ".join(f(r.get(k), 2) for k in by_rule_fields)
         lines.append(f"| {r['setting']} | {r['object']} | {r['episodes']} | {f(r['success_rate'], 2)} | {ch} "
-                     f"| {f(r['init_distance_m'])} | {fail} |")  # fmt: skip
+                     f"| {f(r['init_distance_m'])} | {fail} | {by_rule} |")  # fmt: skip
     path_md.write_text("\n".join(lines) + "\n")
     path_csv = path_md.with_suffix(".csv")
     with path_csv.open("w", newline="") as fh:
-        w = csv.DictWriter(fh, fieldnames=TABLE_FIELDS)
+        w = csv.DictWriter(fh, fieldnames=fields)
         w.writeheader()
         w.writerows(rows)
     return path_md, path_csv

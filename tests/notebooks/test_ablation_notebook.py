@@ -44,6 +44,34 @@ def test_table_rows_weight_the_all_row_by_episodes():
     assert total["chamfer_std_m"] is None
 
 
+def test_the_tables_split_safety_stops_by_rule(tmp_path):
+    # Cube: 2 of 4 episodes stopped, one for force alone, one for force and an arm link in a wall;
+    # cup: 1 of 2 stopped for the workspace. Rows without the per-rule rates (older results) show "-".
+    base = {"chamfer_m": 0.02, "chamfer_std_m": 0.001, "init_distance_m": 0.3, "misidentified_rate": 0.0}
+    rows = {"heuristic": [
+        {**base, "object": "cube", "episodes": 4, "success_rate": 0.5, "failure_rate": 0.5, "safety_rate": 0.5,
+         "safety_workspace_rate": 0.0, "safety_arm_bin_rate": 0.25, "safety_force_rate": 0.5},
+        {**base, "object": "cup", "episodes": 2, "success_rate": 0.5, "failure_rate": 0.5, "safety_rate": 0.5,
+         "safety_workspace_rate": 0.5, "safety_arm_bin_rate": 0.0, "safety_force_rate": 0.0},
+    ], "old": [{**base, "object": "cube", "episodes": 1, "success_rate": 1.0, "failure_rate": 0.0,
+                "safety_rate": 0.0}]}  # fmt: skip
+    out = ablate.table_rows(rows, {"heuristic": "Heuristic", "old": "Old"})
+    total = out[2]
+    assert total["object"] == "all"
+    assert [total[f"safety_{k}_rate"] for k in ("workspace", "arm_bin", "force")] == pytest.approx(
+        [1 / 6, 1 / 6, 2 / 6]
+    )
+    md, path_csv = ablate.write_table(out, tmp_path / "t.md", "Table I: methods")
+    lines = md.read_text().splitlines()
+    assert lines[2].endswith("| Safety stops (workspace / arm-bin / force) |")
+    assert lines[4].endswith("| 0.50 (0.00 / 0.50) | 0.00 / 0.25 / 0.50 |")  # cube
+    assert lines[6].endswith("| 0.17 / 0.17 / 0.33 |")  # all
+    assert lines[7].endswith("| 0.00 (0.00 / 0.00) | - / - / - |")  # old
+    with path_csv.open() as fh:
+        got = list(csv.DictReader(fh))
+    assert [r["safety_force_rate"] for r in got] == ["0.5", "0.0", str(2 / 6), ""]
+
+
 @pytest.mark.slow
 def test_the_notebook_runs_the_small_ablation_and_reuses_it(tmp_path, capsys):
     nbformat = pytest.importorskip("nbformat")
