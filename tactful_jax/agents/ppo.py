@@ -137,6 +137,30 @@ def _masked_mean(values: jax.Array, weight: jax.Array) -> jax.Array:
     return jnp.where(n > 0, jnp.sum(values * weight) / jnp.maximum(n, 1), jnp.nan)
 
 
+ENDINGS = ("failure_misidentified", "failure_safety", "timeout", "unstable")
+"""The env metrics (where it has them) that say how an episode ended besides `success`; with every
+`safety_<rule>` metric, they are logged as `episode_<name>`: the fraction of the update's ended episodes."""
+
+
+def episode_metrics(env_metrics: dict, done: jax.Array, target_names: tuple[str, ...] = ()) -> dict:
+    """An update's `episode_*` metrics, over the steps where an episode ended (`done`, any shape the
+    env metrics share): success, Chamfer (over the episodes that ended with a reconstruction: the env
+    writes -1 without one) and, per target object too, when the env names its targets (metric `target`);
+    how the others ended (ENDINGS, each safety rule). NaN where no episode ended."""
+    out = {}
+    for name in ("success", "chamfer_m"):
+        if name in env_metrics:
+            v = env_metrics[name]
+            ended = done * (v >= 0) if name == "chamfer_m" else done
+            out[f"episode_{name}"] = _masked_mean(v, ended)
+            for i, obj in enumerate(target_names if "target" in env_metrics else ()):
+                out[f"episode_{name}/{obj}"] = _masked_mean(v, ended * (env_metrics["target"] == i))
+    rules = sorted(k for k in env_metrics if k.startswith("safety_"))
+    for name in [k for k in ENDINGS if k in env_metrics] + rules:
+        out[f"episode_{name}"] = _masked_mean(env_metrics[name], done)
+    return out
+
+
 def make_ppo(
     env,
     config: PPOConfig,
@@ -265,15 +289,7 @@ def make_ppo(
         metrics["early_stopped"] = stopped.astype(jnp.float32)
         metrics["reward_per_step"] = jnp.mean(tr.reward)
         metrics["episodes_done"] = jnp.sum(done)
-        # At episode ends only; Chamfer over the episodes that ended with a reconstruction (the env
-        # writes -1 without one); per target object too (envs that name their targets).
-        for name in ("success", "chamfer_m"):
-            if name in tr.metrics:
-                v = tr.metrics[name]
-                ended = done * (v >= 0) if name == "chamfer_m" else done
-                metrics[f"episode_{name}"] = _masked_mean(v, ended)
-                for i, obj in enumerate(target_names if "target" in tr.metrics else ()):
-                    metrics[f"episode_{name}/{obj}"] = _masked_mean(v, ended * (tr.metrics["target"] == i))
+        metrics.update(episode_metrics(tr.metrics, done, target_names))
         new = PPOState(params, opt_state, normalizer, env_state, k_next, state.update + 1,
                        state.env_steps + config.num_envs * config.unroll_length)  # fmt: skip
         return new, metrics

@@ -206,3 +206,29 @@ def test_episode_means_skip_the_no_reconstruction_sentinel():
     done = jnp.array([1.0, 1.0, 1.0, 0.0])
     np.testing.assert_allclose(_masked_mean(chamfer, done * (chamfer >= 0)), 0.03, rtol=1e-6)
     assert np.isnan(_masked_mean(chamfer, jnp.zeros(4)))
+
+
+def test_episode_metrics_say_how_the_ended_episodes_ended():
+    """Over the ended episodes of an update ([steps, envs]): success and Chamfer per object, the other
+    endings and each safety rule; a step where no episode ended does not count."""
+    import jax.numpy as jnp
+
+    from tactful_jax.agents.ppo import episode_metrics
+
+    done = jnp.array([[1.0, 0.0, 1.0], [0.0, 1.0, 1.0]])  # 4 episodes end: targets 0, 1, 0, 1
+    m = {"success": jnp.array([[1.0, 1.0, 0.0], [0.0, 0.0, 0.0]]),
+         "chamfer_m": jnp.array([[0.01, 0.5, -1.0], [0.9, 0.03, 0.05]]),
+         "target": jnp.array([[0, 1, 0], [0, 1, 1]]),
+         "failure_safety": jnp.array([[0.0, 0.0, 1.0], [1.0, 1.0, 0.0]]),
+         "safety_force": jnp.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]),
+         "safety_workspace": jnp.array([[0.0, 0.0, 0.0], [0.0, 1.0, 0.0]]),
+         "timeout": jnp.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.0]]),
+         "reward": jnp.ones((2, 3))}  # fmt: skip
+    got = {k: float(v) for k, v in episode_metrics(m, done, ("cube", "cup")).items()}
+    want = {"episode_success": 1 / 4, "episode_success/cube": 1 / 2, "episode_success/cup": 0.0,
+            "episode_chamfer_m": (0.01 + 0.03 + 0.05) / 3, "episode_chamfer_m/cube": 0.01,
+            "episode_chamfer_m/cup": 0.04, "episode_failure_safety": 2 / 4, "episode_timeout": 1 / 4,
+            "episode_safety_force": 1 / 4, "episode_safety_workspace": 1 / 4}  # fmt: skip
+    assert got.keys() == want.keys()
+    for k, v in want.items():
+        assert got[k] == pytest.approx(v, rel=1e-6), k
