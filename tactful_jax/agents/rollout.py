@@ -158,9 +158,13 @@ def hold_finished(finished: jax.Array, new, old):
 
 
 def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.Array, record: bool = False,
-                 mesh=None):  # fmt: skip
+                 mesh=None, on_step=None):  # fmt: skip
     """(EpisodeResults, Demos | None). `policy_state` is one scene's (broadcast to the batch).
-    `mesh` (`agents.sharding.data_mesh()`): split the scenes over its devices."""
+    `mesh` (`agents.sharding.data_mesh()`): split the scenes over its devices.
+    `on_step(t, state, policy_state, action, done)`, when given, is called on the host after each step t
+    (from 0) with the batch's env state and policy state after it, the actions taken and which episodes
+    have ended [B] (NumPy): a diagnostic reads what it wants there, and the stepped program is the one
+    an evaluation runs (the same episodes)."""
     sim.check_batch(getattr(env, "scene", None), num_envs)
     k_reset, k_run = jax.random.split(key)
     reset = jax.jit(jax.vmap(env.reset))
@@ -193,9 +197,11 @@ def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.
     carry = (state, pstate, jnp.zeros(num_envs, bool), state.metrics)
     records, curve = [], []
     active = np.ones(num_envs, bool)  # on the host: one transfer per step brings done and Chamfer
-    for kk in jax.random.split(k_run, steps):
+    for t, kk in enumerate(jax.random.split(k_run, steps)):
         carry, rec = one(carry, kk)
         done, c = jax.device_get((carry[2], carry[3]["chamfer_m"]))
+        if on_step is not None:
+            on_step(t, carry[0], carry[1], rec["action"], done)
         curve.append(np.where(active & (c >= 0), c.astype(np.float64), np.nan))
         active = ~done
         if record:

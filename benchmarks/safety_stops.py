@@ -1,0 +1,137 @@
+"""What led to each safety stop of the heuristic's evaluation: the steps before it, as the hand felt them.
+
+Runs `tactful eval`'s episodes (the same scenes, seed and stepped program: `run_episodes(on_step=...)`
+reads the state after each step without changing what is stepped) and, for every episode a safety stop
+ends, writes one row: the rules it broke, the step, and for the `--window` steps before it the largest
+hand link's simulator force, what its taxels read (sum and peak, fractions of full scale: what the
+heuristic's link backoff sees), the heuristic's phase, timer and hand action, the end-effector height,
+and the contacts loading that link at the stop (the other geom's name and the normal force).
+
+  python benchmarks/safety_stops.py --config experiment_paper --envs 12 --steps 2000 --seed 7 --out s.jsonl
+"""
+
+from __future__ import annotations
+
+import argparse
+import collections
+import json
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(__file__))
+
+from _common import emit  # noqa: E402
+
+
+def probe_fn(env):
+    """state -> per scene: link forces [L], per-link taxel sum and peak [L], EE [3], each contact's
+    normal force [N], geoms [N, 2] and hand links [N, 2] (MJX's JAX contacts; not MuJoCo Warp)."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as np
+    from mujoco import mjx
+
+    from tactful_jax import sim
+    from tactful_jax.envs.bin_search import OBS_SIZE, TAXEL_OFFSET
+    from tactful_jax.sim import hand as hand_lib
+    from tactful_jax.sim import taxels as tx
+
+    model = env.taxel_model
+    link_of_taxel = jnp.asarray(model.link_index)
+    n_links = len(model.hand_body_ids)
+    geom_link = jnp.asarray(model.geom_hand_link)
+    k = env.config.history
+
+    def one(state):
+        data = state.pipeline_state.sim.data
+        if data.impl == mjx.Impl.WARP:
+            raise ValueError("safety_stops reads MJX's JAX contacts: run it with the JAX implementation")
+        newest = state.obs["state"][(k - 1) * OBS_SIZE : k * OBS_SIZE]
+        f = newest[TAXEL_OFFSET : TAXEL_OFFSET + hand_lib.NUM_TAXELS]
+        c = data._impl.contact
+        adr = np.asarray(c.efc_address)
+        rows = adr[:, None] + np.arange(4)[None]
+        normal = jnp.sum(data._impl.efc_force[np.maximum(rows, 0)], axis=1) * (adr >= 0)
+        return {
+            "link_force": tx.link_normal_forces(model, data),
+            "taxel_sum": jax.ops.segment_sum(f, link_of_taxel, num_segments=n_links),
+            "taxel_max": jax.ops.segment_max(f, link_of_taxel, num_segments=n_links),
+            "ee": sim.ee_center(env.scene, state.pipeline_state.sim),
+            "contact_force": normal,
+            "contact_geom": c.geom,
+            "contact_link": geom_link[c.geom],
+        }
+
+    return jax.jit(jax.vmap(one))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--config", default="experiment_smoke")
+    ap.add_argument("--set", default="", help="JSON overrides of the experiment config")
+    ap.add_argument("--envs", type=int, default=0)
+    ap.add_argument("--steps", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=123)
+    ap.add_argument("--window", type=int, default=30, help="steps before a stop to keep")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    if args.window < 1:
+        raise SystemExit("--window must be >= 1")
+    import jax
+    import numpy as np
+
+    from tactful_jax.agents.rollout import run_episodes
+    from tactful_jax.cli.learn import HEURISTIC, load_policy
+    from tactful_jax.envs.bin_search import SAFETY_RULES
+    from tactful_jax.sim import hand as hand_lib
+
+    ns = argparse.Namespace(config=args.config, set=args.set, objects=None, cache_dir="")
+    exp, env, policy, pstate, _ = load_policy(HEURISTIC, ns)
+    envs, steps = args.envs or exp.eval_envs, args.steps or exp.eval_steps
+    probe = probe_fn(env)
+    geom_names = [env.scene.mj_model.geom(i).name or f"geom{i}" for i in range(env.scene.mj_model.ngeom)]
+    objects = list(env.config.scene.objects)
+    history = [collections.deque(maxlen=args.window) for _ in range(envs)]
+    reported = np.zeros(envs, bool)
+    rows = []
+
+    def on_step(t, state, policy_state, action, done):
+        p = jax.device_get(probe(state))
+        phase, timer = jax.device_get((policy_state.phase, policy_state.timer))
+        act = np.asarray(action)
+        m = jax.device_get({k: state.metrics[k] for k in ("failure_safety", *(f"safety_{r}" for r in SAFETY_RULES))})
+        for i in np.flatnonzero(~reported):
+            history[i].append({"step": t + 1, "link_force": p["link_force"][i], "taxel_sum": p["taxel_sum"][i],
+                               "taxel_max": p["taxel_max"][i], "ee_z": float(p["ee"][i, 2]), "phase": int(phase[i]),
+                               "timer": int(timer[i]), "hand": act[i, 6:].round(2).tolist(),
+                               "translate": act[i, :3].round(2).tolist()})  # fmt: skip
+            if not done[i]:
+                continue
+            reported[i] = True
+            if m["failure_safety"][i] <= 0:
+                continue
+            link = int(np.argmax(p["link_force"][i]))
+            on_link = (p["contact_link"][i] == link).any(axis=1) & (p["contact_force"][i] > 0)
+            others = [(geom_names[int(g[1] if lk[0] == link else g[0])], float(f))
+                      for g, lk, f in zip(p["contact_geom"][i][on_link], p["contact_link"][i][on_link],
+                                          p["contact_force"][i][on_link], strict=True)]  # fmt: skip
+            h = list(history[i])
+            row = {"episode": int(i), "target": objects[int(state.pipeline_state.target[i])], "step": t + 1,
+                         "rules": [r for r in SAFETY_RULES if m[f"safety_{r}"][i] > 0],
+                         "link": hand_lib.HAND_BODIES[link], "contacts": sorted(others, key=lambda x: -x[1])[:6],
+                         "force_n": [round(float(s["link_force"][link]), 1) for s in h],
+                         "taxel_sum": [round(float(s["taxel_sum"][link]), 3) for s in h],
+                         "taxel_max": [round(float(s["taxel_max"][link]), 3) for s in h],
+                         "ee_z": [round(s["ee_z"], 3) for s in h], "phase": [s["phase"] for s in h],
+                         "timer": [s["timer"] for s in h], "hand": h[-1]["hand"], "translate": h[-1]["translate"],
+                   "hand_before": [s["hand"][0] for s in h]}  # fmt: skip
+            rows.append(row)  # written as it happens: a run cut short keeps the stops it saw
+            emit("safety_stops", "link_force_n", row["force_n"][-1], "N", args.out, batch=envs, config=args.config,
+                 seed=args.seed, steps=steps, set=args.set or None, **row)  # fmt: skip
+
+    run_episodes(env, policy, pstate, envs, steps, jax.random.PRNGKey(args.seed), on_step=on_step)
+    print(json.dumps({"stops": len(rows), "episodes": envs}))
+
+
+if __name__ == "__main__":
+    main()
