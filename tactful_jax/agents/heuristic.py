@@ -92,6 +92,10 @@ class HeuristicConfig:
     taxel reading can trigger the retreat. `make_heuristic` sets 0.25."""
     touch_speed: float = 1.0
     """Fraction of the largest step while a taxel reads contact. `make_heuristic` sets 0.2."""
+    open_speed: float = 1.0
+    """Fraction of the hand's largest opening step used to open it while exploring (closing is
+    guarded instead: `guarded_grasp`). A finger swinging open at full rate met a cup's wall with 54.5 N
+    in one step from none (`benchmarks/safety_stops.py`, seed 7, episode 9). `HeuristicTuning.open_speed`."""
     contact_threshold: float = 0.02
     explore_steps: int = 120
     stall_steps: int = 0
@@ -386,6 +390,7 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
         held = jnp.any(link_touch[:, None] & moves, axis=0)  # [6] angles whose links touch
         hand_explore = jnp.where(held & (hand_explore > 0), 0.0, hand_explore)
     hand = jnp.where(phase == EXPLORE, jnp.where(near_wall, -1.0, hand_explore), hand_sweep)
+    hand = jnp.where((phase == EXPLORE) & (hand < 0), config.open_speed * hand, hand)
     wrist = jnp.where((phase == EXPLORE) & (probe % 2 == 1), jnp.sin(2 * jnp.pi * frac), 0.0)
     # Aim: turn about world z so that the palm faces the object (a grasp from the ring then closes
     # the fingers onto it, not onto air), with the wrist motion of odd probes on top once aimed.
@@ -463,8 +468,18 @@ class HeuristicTuning:
     sweep_height_m: float = 0.035
     """Fingertip height of the sweep (m). The paper's objects stand 6-10 cm tall; the held-out torus
     2.4 cm, under the default sweep."""
+    low_speed: float = 0.25
+    """`HeuristicConfig.low_speed`: the fraction of the largest step used below the walls' top (the
+    sweep's rows). An open hand sweeping at 0.25 met a cube with 42.8 N in one step from none
+    (`benchmarks/safety_stops.py`, seed 7, episode 2)."""
+    open_speed: float = 1.0
+    """`HeuristicConfig.open_speed`: the fraction of the largest opening step while exploring."""
 
     def __post_init__(self):  # refused when the experiment is loaded, before anything runs
+        for name in ("low_speed", "open_speed"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or not 0 < v <= 1:
+                raise ValueError(f"heuristic.{name} must be a fraction of the largest step in (0, 1], got {v!r}")
         if not isinstance(self.sweep_height_m, (int, float)) or not self.sweep_height_m > 0:
             raise ValueError(f"heuristic.sweep_height_m must be a height > 0 (m), got {self.sweep_height_m!r}")
         if self.explore_steps is not None and self.explore_steps < 1:
@@ -515,7 +530,8 @@ def make_heuristic(env, tuning: HeuristicTuning | None = None) -> HeuristicConfi
         wall_clearance_m=0.09,
         aim_palm=True,
         one_way_rows=True,
-        low_speed=0.25,
+        low_speed=float(tuning.low_speed),
+        open_speed=float(tuning.open_speed),
         touch_speed=0.2,
         max_rotation_rad=float(cfg.scene.max_rotation_rad),
         explore_steps=explore_steps,

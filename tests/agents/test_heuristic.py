@@ -295,6 +295,26 @@ def test_grasps_open_on_the_way_in_and_close_once_settled():
     np.testing.assert_array_equal(hand[frac < 0.45], -1.0)
     np.testing.assert_array_equal(hand[(frac >= 0.45) & (frac < 0.8)], 1.0)
     np.testing.assert_array_equal(hand[frac >= 0.8], -1.0)
+    # open_speed: the hand opens at that fraction of the full rate, closes as before
+    import dataclasses
+
+    slow = dataclasses.replace(CFG, open_speed=0.4)
+    _, s = h.act(slow, h.init_state(slow), _obs(contact, touch=0.5))
+    _, _, actions = _follow(slow, s, contact, per_probe - 1)
+    hand = actions[:, 6:]
+    np.testing.assert_allclose(hand[frac < 0.45], -0.4, rtol=1e-6)
+    np.testing.assert_array_equal(hand[(frac >= 0.45) & (frac < 0.8)], 1.0)
+    np.testing.assert_allclose(hand[frac >= 0.8], -0.4, rtol=1e-6)
+    sweeping, _ = h.act(slow, h.init_state(slow), _obs(np.array([0.6, 0.0, 0.3])))
+    np.testing.assert_allclose(np.asarray(sweeping[6:]), -0.2, rtol=1e-6)  # the sweep's hand is unchanged
+
+
+def test_tuning_speeds_are_fractions_and_name_the_method():
+    assert h.label(h.HeuristicTuning(open_speed=0.5, low_speed=0.15)) == "heuristic_low_speed_0.15_open_speed_0.5"
+    assert h.label(h.HeuristicTuning()) == "heuristic"
+    for bad in ({"low_speed": 0.0}, {"open_speed": 1.5}, {"open_speed": "fast"}):
+        with pytest.raises(ValueError, match=f"heuristic.{next(iter(bad))} must be a fraction"):
+            h.HeuristicTuning(**bad)
 
 
 def test_max_objects_refines_the_last_object_and_stops_sweeping():
