@@ -28,7 +28,6 @@ def probe_fn(env):
     normal force [N], geoms [N, 2] and hand links [N, 2] (MJX's JAX contacts; not MuJoCo Warp)."""
     import jax
     import jax.numpy as jnp
-    import numpy as np
     from mujoco import mjx
 
     from tactful_jax import sim
@@ -48,18 +47,15 @@ def probe_fn(env):
             raise ValueError("safety_stops reads MJX's JAX contacts: run it with the JAX implementation")
         newest = state.obs["state"][(k - 1) * OBS_SIZE : k * OBS_SIZE]
         f = newest[TAXEL_OFFSET : TAXEL_OFFSET + hand_lib.NUM_TAXELS]
-        c = data._impl.contact
-        adr = np.asarray(c.efc_address)
-        rows = adr[:, None] + np.arange(4)[None]
-        normal = jnp.sum(data._impl.efc_force[np.maximum(rows, 0)], axis=1) * (adr >= 0)
+        geoms = data._impl.contact.geom
         return {
             "link_force": tx.link_normal_forces(model, data),
             "taxel_sum": jax.ops.segment_sum(f, link_of_taxel, num_segments=n_links),
             "taxel_max": jax.ops.segment_max(f, link_of_taxel, num_segments=n_links),
             "ee": sim.ee_center(env.scene, state.pipeline_state.sim),
-            "contact_force": normal,
-            "contact_geom": c.geom,
-            "contact_link": geom_link[c.geom],
+            "contact_force": tx.contact_normal_forces(data),
+            "contact_geom": geoms,
+            "contact_link": geom_link[geoms],
         }
 
     return jax.jit(jax.vmap(one))

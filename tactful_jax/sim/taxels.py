@@ -195,14 +195,19 @@ def link_normal_forces(model: TaxelModel, data: mjx.Data) -> jax.Array:
     """
     if data.impl == mjx.Impl.WARP:
         return _warp_link_normal_forces(model, data)
+    return _per_link(model, data._impl.contact.geom, contact_normal_forces(data))
+
+
+def contact_normal_forces(data: mjx.Data) -> jax.Array:
+    """[N] normal force (N) of each of MJX's (JAX implementation) contacts, 0 where inactive;
+    its geoms are `data._impl.contact.geom` [N, 2]. Pyramidal cones: the sum of a condim-3
+    contact's 4 edge forces."""
     c = data._impl.contact
     adr = np.asarray(c.efc_address)
-    dim = np.asarray(c.dim)
-    if not np.all(dim == 3):
+    if not np.all(np.asarray(c.dim) == 3):
         raise ValueError("taxel forces expect condim-3 contacts (pyramidal cone)")
     rows = adr[:, None] + np.arange(4)[None]
-    normal = jnp.sum(data._impl.efc_force[np.maximum(rows, 0)], axis=1) * (adr >= 0)
-    return _per_link(model, c.geom, normal)
+    return jnp.sum(data._impl.efc_force[np.maximum(rows, 0)], axis=1) * (adr >= 0)
 
 
 def _per_link(model: TaxelModel, geom: jax.Array, force: jax.Array) -> jax.Array:

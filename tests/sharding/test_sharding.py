@@ -59,14 +59,25 @@ from tactful_jax.agents.rollout import run_episodes
 from tactful_jax.agents.sharding import data_mesh
 from tactful_jax.cli.config import load_config
 from tactful_jax.envs import BinSearchEnv
+from tactful_jax.envs.bin_search import OBS_SIZE
 
 env = BinSearchEnv(load_config("smoke"))
 policy = lambda s, obs, key: (jnp.zeros(12).at[2].set(-1.0).at[6:].set(0.5), s)
-out = {}
+out, seen = {}, []
+k = env.config.history
+def on_step(t, state, pstate, action, done):
+    newest = np.asarray(state.obs["state"][:, (k - 1) * OBS_SIZE : k * OBS_SIZE])
+    seen.append({"t": t, "done": np.asarray(done).tolist(), "action": np.asarray(action).tolist(), "obs": newest})
 for name, mesh in (("one", None), ("four", data_mesh())):
-    res, demos = run_episodes(env, policy, jnp.zeros(()), 4, 4, jax.random.PRNGKey(3), record=True, mesh=mesh)
+    res, demos = run_episodes(env, policy, jnp.zeros(()), 4, 4, jax.random.PRNGKey(3), record=True, mesh=mesh,
+                              on_step=on_step if mesh is None else None)
     out[name] = {"steps": res.steps.tolist(), "init": res.init_distance_m.tolist(),
                  "obs": float(np.abs(demos.obs).sum()), "target": res.target.tolist()}
+    if mesh is None:  # on_step saw each step's state after it: the next step's recorded observation
+        obs = demos.obs.reshape(4, 4, -1)  # [scene, step, D]: every scene active all 4 steps
+        out["hook"] = {"t": [x["t"] for x in seen], "done": [x["done"] for x in seen],
+                       "action": seen[0]["action"][0],
+                       "obs_err": max(float(np.abs(seen[t]["obs"] - obs[:, t + 1]).max()) for t in range(3))}
 print(json.dumps(out))
 """
 
@@ -80,3 +91,9 @@ def test_sharded_evaluation_matches_one_device():
     assert out["one"]["target"] == out["four"]["target"] and out["one"]["steps"] == out["four"]["steps"]
     np.testing.assert_allclose(out["four"]["init"], out["one"]["init"], rtol=1e-5)
     np.testing.assert_allclose(out["four"]["obs"], out["one"]["obs"], rtol=1e-4)
+    # run_episodes(on_step=...): called after each step with the batch's state after it and the actions
+    hook = out["hook"]
+    assert hook["t"] == [0, 1, 2, 3] and all(len(d) == 4 for d in hook["done"])
+    assert all(not a or b for t in range(3) for a, b in zip(hook["done"][t], hook["done"][t + 1], strict=True))
+    assert hook["action"] == [0.0, 0.0, -1.0, 0.0, 0.0, 0.0] + [0.5] * 6
+    assert hook["obs_err"] == 0.0
