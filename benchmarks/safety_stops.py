@@ -113,13 +113,13 @@ def main() -> None:
                                           p["contact_force"][i][on_link], strict=True)]  # fmt: skip
             h = list(history[i])
             row = {"episode": int(i), "target": objects[int(state.pipeline_state.target[i])], "step": t + 1,
-                         "rules": [r for r in SAFETY_RULES if m[f"safety_{r}"][i] > 0],
-                         "link": hand_lib.HAND_BODIES[link], "contacts": sorted(others, key=lambda x: -x[1])[:6],
-                         "force_n": [round(float(s["link_force"][link]), 1) for s in h],
-                         "taxel_sum": [round(float(s["taxel_sum"][link]), 3) for s in h],
-                         "taxel_max": [round(float(s["taxel_max"][link]), 3) for s in h],
-                         "ee_z": [round(s["ee_z"], 3) for s in h], "phase": [s["phase"] for s in h],
-                         "timer": [s["timer"] for s in h], "hand": h[-1]["hand"], "translate": h[-1]["translate"],
+                   "rules": [r for r in SAFETY_RULES if m[f"safety_{r}"][i] > 0],
+                   "link": hand_lib.HAND_BODIES[link], "contacts": sorted(others, key=lambda x: -x[1])[:6],
+                   "force_n": [round(float(s["link_force"][link]), 1) for s in h],
+                   "taxel_sum": [round(float(s["taxel_sum"][link]), 3) for s in h],
+                   "taxel_max": [round(float(s["taxel_max"][link]), 3) for s in h],
+                   "ee_z": [round(s["ee_z"], 3) for s in h], "phase": [s["phase"] for s in h],
+                   "timer": [s["timer"] for s in h], "hand": h[-1]["hand"], "translate": h[-1]["translate"],
                    "hand_before": [s["hand"][0] for s in h]}  # fmt: skip
             rows.append(row)  # written as it happens: a run cut short keeps the stops it saw
             emit("safety_stops", "link_force_n", row["force_n"][-1], "N", args.out, batch=envs, config=args.config,

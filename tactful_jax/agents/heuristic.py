@@ -470,8 +470,8 @@ class HeuristicTuning:
     2.4 cm, under the default sweep."""
     low_speed: float = 0.25
     """`HeuristicConfig.low_speed`: the fraction of the largest step used below the walls' top (the
-    sweep's rows). An open hand sweeping at 0.25 met a cube with 42.8 N in one step from none
-    (`benchmarks/safety_stops.py`, seed 7, episode 2)."""
+    sweep's rows and the probes; rising is at full speed). An open hand sweeping at 0.25 met a cube
+    with 42.8 N in one step from none (`benchmarks/safety_stops.py`, seed 7, episode 2)."""
     open_speed: float = 1.0
     """`HeuristicConfig.open_speed`: the fraction of the largest opening step while exploring."""
 

@@ -27,6 +27,7 @@ from flax import struct
 
 from tactful_jax import sim
 from tactful_jax.agents import losses
+from tactful_jax.envs.bin_search import SAFETY_RULES
 from tactful_jax.networks import PolicyConfig, PolicyNetworks, make_policy_networks
 
 
@@ -137,16 +138,16 @@ def _masked_mean(values: jax.Array, weight: jax.Array) -> jax.Array:
     return jnp.where(n > 0, jnp.sum(values * weight) / jnp.maximum(n, 1), jnp.nan)
 
 
-ENDINGS = ("failure_misidentified", "failure_safety", "timeout", "unstable")
-"""The env metrics (where it has them) that say how an episode ended besides `success`; with every
-`safety_<rule>` metric, they are logged as `episode_<name>`: the fraction of the update's ended episodes."""
+ENDINGS = ("failure_misidentified", "failure_safety", "timeout", "unstable", *(f"safety_{r}" for r in SAFETY_RULES))
+"""The env metrics (where it has them) that say how an episode ended besides `success` (and which safety
+rule a stop broke), logged as `episode_<name>`: the fraction of the update's ended episodes."""
 
 
 def episode_metrics(env_metrics: dict, done: jax.Array, target_names: tuple[str, ...] = ()) -> dict:
     """An update's `episode_*` metrics, over the steps where an episode ended (`done`, any shape the
     env metrics share): success, Chamfer (over the episodes that ended with a reconstruction: the env
     writes -1 without one) and, per target object too, when the env names its targets (metric `target`);
-    how the others ended (ENDINGS, each safety rule). NaN where no episode ended."""
+    how the others ended (ENDINGS). NaN where no episode ended."""
     out = {}
     for name in ("success", "chamfer_m"):
         if name in env_metrics:
@@ -155,8 +156,7 @@ def episode_metrics(env_metrics: dict, done: jax.Array, target_names: tuple[str,
             out[f"episode_{name}"] = _masked_mean(v, ended)
             for i, obj in enumerate(target_names if "target" in env_metrics else ()):
                 out[f"episode_{name}/{obj}"] = _masked_mean(v, ended * (env_metrics["target"] == i))
-    rules = sorted(k for k in env_metrics if k.startswith("safety_"))
-    for name in [k for k in ENDINGS if k in env_metrics] + rules:
+    for name in [k for k in ENDINGS if k in env_metrics]:
         out[f"episode_{name}"] = _masked_mean(env_metrics[name], done)
     return out
 

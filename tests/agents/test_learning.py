@@ -223,8 +223,8 @@ def test_episode_metrics_say_how_the_ended_episodes_ended():
          "safety_force": jnp.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0]]),
          "safety_workspace": jnp.array([[0.0, 0.0, 0.0], [0.0, 1.0, 0.0]]),
          "timeout": jnp.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.0]]),
-         "reward": jnp.ones((2, 3))}  # fmt: skip
-    got = {k: float(v) for k, v in episode_metrics(m, done, ("cube", "cup")).items()}
+         "reward": jnp.ones((2, 3)), "safety_events": jnp.ones((2, 3))}  # fmt: skip
+    got = {k: float(v) for k, v in episode_metrics(m, done, ("cube", "cup")).items()}  # no reward, safety_events
     want = {"episode_success": 1 / 4, "episode_success/cube": 1 / 2, "episode_success/cup": 0.0,
             "episode_chamfer_m": (0.01 + 0.03 + 0.05) / 3, "episode_chamfer_m/cube": 0.01,
             "episode_chamfer_m/cup": 0.04, "episode_failure_safety": 2 / 4, "episode_timeout": 1 / 4,
