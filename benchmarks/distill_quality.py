@@ -42,9 +42,14 @@ def main() -> None:
     ap.add_argument("--randomised", action="store_true", help="with the sensor randomisation (and latency)")
     ap.add_argument("--seed", type=int, default=7)
     ap.add_argument("--run-label", default="", help="where the evaluated run was trained (free text, kept in rows)")
+    ap.add_argument("--guard", action="store_true",
+                    help="(--evaluate) the student with the contact reflexes (distill.GuardConfig)")  # fmt: skip
     args = ap.parse_args()
     if args.evaluate:
         return evaluate_run(args)
+    if args.guard:
+        raise SystemExit('--guard applies to --evaluate (a new run takes --distill-set \'{"student": {"guard": '
+                         '{"enabled": true}}}\')')  # fmt: skip
     from tactful_jax.cli.config import load_config
     from tactful_jax.cli.main import main as tactful
 
@@ -106,9 +111,10 @@ def evaluate_run(args) -> None:
     from tactful_jax.config_utils import build_config
 
     run = Path(args.evaluate)
-    exp, _, student, params, manifest = _restore(run)
+    exp, run_env, student, params, manifest = _restore(run)
     if manifest.get("teacher") != "heuristic":
         raise SystemExit(f"--evaluate evaluates heuristic-taught runs; {run} was taught by {manifest.get('teacher')!r}")
+    student = ds.with_guard(run_env, student) if args.guard else student
     dcfg = build_config(ds.DistillConfig, checkpoints.read_config(run / "checkpoint"))
     teacher, tstate = _heuristic_policy(_env(exp), exp)  # its config does not depend on the sensor's randomisation
     env, rollout = eval_rollout(exp, student, teacher, dcfg, args.eval_envs, args.randomised)
@@ -116,7 +122,8 @@ def evaluate_run(args) -> None:
     rounds = checkpoints.latest_step(run / "checkpoint")  # the student's step is the rounds it had
     fields = dict(teacher="heuristic", task=exp.task, run_label=args.run_label, rounds=rounds,
                   student=dict(frames=student.config.frames, recurrent=student.config.recurrent),
-                  sensor_randomisation=args.randomised, steps=steps, seed=args.seed)  # fmt: skip
+                  sensor_randomisation=args.randomised, steps=steps, seed=args.seed,
+                  guard=student.guard is not None)  # fmt: skip
     success = {}
     for who in args.methods:
         t0 = time.perf_counter()

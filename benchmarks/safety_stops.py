@@ -1,4 +1,5 @@
-"""What led to each safety stop of the heuristic's evaluation: the steps before it, as the hand felt them.
+"""What led to each safety stop of the heuristic's (or a distilled student's) evaluation: the steps
+before it, as the hand felt them.
 
 Runs `tactful eval`'s episodes (the same scenes, seed and stepped program: `run_episodes(on_step=...)`
 reads the state after each step without changing what is stepped) and, for every episode a safety stop
@@ -8,6 +9,15 @@ heuristic's link backoff sees), the heuristic's phase, timer and hand action, th
 and the contacts loading that link at the stop (the other geom's name and the normal force).
 
   python benchmarks/safety_stops.py --config experiment_paper --envs 12 --steps 2000 --seed 7 --out s.jsonl
+
+With `--student RUN` (a `tactful distill` folder) the episodes are the student's evaluation
+(`distill.evaluate`'s scenes for `--envs` and `--seed`, `--randomised` for the sensor randomisation),
+the action is the student's and each row also has the teacher's label for the same steps (the
+heuristic runs beside the student on its states; phase and timer are the teacher's):
+
+  python benchmarks/safety_stops.py --student runs/distill --envs 12 --steps 1200 --seed 7 --out s.jsonl
+
+`--guard`: the same student with the contact reflexes (`distill.GuardConfig`) it was not trained with.
 """
 
 from __future__ import annotations
@@ -61,46 +71,35 @@ def probe_fn(env):
     return jax.jit(jax.vmap(one))
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--config", default="experiment_smoke")
-    ap.add_argument("--set", default="", help="JSON overrides of the experiment config")
-    ap.add_argument("--envs", type=int, default=0)
-    ap.add_argument("--steps", type=int, default=0)
-    ap.add_argument("--seed", type=int, default=123)
-    ap.add_argument("--window", type=int, default=30, help="steps before a stop to keep")
-    ap.add_argument("--out", default=None)
-    args = ap.parse_args()
-    if args.window < 1:
-        raise SystemExit("--window must be >= 1")
+def make_tracer(env, window: int, emit_row):
+    """on_step(t, state, heuristic_state, action [B, 12], done [B], label [B, 12] | None): keeps the
+    last `window` steps of each running episode and calls `emit_row(row)` when a safety stop ends one."""
     import jax
     import numpy as np
 
-    from tactful_jax.agents.rollout import run_episodes
-    from tactful_jax.cli.learn import HEURISTIC, load_policy
     from tactful_jax.envs.bin_search import SAFETY_RULES
     from tactful_jax.sim import hand as hand_lib
 
-    ns = argparse.Namespace(config=args.config, set=args.set, objects=None, cache_dir="")
-    exp, env, policy, pstate, _ = load_policy(HEURISTIC, ns)
-    envs, steps = args.envs or exp.eval_envs, args.steps or exp.eval_steps
     probe = probe_fn(env)
     geom_names = [env.scene.mj_model.geom(i).name or f"geom{i}" for i in range(env.scene.mj_model.ngeom)]
     objects = list(env.config.scene.objects)
-    history = [collections.deque(maxlen=args.window) for _ in range(envs)]
-    reported = np.zeros(envs, bool)
-    rows = []
+    history, reported = {}, {}
 
-    def on_step(t, state, policy_state, action, done):
+    def on_step(t, state, hstate, action, done, label=None):
         p = jax.device_get(probe(state))
-        phase, timer = jax.device_get((policy_state.phase, policy_state.timer))
-        act = np.asarray(action)
+        phase, timer = jax.device_get((hstate.phase, hstate.timer))
+        act, done = np.asarray(action), np.asarray(done)
+        lab = None if label is None else np.asarray(label)
         m = jax.device_get({k: state.metrics[k] for k in ("failure_safety", *(f"safety_{r}" for r in SAFETY_RULES))})
-        for i in np.flatnonzero(~reported):
-            history[i].append({"step": t + 1, "link_force": p["link_force"][i], "taxel_sum": p["taxel_sum"][i],
-                               "taxel_max": p["taxel_max"][i], "ee_z": float(p["ee"][i, 2]), "phase": int(phase[i]),
-                               "timer": int(timer[i]), "hand": act[i, 6:].round(2).tolist(),
-                               "translate": act[i, :3].round(2).tolist()})  # fmt: skip
+        for i in range(len(done)):
+            if reported.get(i):
+                continue
+            h = history.setdefault(i, collections.deque(maxlen=window))
+            h.append({"step": t + 1, "link_force": p["link_force"][i], "taxel_sum": p["taxel_sum"][i],
+                      "taxel_max": p["taxel_max"][i], "ee_z": float(p["ee"][i, 2]), "phase": int(phase[i]),
+                      "timer": int(timer[i]), "hand": act[i, 6:].round(2).tolist(),
+                      "translate": act[i, :3].round(2).tolist(),
+                      "label": None if lab is None else lab[i, :12].round(2).tolist()})  # fmt: skip
             if not done[i]:
                 continue
             reported[i] = True
@@ -111,7 +110,7 @@ def main() -> None:
             others = [(geom_names[int(g[1] if lk[0] == link else g[0])], float(f))
                       for g, lk, f in zip(p["contact_geom"][i][on_link], p["contact_link"][i][on_link],
                                           p["contact_force"][i][on_link], strict=True)]  # fmt: skip
-            h = list(history[i])
+            h = list(h)
             row = {"episode": int(i), "target": objects[int(state.pipeline_state.target[i])], "step": t + 1,
                    "rules": [r for r in SAFETY_RULES if m[f"safety_{r}"][i] > 0],
                    "link": hand_lib.HAND_BODIES[link], "contacts": sorted(others, key=lambda x: -x[1])[:6],
@@ -121,11 +120,80 @@ def main() -> None:
                    "ee_z": [round(s["ee_z"], 3) for s in h], "phase": [s["phase"] for s in h],
                    "timer": [s["timer"] for s in h], "hand": h[-1]["hand"], "translate": h[-1]["translate"],
                    "hand_before": [s["hand"][0] for s in h]}  # fmt: skip
-            rows.append(row)  # written as it happens: a run cut short keeps the stops it saw
-            emit("safety_stops", "link_force_n", row["force_n"][-1], "N", args.out, batch=envs, config=args.config,
-                 seed=args.seed, steps=steps, set=args.set or None, **row)  # fmt: skip
+            if lab is not None:  # what the teacher would have done on the same steps
+                row |= {"label_hand": h[-1]["label"][6:], "label_translate": h[-1]["label"][:3],
+                        "label_hand_before": [s["label"][6] for s in h],
+                        "translate_z": [s["translate"][2] for s in h],
+                        "label_translate_z": [s["label"][2] for s in h]}  # fmt: skip
+            emit_row(row)
 
-    run_episodes(env, policy, pstate, envs, steps, jax.random.PRNGKey(args.seed), on_step=on_step)
+    return on_step
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--config", default="experiment_smoke")
+    ap.add_argument("--set", default="", help="JSON overrides of the experiment config")
+    ap.add_argument("--student", default="", help="a tactful distill run folder: trace its student's evaluation")
+    ap.add_argument("--randomised", action="store_true", help="(--student) with the sensor randomisation")
+    ap.add_argument("--guard", action="store_true", help="(--student) with the contact reflexes (distill.GuardConfig)")
+    ap.add_argument("--envs", type=int, default=0)
+    ap.add_argument("--steps", type=int, default=0)
+    ap.add_argument("--seed", type=int, default=123)
+    ap.add_argument("--window", type=int, default=30, help="steps before a stop to keep")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    if args.window < 1:
+        raise SystemExit("--window must be >= 1")
+    if (args.randomised or args.guard) and not args.student:
+        raise SystemExit("--randomised and --guard apply to --student (the heuristic's evaluation has neither)")
+    import jax
+
+    rows = []
+    if args.student:
+        from pathlib import Path
+
+        from tactful_jax import checkpoints
+        from tactful_jax.agents import distill as ds
+        from tactful_jax.cli.deploy import _restore, eval_rollout
+        from tactful_jax.cli.learn import _env, _heuristic_policy
+        from tactful_jax.config_utils import build_config
+
+        run = Path(args.student)
+        exp, run_env, student, params, manifest = _restore(run)
+        if manifest.get("teacher") != "heuristic":
+            raise SystemExit(f"--student traces heuristic-taught runs; {run} was taught by {manifest.get('teacher')!r}")
+        student = ds.with_guard(run_env, student) if args.guard else student
+        dcfg = build_config(ds.DistillConfig, checkpoints.read_config(run / "checkpoint"))
+        teacher, tstate = _heuristic_policy(_env(exp), exp)
+        envs = args.envs or dcfg.eval_envs
+        env, rollout = eval_rollout(exp, student, teacher, dcfg, envs, args.randomised)
+        steps = args.steps or env.config.horizon
+        fields = dict(student=str(run), rounds=checkpoints.latest_step(run / "checkpoint"),
+                      sensor_randomisation=args.randomised, guard=student.guard is not None)  # fmt: skip
+    else:
+        from tactful_jax.agents.rollout import run_episodes
+        from tactful_jax.cli.learn import HEURISTIC, load_policy
+
+        ns = argparse.Namespace(config=args.config, set=args.set, objects=None, cache_dir="")
+        exp, env, policy, pstate, _ = load_policy(HEURISTIC, ns)
+        envs, steps = args.envs or exp.eval_envs, args.steps or exp.eval_steps
+        fields = dict(config=args.config, set=args.set or None)
+
+    def emit_row(row):  # written as it happens: a run cut short keeps the stops it saw
+        rows.append(row)
+        emit("safety_stops", "link_force_n", row["force_n"][-1], "N", args.out, batch=envs, seed=args.seed,
+             steps=steps, **fields, **row)  # fmt: skip
+
+    on_step = make_tracer(env, args.window, emit_row)
+    if args.student:
+
+        def hook(t, carry, rec):  # carry: (env state, teacher state, ..., finished, ...) after step t
+            on_step(t, carry[0], carry[1], rec["action"], carry[5], rec["label"])
+
+        ds.run_round(rollout, params, tstate, 0.0, steps, jax.random.PRNGKey(args.seed), record=False, on_step=hook)
+    else:
+        run_episodes(env, policy, pstate, envs, steps, jax.random.PRNGKey(args.seed), on_step=on_step)
     print(json.dumps({"stops": len(rows), "episodes": envs}))
 
 

@@ -63,6 +63,34 @@ HARDWARE_OBS = np_student.PROPRIO_SIZE + np_student.NUM_TAXELS
 
 
 @dataclasses.dataclass(frozen=True)
+class GuardConfig:
+    """The contact reflexes applied to the student's action (`deploy.student.guard_action`), from
+    its newest frame; the defaults are the heuristic teacher's own (`heuristic.make_heuristic`).
+    A student of the first GPU runs drove its fingers into a bin wall at 0.3 of the largest step
+    down while its teacher's label already said retreat (benchmarks/results/safety_stops.jsonl,
+    `--student`): a link went from 0 to 25 N in one step and past the 40 N limit in the next."""
+
+    enabled: bool = False
+    low_speed: float = 0.25
+    """Translation limit below the walls' top (fraction of the largest step; upwards free)."""
+    touch_speed: float = 0.2
+    """Translation limit while any taxel reads above `contact_threshold` (fraction of full scale)."""
+    contact_threshold: float = 0.02
+    backoff_threshold: float = 0.3
+    """A taxel above this fraction of full scale, below the walls' top: retreat straight up."""
+    link_backoff: float = 1.5
+    """One link's taxels summing above this (fractions of full scale), below the walls' top: retreat."""
+
+    def __post_init__(self):
+        for k in ("low_speed", "touch_speed"):
+            if not 0 < getattr(self, k) <= 1:
+                raise ValueError(f"bad guard config: {k} must be in (0, 1], got {getattr(self, k)}")
+        for k in ("contact_threshold", "backoff_threshold", "link_backoff"):
+            if not getattr(self, k) > 0:
+                raise ValueError(f"bad guard config: {k} must be > 0, got {getattr(self, k)}")
+
+
+@dataclasses.dataclass(frozen=True)
 class StudentConfig:
     frames: int = 3
     """Hardware frames the student sees (oldest first)."""
@@ -95,6 +123,9 @@ class StudentConfig:
     state must hold what the teacher remembers, its probe timer included, so a fit in short pieces
     need not find a 480-step count from the actions alone (benchmarks/recurrent_memory.py).
     0: actions only."""
+    guard: GuardConfig = GuardConfig()
+    """With `enabled`, the action the student steps (in DAgger rounds, evaluations and the exported
+    artefact) is its network's passed through the contact reflexes; its labels stay the teacher's."""
 
     def __post_init__(self):
         if self.frames < 1 or self.cloud_features < 1 or not self.hidden or min(self.hidden) < 1:
@@ -166,6 +197,8 @@ class Student:
     workspace_lower: np.ndarray
     workspace_upper: np.ndarray
     capacity: int
+    guard: dict | None = None
+    """`deploy.student.guard_action`'s constants for this env (None: no guard)."""
 
     @property
     def frame_size(self) -> int:
@@ -180,7 +213,35 @@ def make_student(env: BinSearchEnv, config: StudentConfig = StudentConfig()) -> 
     rng = np.random.default_rng(1)
     w = (rng.normal(size=(3, config.cloud_features)) * config.rff_scale).astype(np.float32)
     b = rng.uniform(0, 2 * np.pi, config.cloud_features).astype(np.float32)
-    return Student(config, w, b, env.workspace_lower, env.workspace_upper, env.config.point_capacity)
+    guard = guard_constants(env, config.guard) if config.guard.enabled else None
+    return Student(config, w, b, env.workspace_lower, env.workspace_upper, env.config.point_capacity, guard)
+
+
+def guard_constants(env: BinSearchEnv, config: GuardConfig) -> dict:
+    """The guard's JSON constants for `env`: `config`'s limits, the EE height of the walls' top
+    (where the open hand's fingertips reach it) and the EE height's range in the frame's p, the
+    links of the taxels (the heuristic's: `make_heuristic`)."""
+    from tactful_jax.agents.heuristic import make_heuristic
+
+    h = make_heuristic(env)
+    g = {k: float(v) for k, v in dataclasses.asdict(config).items() if k != "enabled"}
+    g |= {"wall_top_m": float(h.wall_height_m + h.tip_offset_m),
+          "ee_z_range": [float(env.workspace_lower[2]), float(env.workspace_upper[2])],
+          "taxel_link": [int(i) for i in np.asarray(h.kinematics.taxel_link)],
+          "links": len(h.kinematics.parent)}  # fmt: skip
+    np_student.check_guard(g)
+    return g
+
+
+def with_guard(env: BinSearchEnv, student: Student, guard: GuardConfig = GuardConfig(enabled=True)) -> Student:
+    """`student` (same features, so the same parameters serve) with `guard` instead of its own: a
+    trained student evaluated or exported with the reflexes it was not trained with."""
+    return make_student(env, dataclasses.replace(student.config, guard=guard))
+
+
+def guard(student: Student, action: jax.Array, frame: jax.Array) -> jax.Array:
+    """The action [12] the student steps for its network's `action` and its newest `frame`."""
+    return action if student.guard is None else np_student.guard_action(student.guard, action, frame, xp=jnp)
 
 
 def init_params(student: Student, key: jax.Array) -> list[dict] | dict:
@@ -323,10 +384,11 @@ def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, la
 
     carry: (env state, teacher state, frames [B, max offset + 1 + L, D] newest last, delay [B],
     teacher_drives [B], finished [B], the student's state [B, H] (H = 0 for a feed-forward one)).
-    `step` returns (carry, record) with what the student saw, the teacher's label and whether the
-    scene was still running. The student acts (and so updates its state) in every scene, also
-    where the teacher drives. With `teacher_memory` (teacher state -> [M]), a label is the
-    teacher's action then its memory after the step ([12 + M]: `StudentConfig.memory_targets`).
+    `step` returns (carry, record) with what the student saw, the teacher's label, whether the
+    scene was still running and the action stepped (the student's, or the teacher's where it
+    drives). The student acts (and so updates its state) in every scene, also where the teacher
+    drives. With `teacher_memory` (teacher state -> [M]), a label is the teacher's action then its
+    memory after the step ([12 + M]: `StudentConfig.memory_targets`).
     """
     sim.check_batch(env.scene, num_envs)
     lag = student.config.max_latency_steps
@@ -352,6 +414,9 @@ def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, la
         state, tstate, ring, delay, drive, finished, memory = carry
         x = jax.vmap(window)(ring, delay)
         a_student, memory = act(params, x, memory)
+        if student.guard is not None:  # the reflexes read the newest frame the student has
+            newest = x.reshape(num_envs, len(offsets), -1)[:, -1]
+            a_student = jax.vmap(lambda a, f: guard(student, a, f))(a_student, newest)
         a_teacher, tstate = jax.vmap(teacher)(tstate, state.obs["state"], jax.random.split(key, num_envs))
         action = jnp.where(drive[:, None], a_teacher, a_student)
         nxt = jax.vmap(env.step)(state, action)
@@ -361,21 +426,24 @@ def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, la
         label = jnp.clip(a_teacher, -1.0, 1.0)
         if teacher_memory is not None:
             label = jnp.concatenate([label, jax.vmap(teacher_memory)(tstate)], axis=-1)
-        record = {"x": x, "label": label, "active": ~finished}
+        record = {"x": x, "label": label, "active": ~finished, "action": action}
         return (nxt, tstate, ring, delay, drive, finished | (nxt.done > 0), memory), record
 
     return Rollout(jax.jit(init), step, student.frame_size, tuple(env.config.scene.objects))
 
 
 def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, key: jax.Array,
-              record: bool = True, record_every: int = 1):  # fmt: skip
+              record: bool = True, record_every: int = 1, on_step: Callable | None = None):  # fmt: skip
     """(inputs, labels, mask, final metrics {name: [B]}, `teacher_drove` [B] bool among them) of one
     round. A feed-forward student's
     samples are those of steps 0, record_every, 2 record_every, ... of the running scenes (the
     others stay on the device): inputs [N, input], labels [N, 12], mask None. A recurrent
     student's are the whole episodes of scenes 0, record_every, 2 record_every, ...: inputs
     [S, steps, input], labels [S, steps, 12] and mask [S, steps] (the scene still ran; inputs
-    after its end are 0). With record=False (evaluation) all three are None."""
+    after its end are 0). With record=False (evaluation) all three are None.
+
+    `on_step(t, carry, record)`, if given, is called on the host after step t (0-based) with the
+    carry after it (see `make_rollout`) and that step's record; the rollout is unchanged by it."""
     k_init, k_run = jax.random.split(key)
     carry = rollout.init(k_init, teacher_state, beta)
     drive = np.asarray(carry[4])  # who drives each scene: fixed for the round
@@ -384,6 +452,8 @@ def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, 
     xs, ys, ms = [], [], []
     for i, k in enumerate(jax.random.split(k_run, steps)):
         carry, rec = rollout.step(params, carry, k)
+        if on_step is not None:
+            on_step(i, carry, rec)
         if record and episodes:
             active, x, y = (np.asarray(rec[n][scenes]) for n in ("active", "x", "label"))
             _check_samples(x[active], y[active], i, rollout.frame_size, active, drive[scenes])
@@ -847,6 +917,7 @@ def export(path, env: BinSearchEnv, student: Student, params, provenance: dict |
         "taxel_order": taxel_order(),
         "observation": "p 9, j 6, h 6, raw taxel frame 1062 / 4095, cloud features 2F + 7 (deploy/student.py)",
         "provenance": provenance or {},
+        "guard": student.guard,
     }
     seq = recurrent(params)
     layers = [(np.asarray(p["w"]), np.asarray(p["b"])) for p in (params["layers"] if seq else params)]
@@ -854,6 +925,7 @@ def export(path, env: BinSearchEnv, student: Student, params, provenance: dict |
     return np_student.save_artefact(path, config, layers, student.rff_w, student.rff_b, gru)
 
 
-__all__ = ["DistillConfig", "Rollout", "Student", "StudentConfig", "act", "apply", "apply_sequence",
+__all__ = ["DistillConfig", "GuardConfig", "Rollout", "Student", "StudentConfig", "act", "apply", "apply_sequence",
            "cloud_features", "distill", "evaluate", "export", "gru_cell", "hardware_frame", "imitation_loss",
-           "init_params", "make_student", "memory_loss", "run_round", "sample_losses"]  # fmt: skip
+           "guard", "guard_constants", "init_params", "make_student", "memory_loss", "run_round", "sample_losses",
+           "with_guard"]  # fmt: skip

@@ -153,6 +153,8 @@ def cmd_export_student(args) -> int:
     from tactful_jax.agents import distill as ds
 
     _, env, student, params, provenance = _restore(Path(args.run))
+    if args.guard:  # a student trained without the reflexes exported with them
+        student = ds.with_guard(env, student)
     path = ds.export(args.out, env, student, params, provenance)
     if args.onnx:
         from tactful_jax.deploy import student as nps
@@ -220,6 +222,8 @@ def add_parsers(sub, cache_arg) -> None:
     e.add_argument("--run", default="runs/distill")
     e.add_argument("--out", default="runs/distill/student")
     e.add_argument("--onnx", action="store_true", help="also write student.onnx (needs the onnx extra)")
+    e.add_argument("--guard", action="store_true",
+                   help="add the contact reflexes (distill.GuardConfig) if the run's student has none")  # fmt: skip
     cache_arg(e)
     e.set_defaults(fn=cmd_export_student)
     r = sub.add_parser("run", help="drive the hardware loop with a student artefact against the simulated robot")

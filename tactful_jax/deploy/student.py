@@ -31,8 +31,16 @@ gives at the start of an episode (zeros, as in training). The cell is PyTorch's 
   r = sigmoid(x Wi_r + bi_r + h Wh_r + bh_r),  z = sigmoid(x Wi_z + bi_z + h Wh_z + bh_z),
   n = tanh(x Wi_n + bi_n + r * (h Wh_n + bh_n)),  h' = (1 - z) n + z h.
 
+Guard (`guard` in `student.json`, optional): the heuristic teacher's contact reflexes applied to
+the network's action from the newest frame alone (`guard_action`): below the walls' top the
+translation is held to `low_speed` of its largest step (upwards free), while any taxel reads
+contact to `touch_speed`, and a taxel above `backoff_threshold` of full scale, or one hand link's
+taxels summing above `link_backoff`, below the walls' top, replaces it with a retreat straight
+up. The teacher's own actions obey these rules, so the guard only moves a student's action
+towards the teacher's; it is the part of the teacher a 40 N force limit leaves no step to learn.
+
 Artefact (a folder): `student.json` (format, layer sizes, feature constants, workspace, bin,
-action scales, hand ranges, the vendor taxel order) and `student.npz` (weights).
+action scales, hand ranges, the vendor taxel order, the guard) and `student.npz` (weights).
 """
 
 from __future__ import annotations
@@ -245,6 +253,47 @@ class FrameHistory:
         return self.frames[len(self.frames) - 1 - self.offsets]
 
 
+GUARD_KEYS = ("low_speed", "touch_speed", "contact_threshold", "backoff_threshold", "link_backoff", "wall_top_m",
+              "ee_z_range", "taxel_link", "links")  # fmt: skip
+
+
+def check_guard(guard: dict) -> None:
+    """Refuse a guard (`student.json`'s `guard`) that lacks a key or holds a value out of range."""
+    missing = [k for k in GUARD_KEYS if k not in guard]
+    if missing:
+        raise ValueError(f"guard lacks {missing}")
+    for k in ("low_speed", "touch_speed"):
+        if not 0 < guard[k] <= 1:
+            raise ValueError(f"guard {k} must be in (0, 1] (a fraction of the largest step), got {guard[k]}")
+    for k in ("contact_threshold", "backoff_threshold", "link_backoff"):
+        if not guard[k] > 0:
+            raise ValueError(f"guard {k} must be > 0, got {guard[k]}")
+    lo, hi = guard["ee_z_range"]
+    if not lo < hi:
+        raise ValueError(f"guard ee_z_range must be [lower, upper] with lower < upper, got {guard['ee_z_range']}")
+    link = np.asarray(guard["taxel_link"])
+    if link.shape != (NUM_TAXELS,) or link.min() < 0 or link.max() >= guard["links"]:
+        raise ValueError(f"guard taxel_link must give each of the {NUM_TAXELS} taxels a link in "
+                         f"0..{guard['links'] - 1}")  # fmt: skip
+
+
+def guard_action(guard: dict, action, frame, xp=np):
+    """The guarded action [12] (see the module docstring) for the network's `action` [12] and the
+    newest `frame` (its p and f); `xp` is the array module (NumPy here, `jax.numpy` in training)."""
+    lo, hi = guard["ee_z_range"]
+    ee_z = lo + (frame[2] + 1.0) * 0.5 * (hi - lo)
+    f = frame[PROPRIO_SIZE : PROPRIO_SIZE + NUM_TAXELS]
+    per_link = f @ xp.asarray(np.eye(guard["links"], dtype=np.float32)[np.asarray(guard["taxel_link"])])
+    touching = xp.max(f) > guard["contact_threshold"]
+    low = ee_z < guard["wall_top_m"]
+    speed = xp.where(touching, guard["touch_speed"], xp.where(low, guard["low_speed"], 1.0))
+    up = xp.where(touching, guard["touch_speed"], 1.0)
+    translate = xp.clip(action[:3], -speed, xp.stack([speed, speed, up]))
+    pressing = ((xp.max(f) > guard["backoff_threshold"]) | (xp.max(per_link) > guard["link_backoff"])) & low
+    translate = xp.where(pressing, xp.asarray([0.0, 0.0, 1.0], dtype=translate.dtype), translate)
+    return xp.concatenate([translate, action[3:]]).astype(action.dtype)
+
+
 def mlp_forward(layers: list[tuple[np.ndarray, np.ndarray]], x: np.ndarray) -> np.ndarray:
     """ReLU hidden layers, tanh output; `x` [..., in]."""
     h = np.asarray(x, np.float32)
@@ -315,9 +364,19 @@ class NumpyStudent:
         """The state at the start of an episode (None for a feed-forward student)."""
         return Memory(np.zeros(self.recurrent, np.float32)) if self.recurrent else None
 
-    def act(self, window: np.ndarray, memory: Memory | None = None) -> np.ndarray:
+    @property
+    def guard(self) -> dict | None:
+        """The contact reflexes `act` applies (`guard_action`), or None."""
+        return self.config.get("guard")
+
+    def act(self, window: np.ndarray, memory: Memory | None = None, guarded: bool = True) -> np.ndarray:
         """[frames, frame_size] -> 12 actions in [-1, 1]; a recurrent student needs its `memory`
-        (`new_memory()` at the episode's start) and updates it."""
+        (`new_memory()` at the episode's start) and updates it. With a `guard` (and `guarded`) the
+        action is the guarded one; `guarded=False` gives the network's own (what ONNX computes)."""
+        a = self._network(window, memory)
+        return guard_action(self.guard, a, np.asarray(window, np.float32)[-1]) if guarded and self.guard else a
+
+    def _network(self, window: np.ndarray, memory: Memory | None) -> np.ndarray:
         window = np.asarray(window, np.float32)
         if window.shape != (self.frames, self.frame_size):
             raise ValueError(f"student input must be [{self.frames}, {self.frame_size}], got {list(window.shape)}")
@@ -418,6 +477,11 @@ def load_artefact(path) -> NumpyStudent:
         raise ArtefactError(f"{meta}: {e}") from None
     if len(config["taxel_order"]) != NUM_TAXELS:
         raise ArtefactError(f"{meta}: taxel_order has {len(config['taxel_order'])} entries, expected {NUM_TAXELS}")
+    if config.get("guard") is not None:
+        try:
+            check_guard(config["guard"])
+        except ValueError as e:
+            raise ArtefactError(f"{meta}: {e}") from None
     if layers[0][0].shape[0] != student.frames * student.frame_size:
         raise ArtefactError(f"{weights}: first layer takes {layers[0][0].shape[0]} inputs, "
                             f"config says {student.frames} x {student.frame_size}")  # fmt: skip

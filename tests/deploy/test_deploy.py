@@ -13,6 +13,7 @@ import pytest
 from tactful_jax.agents import distill as ds
 from tactful_jax.agents import heuristic, rollout
 from tactful_jax.cli.config import load_config
+from tactful_jax.config_utils import build_config
 from tactful_jax.deploy import runtime as rt
 from tactful_jax.deploy import student as nps
 from tactful_jax.deploy.interfaces import ArmState, SafetyError, SensorError, TactileFrame
@@ -96,6 +97,99 @@ def test_bad_artefacts_are_refused(env, student, tmp_path):
     meta = (tmp_path / "student.json").read_text().replace(nps.FORMAT, "other-format")
     (tmp_path / "student.json").write_text(meta)
     with pytest.raises(nps.ArtefactError, match="format"):
+        nps.load_artefact(tmp_path)
+
+
+def _guard_frame(g, size, z, taxels=()):
+    """A frame with the EE at height z (m) and the given (taxel, reading) pairs, the rest 0."""
+    f = np.zeros(size, np.float32)
+    lo, hi = g["ee_z_range"]
+    f[2] = 2 * (z - lo) / (hi - lo) - 1
+    for i, v in taxels:
+        f[nps.PROPRIO_SIZE + i] = v
+    return f
+
+
+def test_the_guard_holds_the_teachers_contact_reflexes(env, student):
+    """Hand-derived translations for each rule (NumPy and the JAX rollout's twin), and the heuristic
+    teacher's own actions pass through it unchanged (the guard only moves a student towards them)."""
+    g = ds.guard_constants(env, ds.GuardConfig(enabled=True))
+    link = np.asarray(g["taxel_link"])
+    big = np.bincount(link).argmax()  # the link with the most taxels
+    ten = np.flatnonzero(link == big)[:10]
+    two = [n for n in np.unique(link) if (link == n).sum() >= 5][:2]
+    spread = [i for n in two for i in np.flatnonzero(link == n)[:5]]
+    top = g["wall_top_m"]
+    a = np.array([0.9, -0.6, -0.8, 0.3, -0.2, 0.7, 1.0, -1.0, 0.5, 0.5, 0.5, 0.5], np.float32)
+    up = a.copy()
+    up[2] = 0.8
+    cases = [  # (action, EE height, taxels, guarded translation)
+        (a, top + 0.05, (), [0.9, -0.6, -0.8]),  # above the walls, no contact: free
+        (a, top - 0.05, (), [0.25, -0.25, -0.25]),  # below their top: low_speed, ...
+        (up, top - 0.05, (), [0.25, -0.25, 0.8]),  # ... but not upwards
+        (a, top + 0.05, [(0, 0.05)], [0.2, -0.2, -0.2]),  # touching: touch_speed, also above the walls
+        (up, top + 0.05, [(0, 0.5)], [0.2, -0.2, 0.2]),  # pressing above the walls: no retreat
+        (a, top - 0.05, [(0, 0.5)], [0.0, 0.0, 1.0]),  # pressing below: straight up
+        (a, top - 0.05, [(i, 0.16) for i in ten], [0.0, 0.0, 1.0]),  # one link sums 1.6 > 1.5
+        (a, top - 0.05, [(i, 0.16) for i in spread], [0.2, -0.2, -0.2]),  # two links of 0.8: no retreat
+    ]
+    assert len(ten) == 10 and len(spread) == 10
+    for action, z, taxels, want in cases:
+        f = _guard_frame(g, student.frame_size, z, taxels)
+        got = nps.guard_action(g, action, f)
+        np.testing.assert_allclose(got[:3], want, atol=1e-6, err_msg=f"z {z}, taxels {taxels[:2]}")
+        np.testing.assert_array_equal(got[3:], action[3:])  # rotation and hand untouched
+        jax_got = ds.guard(ds.with_guard(env, student), jnp.asarray(action), jnp.asarray(f))
+        np.testing.assert_allclose(np.asarray(jax_got), got, atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(ds.guard(student, jnp.asarray(a), jnp.asarray(f))), a)  # no guard
+
+    # The teacher's actions, sweeping and exploring, on the same frames (its o_t starts with them).
+    hcfg = heuristic.make_heuristic(env)
+    d, k = hcfg.obs_size, hcfg.history
+    moved = 0
+    for phase in (heuristic.SWEEP, heuristic.EXPLORE):
+        hstate = dataclasses.replace(heuristic.init_state(hcfg), phase=jnp.int32(phase))
+        for _, z, taxels, _ in cases:
+            f = _guard_frame(g, student.frame_size, z, taxels)
+            obs = np.zeros(k * d + k, np.float32)
+            obs[(k - 1) * d : (k - 1) * d + ds.HARDWARE_OBS] = f[: ds.HARDWARE_OBS]
+            obs[k * d :] = 1.0
+            t, _ = heuristic.act(hcfg, hstate, jnp.asarray(obs))
+            t = np.asarray(t)
+            np.testing.assert_allclose(nps.guard_action(g, t, f), t, atol=1e-6, err_msg=f"phase {phase}, z {z}")
+            moved += np.abs(t[:3]).max() > 0.1
+    assert moved >= 8  # the teacher moved in most of them (not a trivially fixed zero action)
+
+
+def test_bad_guards_are_refused(env, student, tmp_path):
+    with pytest.raises(ValueError, match="low_speed must be in"):
+        ds.GuardConfig(low_speed=0.0)
+    with pytest.raises(ValueError, match="link_backoff must be > 0"):
+        build_config(ds.DistillConfig, {"student": {"guard": {"enabled": True, "link_backoff": -1}}})
+    guarded = ds.with_guard(env, student)
+    params = ds.init_params(guarded, jax.random.PRNGKey(0))
+    ds.export(tmp_path, env, guarded, params)
+    meta = json.loads((tmp_path / "student.json").read_text())
+    assert meta["guard"] == guarded.guard
+    # The artefact applies it: pressing below the walls' top, the NumPy student retreats, while the
+    # network alone (what ONNX computes) equals the JAX student's and does not.
+    loaded = nps.load_artefact(tmp_path)
+    f = _guard_frame(guarded.guard, student.frame_size, guarded.guard["wall_top_m"] - 0.05, [(0, 0.5)])
+    window = np.stack([f] * student.config.frames)
+    np.testing.assert_allclose(loaded.act(window)[:3], [0.0, 0.0, 1.0])
+    raw = loaded.act(window, guarded=False)
+    np.testing.assert_allclose(raw, np.asarray(ds.apply(params, jnp.asarray(window.reshape(-1)))), atol=2e-5)
+    assert np.abs(raw[:3] - [0.0, 0.0, 1.0]).max() > 0.5
+    for key, value, match in [("touch_speed", 1.5, "touch_speed must be in"),
+                              ("taxel_link", [0] * 10, "taxel_link must give each"),
+                              ("ee_z_range", [0.5, 0.1], "ee_z_range")]:  # fmt: skip
+        bad = dict(meta, guard=dict(meta["guard"], **{key: value}))
+        (tmp_path / "student.json").write_text(json.dumps(bad))
+        with pytest.raises(nps.ArtefactError, match=match):
+            nps.load_artefact(tmp_path)
+    bad = dict(meta, guard={k: v for k, v in meta["guard"].items() if k != "links"})
+    (tmp_path / "student.json").write_text(json.dumps(bad))
+    with pytest.raises(nps.ArtefactError, match=r"guard lacks \['links'\]"):
         nps.load_artefact(tmp_path)
 
 
@@ -421,6 +515,29 @@ def test_evaluation_equals_the_recording_rollout_and_a_finished_run_needs_no_sam
     assert ds.distill(env, teacher, tstate, cfg, lambda r: None, tmp_path)[2] == history
     with pytest.raises(ValueError, match=r"lacks rounds/000.npz \(further rounds train on them\)"):
         ds.distill(env, teacher, tstate, dataclasses.replace(cfg, rounds=2), lambda r: None, tmp_path)
+
+
+def test_a_guarded_students_rollout_steps_the_guarded_action(env, student):
+    """The rollout steps the guard's action for the network's, from the newest frame the student
+    has (the NumPy guard on the recorded inputs); its labels stay the teacher's."""
+    hcfg = heuristic.make_heuristic(env)
+    teacher = lambda s, obs, key: heuristic.act(hcfg, s, obs)  # noqa: E731
+    guarded = ds.with_guard(env, student)
+    raw = np.array([0.8, -0.9, -1.0, 0.0, 0.0, 0.4, -0.5, 0.5, 0.5, 0.5, 0.5, 0.5], np.float32)
+    rollout = ds.make_rollout(env, guarded, teacher, 2, latency=True)
+    seen = []
+    ds.run_round(rollout, _constant_params(guarded, raw), heuristic.init_state(hcfg), 0.0, 24, jax.random.PRNGKey(2),
+                 record=False, on_step=lambda t, carry, rec: seen.append(jax.device_get(rec)))  # fmt: skip
+    assert len(seen) == 24
+    clipped = 0
+    for rec in seen:
+        newest = rec["x"].reshape(2, student.config.frames, -1)[:, -1]
+        for b in range(2):
+            want = nps.guard_action(guarded.guard, raw, newest[b])
+            np.testing.assert_allclose(rec["action"][b], want, atol=2e-6)
+            clipped += not np.allclose(want, raw, atol=1e-5)
+    assert clipped > 0, "the hand never went below the walls' top: nothing was guarded"
+    assert any(np.abs(rec["label"][:, :12] - rec["action"]).max() > 1e-3 for rec in seen)  # labels: the teacher's
 
 
 def test_frame_offsets_show_the_same_past_in_training_and_on_the_robot(env, tmp_path):
