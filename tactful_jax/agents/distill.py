@@ -80,6 +80,13 @@ class GuardConfig:
     """A taxel above this fraction of full scale, below the walls' top: retreat straight up."""
     link_backoff: float = 1.5
     """One link's taxels summing above this (fractions of full scale), below the walls' top: retreat."""
+    wall_clearance_m: float = 0.05
+    """Below the walls' top, no x, y step takes the end-effector centre closer than this to the bin's
+    inner walls (the teacher's targets keep its open hand's half width, `open_wall_clearance_m`;
+    0: the walls themselves). The same students hit the walls with the fingertips in one step from
+    0 N at 0.25 of the largest step down: the speed limits and the retreat come too late for that.
+    The one teacher move it changes: from below the walls' top towards a target outside the bin
+    (travel over the walls), the teacher rises and moves out together; the guard rises first."""
 
     def __post_init__(self):
         for k in ("low_speed", "touch_speed"):
@@ -88,6 +95,8 @@ class GuardConfig:
         for k in ("contact_threshold", "backoff_threshold", "link_backoff"):
             if not getattr(self, k) > 0:
                 raise ValueError(f"bad guard config: {k} must be > 0, got {getattr(self, k)}")
+        if not self.wall_clearance_m >= 0:
+            raise ValueError(f"bad guard config: wall_clearance_m must be >= 0, got {self.wall_clearance_m}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -219,14 +228,16 @@ def make_student(env: BinSearchEnv, config: StudentConfig = StudentConfig()) -> 
 
 def guard_constants(env: BinSearchEnv, config: GuardConfig) -> dict:
     """The guard's JSON constants for `env`: `config`'s limits, the EE height of the walls' top
-    (where the open hand's fingertips reach it) and the EE height's range in the frame's p, the
-    links of the taxels (the heuristic's: `make_heuristic`)."""
+    (where the open hand's fingertips reach it), the bin's inner walls in x, y, the workspace box
+    (the frame's p maps it to [-1, 1]), the largest step and the links of the taxels (the
+    heuristic's: `make_heuristic`)."""
     from tactful_jax.agents.heuristic import make_heuristic
 
     h = make_heuristic(env)
     g = {k: float(v) for k, v in dataclasses.asdict(config).items() if k != "enabled"}
-    g |= {"wall_top_m": float(h.wall_height_m + h.tip_offset_m),
-          "ee_z_range": [float(env.workspace_lower[2]), float(env.workspace_upper[2])],
+    g |= {"wall_top_m": float(h.wall_height_m + h.tip_offset_m), "bin_lower_m": list(h.bin_lower_m),
+          "bin_upper_m": list(h.bin_upper_m), "workspace_lower": list(h.workspace_lower),
+          "workspace_upper": list(h.workspace_upper), "max_translation_m": float(h.max_translation_m),
           "taxel_link": [int(i) for i in np.asarray(h.kinematics.taxel_link)],
           "links": len(h.kinematics.parent)}  # fmt: skip
     np_student.check_guard(g)

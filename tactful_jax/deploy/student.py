@@ -33,11 +33,13 @@ gives at the start of an episode (zeros, as in training). The cell is PyTorch's 
 
 Guard (`guard` in `student.json`, optional): the heuristic teacher's contact reflexes applied to
 the network's action from the newest frame alone (`guard_action`): below the walls' top the
-translation is held to `low_speed` of its largest step (upwards free), while any taxel reads
-contact to `touch_speed`, and a taxel above `backoff_threshold` of full scale, or one hand link's
-taxels summing above `link_backoff`, below the walls' top, replaces it with a retreat straight
-up. The teacher's own actions obey these rules, so the guard only moves a student's action
-towards the teacher's; it is the part of the teacher a 40 N force limit leaves no step to learn.
+translation is held to `low_speed` of its largest step (upwards free) and may not take the
+end-effector centre closer than `wall_clearance_m` to the bin's inner walls (back in is free),
+while any taxel reads contact it is held to `touch_speed`, and a taxel above `backoff_threshold`
+of full scale, or one hand link's taxels summing above `link_backoff`, below the walls' top,
+replaces it with a retreat straight up. The teacher's own actions obey these rules (its targets
+below the walls' top keep that clearance), so the guard only moves a student's action towards the
+teacher's; it is the part of the teacher a 40 N force limit leaves no step to learn.
 
 Artefact (a folder): `student.json` (format, layer sizes, feature constants, workspace, bin,
 action scales, hand ranges, the vendor taxel order, the guard) and `student.npz` (weights).
@@ -253,8 +255,9 @@ class FrameHistory:
         return self.frames[len(self.frames) - 1 - self.offsets]
 
 
-GUARD_KEYS = ("low_speed", "touch_speed", "contact_threshold", "backoff_threshold", "link_backoff", "wall_top_m",
-              "ee_z_range", "taxel_link", "links")  # fmt: skip
+GUARD_KEYS = ("low_speed", "touch_speed", "contact_threshold", "backoff_threshold", "link_backoff", "wall_clearance_m",
+              "wall_top_m", "bin_lower_m", "bin_upper_m", "workspace_lower", "workspace_upper", "max_translation_m",
+              "taxel_link", "links")  # fmt: skip
 
 
 def check_guard(guard: dict) -> None:
@@ -265,12 +268,15 @@ def check_guard(guard: dict) -> None:
     for k in ("low_speed", "touch_speed"):
         if not 0 < guard[k] <= 1:
             raise ValueError(f"guard {k} must be in (0, 1] (a fraction of the largest step), got {guard[k]}")
-    for k in ("contact_threshold", "backoff_threshold", "link_backoff"):
+    for k in ("contact_threshold", "backoff_threshold", "link_backoff", "max_translation_m"):
         if not guard[k] > 0:
             raise ValueError(f"guard {k} must be > 0, got {guard[k]}")
-    lo, hi = guard["ee_z_range"]
-    if not lo < hi:
-        raise ValueError(f"guard ee_z_range must be [lower, upper] with lower < upper, got {guard['ee_z_range']}")
+    if not guard["wall_clearance_m"] >= 0:
+        raise ValueError(f"guard wall_clearance_m must be >= 0, got {guard['wall_clearance_m']}")
+    for a, b, n in (("bin_lower_m", "bin_upper_m", 2), ("workspace_lower", "workspace_upper", 3)):
+        lo, hi = np.asarray(guard[a], float), np.asarray(guard[b], float)
+        if lo.shape != (n,) or hi.shape != (n,) or not np.all(lo < hi):
+            raise ValueError(f"guard {a} and {b} must be {n} values each, lower < upper, got {guard[a]}, {guard[b]}")
     link = np.asarray(guard["taxel_link"])
     if link.shape != (NUM_TAXELS,) or link.min() < 0 or link.max() >= guard["links"]:
         raise ValueError(f"guard taxel_link must give each of the {NUM_TAXELS} taxels a link in "
@@ -280,8 +286,9 @@ def check_guard(guard: dict) -> None:
 def guard_action(guard: dict, action, frame, xp=np):
     """The guarded action [12] (see the module docstring) for the network's `action` [12] and the
     newest `frame` (its p and f); `xp` is the array module (NumPy here, `jax.numpy` in training)."""
-    lo, hi = guard["ee_z_range"]
-    ee_z = lo + (frame[2] + 1.0) * 0.5 * (hi - lo)
+    lo, hi = xp.asarray(guard["workspace_lower"]), xp.asarray(guard["workspace_upper"])
+    ee = lo + (frame[:3] + 1.0) * 0.5 * (hi - lo)
+    ee_z = ee[2]
     f = frame[PROPRIO_SIZE : PROPRIO_SIZE + NUM_TAXELS]
     per_link = f @ xp.asarray(np.eye(guard["links"], dtype=np.float32)[np.asarray(guard["taxel_link"])])
     touching = xp.max(f) > guard["contact_threshold"]
@@ -289,6 +296,13 @@ def guard_action(guard: dict, action, frame, xp=np):
     speed = xp.where(touching, guard["touch_speed"], xp.where(low, guard["low_speed"], 1.0))
     up = xp.where(touching, guard["touch_speed"], 1.0)
     translate = xp.clip(action[:3], -speed, xp.stack([speed, speed, up]))
+    # below the walls' top, no x, y step past wall_clearance_m from the inner walls (back in is free)
+    room = xp.asarray(guard["max_translation_m"])
+    c = guard["wall_clearance_m"]
+    out_lo = xp.minimum((xp.asarray(guard["bin_lower_m"]) + c - ee[:2]) / room, 0.0)
+    out_hi = xp.maximum((xp.asarray(guard["bin_upper_m"]) - c - ee[:2]) / room, 0.0)
+    xy = xp.where(low, xp.clip(translate[:2], out_lo, out_hi), translate[:2])
+    translate = xp.concatenate([xy, translate[2:]])
     pressing = ((xp.max(f) > guard["backoff_threshold"]) | (xp.max(per_link) > guard["link_backoff"])) & low
     translate = xp.where(pressing, xp.asarray([0.0, 0.0, 1.0], dtype=translate.dtype), translate)
     return xp.concatenate([translate, action[3:]]).astype(action.dtype)

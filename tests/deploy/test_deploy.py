@@ -100,11 +100,13 @@ def test_bad_artefacts_are_refused(env, student, tmp_path):
         nps.load_artefact(tmp_path)
 
 
-def _guard_frame(g, size, z, taxels=()):
-    """A frame with the EE at height z (m) and the given (taxel, reading) pairs, the rest 0."""
+def _guard_frame(g, size, z, taxels=(), xy=None):
+    """A frame with the EE at height z (m) and x, y `xy` (default: the bin's centre) and the given
+    (taxel, reading) pairs, the rest 0."""
     f = np.zeros(size, np.float32)
-    lo, hi = g["ee_z_range"]
-    f[2] = 2 * (z - lo) / (hi - lo) - 1
+    lo, hi = np.asarray(g["workspace_lower"]), np.asarray(g["workspace_upper"])
+    xy = (np.asarray(g["bin_lower_m"]) + g["bin_upper_m"]) / 2 if xy is None else xy
+    f[:3] = 2 * (np.array([*xy, z]) - lo) / (hi - lo) - 1
     for i, v in taxels:
         f[nps.PROPRIO_SIZE + i] = v
     return f
@@ -123,7 +125,10 @@ def test_the_guard_holds_the_teachers_contact_reflexes(env, student):
     a = np.array([0.9, -0.6, -0.8, 0.3, -0.2, 0.7, 1.0, -1.0, 0.5, 0.5, 0.5, 0.5], np.float32)
     up = a.copy()
     up[2] = 0.8
-    cases = [  # (action, EE height, taxels, guarded translation)
+    c, step = g["wall_clearance_m"], g["max_translation_m"]
+    x_lo, y_hi = g["bin_lower_m"][0] + c, g["bin_upper_m"][1] - c  # the clearance's bounds
+    mid_y = (g["bin_lower_m"][1] + g["bin_upper_m"][1]) / 2
+    cases = [  # (action, EE height, taxels, guarded translation[, EE x, y])
         (a, top + 0.05, (), [0.9, -0.6, -0.8]),  # above the walls, no contact: free
         (a, top - 0.05, (), [0.25, -0.25, -0.25]),  # below their top: low_speed, ...
         (up, top - 0.05, (), [0.25, -0.25, 0.8]),  # ... but not upwards
@@ -132,15 +137,20 @@ def test_the_guard_holds_the_teachers_contact_reflexes(env, student):
         (a, top - 0.05, [(0, 0.5)], [0.0, 0.0, 1.0]),  # pressing below: straight up
         (a, top - 0.05, [(i, 0.16) for i in ten], [0.0, 0.0, 1.0]),  # one link sums 1.6 > 1.5
         (a, top - 0.05, [(i, 0.16) for i in spread], [0.2, -0.2, -0.2]),  # two links of 0.8: no retreat
+        (-a, top - 0.05, (), [-0.1, 0.25, 0.8], (x_lo + 0.1 * step, mid_y)),  # 1 mm to the clearance's x bound
+        (-a, top - 0.05, (), [0.0, 0.25, 0.8], (x_lo - 0.02, mid_y)),  # past it: no further out, ...
+        (a, top - 0.05, (), [0.25, -0.25, -0.25], (x_lo - 0.02, mid_y)),  # ... back in is free
+        (-a, top - 0.05, (), [-0.25, 0.0, 0.8], (x_lo + 0.02, y_hi + 0.001)),  # past the +y bound
+        (-a, top + 0.05, (), [-0.9, 0.6, 0.8], (x_lo - 0.02, y_hi + 0.001)),  # above the walls: free
     ]
     assert len(ten) == 10 and len(spread) == 10
-    for action, z, taxels, want in cases:
-        f = _guard_frame(g, student.frame_size, z, taxels)
+    for action, z, taxels, want, *xy in cases:
+        f = _guard_frame(g, student.frame_size, z, taxels, *xy)
         got = nps.guard_action(g, action, f)
-        np.testing.assert_allclose(got[:3], want, atol=1e-6, err_msg=f"z {z}, taxels {taxels[:2]}")
+        np.testing.assert_allclose(got[:3], want, atol=1e-5, err_msg=f"z {z}, taxels {taxels[:2]}, xy {xy}")
         np.testing.assert_array_equal(got[3:], action[3:])  # rotation and hand untouched
         jax_got = ds.guard(ds.with_guard(env, student), jnp.asarray(action), jnp.asarray(f))
-        np.testing.assert_allclose(np.asarray(jax_got), got, atol=1e-6)
+        np.testing.assert_allclose(np.asarray(jax_got), got, atol=1e-5)  # float32 against NumPy's float64
     np.testing.assert_array_equal(np.asarray(ds.guard(student, jnp.asarray(a), jnp.asarray(f))), a)  # no guard
 
     # The teacher's actions, sweeping and exploring, on the same frames (its o_t starts with them).
@@ -148,9 +158,11 @@ def test_the_guard_holds_the_teachers_contact_reflexes(env, student):
     d, k = hcfg.obs_size, hcfg.history
     moved = 0
     for phase in (heuristic.SWEEP, heuristic.EXPLORE):
-        hstate = dataclasses.replace(heuristic.init_state(hcfg), phase=jnp.int32(phase))
-        for _, z, taxels, _ in cases:
-            f = _guard_frame(g, student.frame_size, z, taxels)
+        centre = (np.asarray(g["bin_lower_m"]) + g["bin_upper_m"]) / 2  # exploring an object at the bin's centre
+        hstate = dataclasses.replace(heuristic.init_state(hcfg), phase=jnp.int32(phase), centre=jnp.asarray(centre),
+                                     contact=jnp.asarray([*centre, 0.03]))  # fmt: skip
+        for _, z, taxels, _, *xy in cases:
+            f = _guard_frame(g, student.frame_size, z, taxels, *xy)
             obs = np.zeros(k * d + k, np.float32)
             obs[(k - 1) * d : (k - 1) * d + ds.HARDWARE_OBS] = f[: ds.HARDWARE_OBS]
             obs[k * d :] = 1.0
@@ -182,7 +194,8 @@ def test_bad_guards_are_refused(env, student, tmp_path):
     assert np.abs(raw[:3] - [0.0, 0.0, 1.0]).max() > 0.5
     for key, value, match in [("touch_speed", 1.5, "touch_speed must be in"),
                               ("taxel_link", [0] * 10, "taxel_link must give each"),
-                              ("ee_z_range", [0.5, 0.1], "ee_z_range")]:  # fmt: skip
+                              ("bin_upper_m", [0.1, 0.1], "bin_lower_m and bin_upper_m"),
+                              ("wall_clearance_m", -0.01, "wall_clearance_m must be >= 0")]:  # fmt: skip
         bad = dict(meta, guard=dict(meta["guard"], **{key: value}))
         (tmp_path / "student.json").write_text(json.dumps(bad))
         with pytest.raises(nps.ArtefactError, match=match):
@@ -534,7 +547,7 @@ def test_a_guarded_students_rollout_steps_the_guarded_action(env, student):
         newest = rec["x"].reshape(2, student.config.frames, -1)[:, -1]
         for b in range(2):
             want = nps.guard_action(guarded.guard, raw, newest[b])
-            np.testing.assert_allclose(rec["action"][b], want, atol=2e-6)
+            np.testing.assert_allclose(rec["action"][b], want, atol=1e-5)  # float32 against NumPy's float64
             clipped += not np.allclose(want, raw, atol=1e-5)
     assert clipped > 0, "the hand never went below the walls' top: nothing was guarded"
     assert any(np.abs(rec["label"][:, :12] - rec["action"]).max() > 1e-3 for rec in seen)  # labels: the teacher's
