@@ -106,18 +106,11 @@ def evaluate_run(args) -> None:
 
     from tactful_jax import checkpoints
     from tactful_jax.agents import distill as ds
-    from tactful_jax.cli.deploy import _restore, eval_rollout
-    from tactful_jax.cli.learn import _env, _heuristic_policy
-    from tactful_jax.config_utils import build_config
+    from tactful_jax.cli.deploy import heuristic_taught_rollout
 
     run = Path(args.evaluate)
-    exp, run_env, student, params, manifest = _restore(run)
-    if manifest.get("teacher") != "heuristic":
-        raise SystemExit(f"--evaluate evaluates heuristic-taught runs; {run} was taught by {manifest.get('teacher')!r}")
-    student = ds.with_guard(run_env, student) if args.guard else student
-    dcfg = build_config(ds.DistillConfig, checkpoints.read_config(run / "checkpoint"))
-    teacher, tstate = _heuristic_policy(_env(exp), exp)  # its config does not depend on the sensor's randomisation
-    env, rollout = eval_rollout(exp, student, teacher, dcfg, args.eval_envs, args.randomised)
+    exp, env, rollout, student, params, tstate, _ = heuristic_taught_rollout(run, args.eval_envs, args.randomised,
+                                                                              args.guard)  # fmt: skip
     steps = args.eval_steps or env.config.horizon
     rounds = checkpoints.latest_step(run / "checkpoint")  # the student's step is the rounds it had
     fields = dict(teacher="heuristic", task=exp.task, run_label=args.run_label, rounds=rounds,

@@ -155,19 +155,12 @@ def main() -> None:
 
         from tactful_jax import checkpoints
         from tactful_jax.agents import distill as ds
-        from tactful_jax.cli.deploy import _restore, eval_rollout
-        from tactful_jax.cli.learn import _env, _heuristic_policy
-        from tactful_jax.config_utils import build_config
+        from tactful_jax.cli.deploy import heuristic_taught_rollout
 
         run = Path(args.student)
-        exp, run_env, student, params, manifest = _restore(run)
-        if manifest.get("teacher") != "heuristic":
-            raise SystemExit(f"--student traces heuristic-taught runs; {run} was taught by {manifest.get('teacher')!r}")
-        student = ds.with_guard(run_env, student) if args.guard else student
-        dcfg = build_config(ds.DistillConfig, checkpoints.read_config(run / "checkpoint"))
-        teacher, tstate = _heuristic_policy(_env(exp), exp)
+        _, env, rollout, student, params, tstate, dcfg = heuristic_taught_rollout(run, args.envs, args.randomised,
+                                                                                  args.guard)  # fmt: skip
         envs = args.envs or dcfg.eval_envs
-        env, rollout = eval_rollout(exp, student, teacher, dcfg, envs, args.randomised)
         steps = args.steps or env.config.horizon
         fields = dict(student=str(run), rounds=checkpoints.latest_step(run / "checkpoint"),
                       sensor_randomisation=args.randomised, guard=student.guard is not None)  # fmt: skip

@@ -848,6 +848,24 @@ def test_onnx_runtime_equals_the_numpy_student_and_the_cli_exports_it(env, tmp_p
     window = rng.normal(size=(1, student.frame_size)).astype(np.float32)
     a, _ = session.run(None, {"window": window, "h": np.zeros((1, 1, RECURRENT.recurrent), np.float32)})
     np.testing.assert_allclose(a[0], loaded.act(window, loaded.new_memory()), atol=1e-5)
+    # --guard adds the contact reflexes to a student trained without them; the ONNX graph stays the network
+    assert loaded.guard is None
+    argv = ["export-student", "--run", str(run), "--out", str(run / "guarded"), "--guard", "--onnx", "--cache-dir", ""]
+    assert main(argv) == 0
+    guarded = nps.load_artefact(run / "guarded")
+    assert guarded.guard == ds.with_guard(_env(exp), student).guard and guarded.guard["wall_clearance_m"] == 0.05
+    session = ort.InferenceSession(str(run / "guarded" / "student.onnx"), providers=["CPUExecutionProvider"])
+    a, _ = session.run(None, {"window": window, "h": np.zeros((1, 1, RECURRENT.recurrent), np.float32)})
+    np.testing.assert_allclose(a[0], guarded.act(window, guarded.new_memory(), guarded=False), atol=1e-5)
+    # evaluated again (distill_quality.py --evaluate, safety_stops.py --student): heuristic-taught runs only
+    from tactful_jax.cli.deploy import heuristic_taught_rollout
+
+    (run / "checkpoint" / "manifest.json").write_text(json.dumps({"teacher": "runs/exp/ppo"}))
+    with pytest.raises(ValueError, match="taught by 'runs/exp/ppo': only heuristic-taught runs"):
+        heuristic_taught_rollout(run, 2, guard=True)
+    (run / "checkpoint" / "manifest.json").write_text(json.dumps({"teacher": "heuristic"}))
+    *_, again, _, _, dcfg = heuristic_taught_rollout(run, 2, guard=True)
+    assert again.guard == guarded.guard and dcfg.student == RECURRENT
 
 
 @pytest.mark.parametrize("bad", [{"rounds": 0}, {"eval_steps": 0}, {"beta": 1.5}, {"record_every": 0},
