@@ -63,6 +63,8 @@ for what in "$@"; do
     ident) timeout ${IDENT_S:-300} python3 benchmarks/perception_quality.py --weights ${IDENT_WEIGHTS:-default} \
         --skip quality speed --methods ${IDENT_METHODS:-distilled_1 eval_64} --views ${IDENT_VIEWS:-64} \
         --libraries ${IDENT_LIBRARIES:-paper all} --out "$OUT/perception_identification.jsonl" ;;
+    # 128 scenes did not finish their 2000 steps in HEURISTIC_S=165 on an H200 (b37b641, twice, the
+    # compile cold after a distill call): give 128 or 256 scenes at least 280 s.
     # HEURISTIC_OBJECTS="sphere bottle torus": in a bin of held-out objects; HEURISTIC_SET: experiment
     # overrides, e.g. '{"heuristic": {"stall_steps": 160}}' (eval names the method heuristic_stall_steps_160)
     heuristic) E=$(mktemp -d /tmp/eval_XXXX)
@@ -83,7 +85,8 @@ for what in "$@"; do
     # DISTILL_WARP=1: the task under MuJoCo Warp (after `warp`'s parts are in /tmp/warp, see below);
     # DISTILL_CONFIG=distill_memory: the student that sees 2 s back (its own folder, /tmp/distill_run_memory,
     # and runs/distill_gpu_memory.tar); DISTILL_CONFIG=distill_recurrent: the GRU student (likewise _recurrent);
-    # DISTILL_CONFIG=distill_recurrent_long: the GRU fitted over whole episodes (_recurrent_long)
+    # DISTILL_CONFIG=distill_recurrent_long: the GRU fitted over whole episodes (_recurrent_long);
+    # distill_recurrent_long_guard: the same with the student's guard (_recurrent_long_guard)
     distill) X=${DISTILL_CONFIG:+_${DISTILL_CONFIG#distill_}}; R=/tmp/distill_run$X; T=runs/distill_gpu$X.tar
         [ -d $R ] || [ ! -f $T ] || { mkdir -p $R && tar -C $R -xf $T; }
         SET=""; if [ -n "${DISTILL_WARP:-}" ]; then install_warp || exit 1
