@@ -24,7 +24,6 @@ from __future__ import annotations
 
 import argparse
 import collections
-import json
 import os
 import sys
 
@@ -187,7 +186,9 @@ def main() -> None:
         ds.run_round(rollout, params, tstate, 0.0, steps, jax.random.PRNGKey(args.seed), record=False, on_step=hook)
     else:
         run_episodes(env, policy, pstate, envs, steps, jax.random.PRNGKey(args.seed), on_step=on_step)
-    print(json.dumps({"stops": len(rows), "episodes": envs}))
+    # the run's count, once it has ended (a run cut short has only its stops' rows)
+    emit("safety_stops", "stopped_episodes", len(rows), "episodes", args.out, batch=envs, seed=args.seed, steps=steps,
+         **fields)  # fmt: skip
 
 
 if __name__ == "__main__":
