@@ -96,11 +96,13 @@ for what in "$@"; do
         --distill-config ${DISTILL_CONFIG:-distill} --distill-set "${DISTILL_SET:-}" --set "$SET" --run $R --out "$OUT/distill_quality.jsonl"
         (cd $R && tar -cf "$OUT/distill_run.tar" $(ls -d checkpoint student experiment.json history.json \
           distill_metrics.jsonl distill_eval_parts distill_eval.json rounds/*.fit 2>/dev/null)) ;;
-    # a finished distill run's student (carried as $T, see distill) evaluated again, by default with the
-    # contact reflexes it was not trained with (DISTILL_EVAL_ARGS="--guard"; add --randomised for the
-    # sensor randomisation, "--methods student teacher" for its teacher on the same scenes too)
-    distill_eval) X=${DISTILL_CONFIG:+_${DISTILL_CONFIG#distill_}}; R=/tmp/distill_run$X; T=runs/distill_gpu$X.tar
-        [ -d $R ] || { mkdir -p $R && tar -C $R -xf $T; } || exit 1
+    # a finished distill run's student (carried as $T, see distill, or DISTILL_EVAL_RUN: a folder in the
+    # tree holding its checkpoint/ and experiment.json, e.g. benchmarks/results/raw_distill_h200_b37b641)
+    # evaluated again, by default with the contact reflexes it was not trained with
+    # (DISTILL_EVAL_ARGS="--guard"; add --randomised for the sensor randomisation, "--methods student
+    # teacher" for its teacher on the same scenes too)
+    distill_eval) X=${DISTILL_CONFIG:+_${DISTILL_CONFIG#distill_}}; R=${DISTILL_EVAL_RUN:-/tmp/distill_run$X}
+        T=runs/distill_gpu$X.tar; [ -d $R ] || { mkdir -p $R && tar -C $R -xf $T; } || exit 1
         JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache timeout ${DISTILL_EVAL_S:-300} python3 benchmarks/distill_quality.py \
         --evaluate $R --eval-envs ${DISTILL_EVAL_ENVS:-256} --methods student ${DISTILL_EVAL_ARGS:---guard} \
         --run-label "${DISTILL_CONFIG:-distill} on the device" --out "$OUT/distill_quality.jsonl" ;;
