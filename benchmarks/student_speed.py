@@ -6,6 +6,8 @@ too). Metrics: student_step_ms (median and p99 of the whole tick), student_act_m
 alone). Goal: under 5 ms per step (a 50 Hz frame is 20 ms). `--distill-config` picks the student
 (a configs/ distill file's `student`: distill, distill_memory, distill_recurrent); `--runtime onnx`
 runs the network in ONNX Runtime (one intra-op thread) from `deploy.onnx_export`, the features in NumPy.
+`--guard`: the artefact carries the contact reflexes (`distill.with_guard`), applied after the network
+(NumPy runtime; ONNX holds the network alone).
 
   OMP_NUM_THREADS=1 OPENBLAS_NUM_THREADS=1 python benchmarks/student_speed.py [--distill-config distill_recurrent]
 """
@@ -35,8 +37,11 @@ def main() -> None:
     ap.add_argument("--active", type=int, default=40, help="taxels in contact per frame")
     ap.add_argument("--distill-config", default="distill")
     ap.add_argument("--runtime", choices=["numpy", "onnx"], default="numpy")
+    ap.add_argument("--guard", action="store_true", help="the student with its guard (NumPy runtime)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
+    if args.guard and args.runtime != "numpy":
+        raise SystemExit("--guard times the NumPy runtime (the ONNX graph is the network alone)")
     import jax
 
     from tactful_jax.agents import distill as ds
@@ -46,7 +51,7 @@ def main() -> None:
 
     env = BinSearchEnv(load_config("paper"))
     cfg = load_config(args.distill_config, cls=ds.DistillConfig).student
-    student = ds.make_student(env, cfg)
+    student = ds.with_guard(env, ds.make_student(env, cfg)) if args.guard else ds.make_student(env, cfg)
     with tempfile.TemporaryDirectory() as tmp:
         ds.export(tmp, env, student, ds.init_params(student, jax.random.PRNGKey(0)))
         s = nps.load_artefact(tmp)
@@ -89,7 +94,7 @@ def main() -> None:
     fields = dict(batch=1, frames=cfg.frames, frame_offsets=list(s.offsets), hidden=list(cfg.hidden),
                   recurrent=cfg.recurrent, distill_config=args.distill_config, inputs=s.frames * s.frame_size,
                   active_taxels=args.active, threads=1, cpu=platform.processor() or platform.machine(),
-                  cloud_points_at_end=cloud.count, runtime=runtime)  # fmt: skip
+                  cloud_points_at_end=cloud.count, runtime=runtime, guard=s.guard is not None)  # fmt: skip
     emit("student_speed", "student_step_ms", round(float(np.median(tick_ms)), 4), "ms", args.out, stat="median",
          **fields)  # fmt: skip
     emit("student_speed", "student_step_ms", round(float(np.percentile(tick_ms, 99)), 4), "ms", args.out, stat="p99",

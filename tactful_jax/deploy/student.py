@@ -48,6 +48,7 @@ action scales, hand ranges, the vendor taxel order, the guard) and `student.npz`
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 from pathlib import Path
 
@@ -283,14 +284,26 @@ def check_guard(guard: dict) -> None:
                          f"0..{guard['links'] - 1}")  # fmt: skip
 
 
+def guard_arrays(guard: dict) -> dict:
+    """`guard` with its lists as arrays and the taxels' link one-hot [1062, links] as `link_onehot`:
+    what `guard_action` builds on each call otherwise (`NumpyStudent` keeps one)."""
+    got = {k: np.asarray(v) if isinstance(v, list) else v for k, v in guard.items()}
+    got["link_onehot"] = np.eye(guard["links"], dtype=np.float32)[np.asarray(guard["taxel_link"])]
+    return got
+
+
 def guard_action(guard: dict, action, frame, xp=np):
     """The guarded action [12] (see the module docstring) for the network's `action` [12] and the
-    newest `frame` (its p and f); `xp` is the array module (NumPy here, `jax.numpy` in training)."""
+    newest `frame` (its p and f); `xp` is the array module (NumPy here, `jax.numpy` in training).
+    `guard` is `student.json`'s or `guard_arrays` of it (the same result without building arrays)."""
     lo, hi = xp.asarray(guard["workspace_lower"]), xp.asarray(guard["workspace_upper"])
     ee = lo + (frame[:3] + 1.0) * 0.5 * (hi - lo)
     ee_z = ee[2]
     f = frame[PROPRIO_SIZE : PROPRIO_SIZE + NUM_TAXELS]
-    per_link = f @ xp.asarray(np.eye(guard["links"], dtype=np.float32)[np.asarray(guard["taxel_link"])])
+    onehot = guard.get("link_onehot")
+    if onehot is None:
+        onehot = np.eye(guard["links"], dtype=np.float32)[np.asarray(guard["taxel_link"])]
+    per_link = f @ xp.asarray(onehot)
     touching = xp.max(f) > guard["contact_threshold"]
     low = ee_z < guard["wall_top_m"]
     speed = xp.where(touching, guard["touch_speed"], xp.where(low, guard["low_speed"], 1.0))
@@ -388,7 +401,11 @@ class NumpyStudent:
         (`new_memory()` at the episode's start) and updates it. With a `guard` (and `guarded`) the
         action is the guarded one; `guarded=False` gives the network's own (what ONNX computes)."""
         a = self._network(window, memory)
-        return guard_action(self.guard, a, np.asarray(window, np.float32)[-1]) if guarded and self.guard else a
+        return guard_action(self._guard_arrays, a, np.asarray(window, np.float32)[-1]) if guarded and self.guard else a
+
+    @functools.cached_property
+    def _guard_arrays(self) -> dict:
+        return guard_arrays(self.guard)
 
     def _network(self, window: np.ndarray, memory: Memory | None) -> np.ndarray:
         window = np.asarray(window, np.float32)

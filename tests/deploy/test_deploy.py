@@ -144,11 +144,13 @@ def test_the_guard_holds_the_teachers_contact_reflexes(env, student):
         (-a, top + 0.05, (), [-0.9, 0.6, 0.8], (x_lo - 0.02, y_hi + 0.001)),  # above the walls: free
     ]
     assert len(ten) == 10 and len(spread) == 10
+    prepared = nps.guard_arrays(g)
     for action, z, taxels, want, *xy in cases:
         f = _guard_frame(g, student.frame_size, z, taxels, *xy)
         got = nps.guard_action(g, action, f)
         np.testing.assert_allclose(got[:3], want, atol=1e-5, err_msg=f"z {z}, taxels {taxels[:2]}, xy {xy}")
         np.testing.assert_array_equal(got[3:], action[3:])  # rotation and hand untouched
+        np.testing.assert_array_equal(nps.guard_action(prepared, action, f), got)  # what NumpyStudent.act uses
         jax_got = ds.guard(ds.with_guard(env, student), jnp.asarray(action), jnp.asarray(f))
         np.testing.assert_allclose(np.asarray(jax_got), got, atol=1e-5)  # float32 against NumPy's float64
     np.testing.assert_array_equal(np.asarray(ds.guard(student, jnp.asarray(a), jnp.asarray(f))), a)  # no guard
