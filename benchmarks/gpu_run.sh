@@ -87,8 +87,15 @@ for what in "$@"; do
     # and runs/distill_gpu_memory.tar); DISTILL_CONFIG=distill_recurrent: the GRU student (likewise _recurrent);
     # DISTILL_CONFIG=distill_recurrent_long: the GRU fitted over whole episodes (_recurrent_long);
     # distill_recurrent_long_guard: the same with the student's guard (_recurrent_long_guard)
+    # DISTILL_TEACHER_PARTS="a/sensor_randomisation_false_teacher.json ...": the heuristic teacher's
+    # evaluations kept by an earlier run of the same task (the same 256 scenes, seed, steps: the
+    # part's tag says so, and a part whose tag differs is evaluated again), put into the run's
+    # distill_eval_parts/ so that only the student is evaluated (~190 s each on an H200)
     distill) X=${DISTILL_CONFIG:+_${DISTILL_CONFIG#distill_}}; R=/tmp/distill_run$X; T=runs/distill_gpu$X.tar
         [ -d $R ] || [ ! -f $T ] || { mkdir -p $R && tar -C $R -xf $T; }
+        for p in ${DISTILL_TEACHER_PARTS:-}; do
+          [[ "$p" == *_teacher.json && -f "$p" ]] || { echo "DISTILL_TEACHER_PARTS: $p is not a teacher's part" >&2; exit 2; }
+          mkdir -p $R/distill_eval_parts && cp -n "$p" $R/distill_eval_parts/; done
         SET=""; if [ -n "${DISTILL_WARP:-}" ]; then install_warp || exit 1
           python3 -c "import json; c = json.load(open('configs/paper.json')); c['scene']['impl'] = 'warp'; c['scene']['warp_scenes'] = 256; json.dump(c, open('/tmp/paper_warp.json', 'w'))"
           SET='{"task": "/tmp/paper_warp.json"}'; fi
