@@ -519,14 +519,21 @@ def _check_samples(x: np.ndarray, y: np.ndarray, step: int, frame_size: int, act
         )
 
 
+def sequence_actions(params, x: jax.Array, h0: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
+    """A recurrent student's (unguarded) actions over sequences x [B, T, input] from state h0 [B, H],
+    as its fit computes them: (actions [B, T, 12], states [B, T, H], final state)."""
+    hs, h = _states(params, x, h0)
+    out = params["layers"][-1]
+    return jnp.tanh(hs @ out["w"] + out["b"]), hs, h
+
+
 def _sequence_losses(params, x, y, m, h0):
     """Masked MSEs of a recurrent student over sequences from state h0: (actions' MSE, the
     teacher-memory head's MSE (0 without one), final state). y: [B, T, 12 (+ M)]."""
-    hs, h = _states(params, x, h0)
-    out = params["layers"][-1]
+    a, hs, h = sequence_actions(params, x, h0)
     n = jnp.maximum(jnp.sum(m), 1)
     masked_mean = lambda err: jnp.sum(jnp.where(m, jnp.mean(err, -1), 0.0)) / n  # noqa: E731
-    loss = masked_mean((jnp.tanh(hs @ out["w"] + out["b"]) - y[..., :12]) ** 2)
+    loss = masked_mean((a - y[..., :12]) ** 2)
     if "memory" not in params:
         return loss, jnp.zeros(()), h
     head = params["memory"]
