@@ -49,7 +49,7 @@ def network_outputs(params, x):
 
     from tactful_jax.agents import distill as ds
 
-    a, _, _ = ds.sequence_actions(params, jnp.asarray(x), jnp.zeros((x.shape[0], params["gru"]["gru_wh"].shape[0])))
+    a, _ = ds.apply_sequence(params, jnp.asarray(x), jnp.zeros((x.shape[0], params["gru"]["gru_wh"].shape[0])))
     return np.asarray(a)
 
 

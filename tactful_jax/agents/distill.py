@@ -519,21 +519,14 @@ def _check_samples(x: np.ndarray, y: np.ndarray, step: int, frame_size: int, act
         )
 
 
-def sequence_actions(params, x: jax.Array, h0: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
-    """A recurrent student's (unguarded) actions over sequences x [B, T, input] from state h0 [B, H],
-    as its fit computes them: (actions [B, T, 12], states [B, T, H], final state)."""
-    hs, h = _states(params, x, h0)
-    out = params["layers"][-1]
-    return jnp.tanh(hs @ out["w"] + out["b"]), hs, h
-
-
 def _sequence_losses(params, x, y, m, h0):
     """Masked MSEs of a recurrent student over sequences from state h0: (actions' MSE, the
     teacher-memory head's MSE (0 without one), final state). y: [B, T, 12 (+ M)]."""
-    a, hs, h = sequence_actions(params, x, h0)
+    hs, h = _states(params, x, h0)
+    out = params["layers"][-1]
     n = jnp.maximum(jnp.sum(m), 1)
     masked_mean = lambda err: jnp.sum(jnp.where(m, jnp.mean(err, -1), 0.0)) / n  # noqa: E731
-    loss = masked_mean((a - y[..., :12]) ** 2)
+    loss = masked_mean((jnp.tanh(hs @ out["w"] + out["b"]) - y[..., :12]) ** 2)
     if "memory" not in params:
         return loss, jnp.zeros(()), h
     head = params["memory"]
@@ -581,7 +574,8 @@ class _FitProgress:
         self.saved = time.monotonic()
 
 
-def _fit_sequences(params, x, y, m, config: DistillConfig, key: jax.Array, progress: Path | None = None):
+def _fit_sequences(params, x, y, m, config: DistillConfig, key: jax.Array, progress: Path | None = None,
+                   on_epoch: Callable | None = None):  # fmt: skip
     """Truncated backpropagation through time: each minibatch of episodes runs from the zero state
     in pieces of `sequence` steps, one update a piece, the state carried (not differentiated)
     into the next; pieces past every episode's end are skipped. A minibatch holds
@@ -621,6 +615,8 @@ def _fit_sequences(params, x, y, m, config: DistillConfig, key: jax.Array, progr
                 totals.append(total)
                 where.append(f"batch {i}, step {t}")
         losses = _epoch_losses(losses, where, totals)
+        if on_epoch is not None:
+            on_epoch(e, float(np.mean(losses)) if losses else float("nan"))
         kept.save(e + 1, config.epochs, (params, opt_state))
     _check_finite(params)
     return params, float(np.mean(losses)) if losses else float("nan")
@@ -645,12 +641,13 @@ def _check_finite(params) -> None:
 
 
 def fit(params, x: np.ndarray, y: np.ndarray, config: DistillConfig, key: jax.Array, mask: np.ndarray | None = None,
-        progress: Path | None = None):  # fmt: skip
+        progress: Path | None = None, on_epoch: Callable | None = None):  # fmt: skip
     """Refit the student on (x, y) for `epochs`; returns (params, the last epoch's mean MSE of the
     actions). A recurrent student's samples are episodes with their `mask` (`run_round`), fitted by
     `_fit_sequences` (with the memory head's MSE, `memory_weight`, when it has one). With
     `progress` (a file), the fit's state is kept there as it goes and a fit cut off goes on from it
-    (`_FitProgress`)."""
+    (`_FitProgress`). `on_epoch(epoch, its mean MSE of the actions)` is called after each epoch this
+    call fits (0-based; a resumed fit's from the first epoch it runs)."""
     if recurrent(params):
         n_y = 12 + config.student.memory_targets
         if mask is None or x.ndim != 3 or mask.shape != x.shape[:2] or y.shape != (*x.shape[:2], n_y):
@@ -661,7 +658,7 @@ def fit(params, x: np.ndarray, y: np.ndarray, config: DistillConfig, key: jax.Ar
         if ("memory" in params) != bool(config.student.memory_targets):
             raise ValueError(f"the student's parameters {'have' if 'memory' in params else 'lack'} a memory head, "
                              f"its config asks for memory_targets={config.student.memory_targets}")  # fmt: skip
-        return _fit_sequences(params, x, y, mask, config, key, progress)
+        return _fit_sequences(params, x, y, mask, config, key, progress, on_epoch)
     opt = optax.adam(config.learning_rate)
     opt_state = opt.init(params)
     n = len(x)
@@ -683,6 +680,8 @@ def fit(params, x: np.ndarray, y: np.ndarray, config: DistillConfig, key: jax.Ar
             params, opt_state, loss = update(params, opt_state, jnp.asarray(x[idx]), jnp.asarray(y[idx]))
             losses.append(loss)
         losses = _epoch_losses(losses, [f"batch {i} of {n // bs}" for i in range(len(losses))])
+        if on_epoch is not None:
+            on_epoch(e, float(np.mean(losses)))
         kept.save(e + 1, config.epochs, (params, opt_state))
     _check_finite(params)
     return params, float(np.mean(losses))
@@ -839,15 +838,18 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
         seqs = mask is not None
         progress = run_dir / "rounds" / f"{r:03d}.fit" if run_dir is not None else None
         t_fit = time.perf_counter()
+        curve = [None] * config.epochs  # the epochs' losses (None: fitted by an earlier call, cut off)
         params, loss = fit(params, np.concatenate(xs), np.concatenate(ys), config, k_fit,
-                           np.concatenate(ms) if seqs else None, progress)  # fmt: skip
+                           np.concatenate(ms) if seqs else None, progress,
+                           on_epoch=curve.__setitem__)  # fmt: skip
         samples = int(sum(a.sum() for a in ms)) if seqs else int(sum(len(a) for a in xs))
         drove, won = metrics["teacher_drove"], metrics["success"]
         row = {"round": r, "beta": beta, "samples": samples, "loss_before": loss_before,
                "train_loss": loss, "success": float(won.mean()), "teacher_driven": int(drove.sum()),
                "success_teacher_driven": float(won[drove].mean()) if drove.any() else None,
                "success_student_driven": float(won[~drove].mean()) if (~drove).any() else None,
-               "seconds": (t_end := time.perf_counter()) - t0, "fit_seconds": t_end - t_fit}  # fmt: skip
+               "seconds": (t_end := time.perf_counter()) - t0, "fit_seconds": t_end - t_fit,
+               "epoch_losses": curve}  # fmt: skip
         if memory_before is not None:  # the memory head's MSE on this round's samples before and after its fit
             row["memory_loss_before"] = memory_before
             row["memory_loss"] = memory_loss(params, x, y, mask)

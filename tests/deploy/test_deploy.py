@@ -718,13 +718,16 @@ def test_a_fit_cut_off_goes_on_from_its_last_saved_epoch(env, student, tmp_path,
     cfg = ds.DistillConfig(student=student.config, epochs=5, batch_size=8, learning_rate=3e-3)
     params, key = ds.init_params(student, jax.random.PRNGKey(0)), jax.random.PRNGKey(1)
     path = tmp_path / "rounds" / "000.fit"
-    want, want_loss = ds.fit(params, x, y, cfg, key, m)
+    curve, resumed_curve = {}, {}
+    want, want_loss = ds.fit(params, x, y, cfg, key, m, on_epoch=curve.__setitem__)
+    assert sorted(curve) == [0, 1, 2, 3, 4] and curve[4] == want_loss  # each epoch's loss, the last returned
     resume, resumed_at = _cut_fits(monkeypatch, 3)
     with pytest.raises(KeyboardInterrupt):
         ds.fit(params, x, y, cfg, key, m, path)
     resume()
-    got, loss = ds.fit(params, x, y, cfg, key, m, path)
+    got, loss = ds.fit(params, x, y, cfg, key, m, path, on_epoch=resumed_curve.__setitem__)
     assert resumed_at == [3] and loss == want_loss
+    assert resumed_curve == {3: curve[3], 4: curve[4]}  # only the epochs this call ran
     for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     with pytest.raises(ValueError, match="000.fit holds the progress of another fit"):
