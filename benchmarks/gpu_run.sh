@@ -107,10 +107,12 @@ for what in "$@"; do
     # tree holding its checkpoint/ and experiment.json, e.g. benchmarks/results/raw_distill_h200_b37b641)
     # evaluated again, by default with the contact reflexes it was not trained with
     # (DISTILL_EVAL_ARGS="--guard"; add --randomised for the sensor randomisation, "--methods student
-    # teacher" for its teacher on the same scenes too)
+    # teacher" for its teacher on the same scenes too). On a fresh H200 (5629ecc) 340 s did not hold
+    # the guarded student's compile and its 256 x 2000 steps (no rows; the evaluation alone ran 190 s
+    # warm at b37b641): give a fresh machine's first one DISTILL_EVAL_S >= 560, one call each
     distill_eval) X=${DISTILL_CONFIG:+_${DISTILL_CONFIG#distill_}}; R=${DISTILL_EVAL_RUN:-/tmp/distill_run$X}
         T=runs/distill_gpu$X.tar; [ -d $R ] || { mkdir -p $R && tar -C $R -xf $T; } || exit 1
-        JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache timeout ${DISTILL_EVAL_S:-300} python3 benchmarks/distill_quality.py \
+        JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache timeout ${DISTILL_EVAL_S:-560} python3 benchmarks/distill_quality.py \
         --evaluate $R --eval-envs ${DISTILL_EVAL_ENVS:-256} --methods student ${DISTILL_EVAL_ARGS:---guard} \
         --run-label "${DISTILL_CONFIG:-distill} on the device" --out "$OUT/distill_quality.jsonl" ;;
     # the scene under MuJoCo Warp (SceneConfig(impl="warp"); parts: benchmarks/gpu_warp_parts.sh), with
