@@ -296,14 +296,12 @@ def guard_action(guard: dict, action, frame, xp=np):
     """The guarded action [12] (see the module docstring) for the network's `action` [12] and the
     newest `frame` (its p and f); `xp` is the array module (NumPy here, `jax.numpy` in training).
     `guard` is `student.json`'s or `guard_arrays` of it (the same result without building arrays)."""
+    guard = guard if "link_onehot" in guard else guard_arrays(guard)
     lo, hi = xp.asarray(guard["workspace_lower"]), xp.asarray(guard["workspace_upper"])
     ee = lo + (frame[:3] + 1.0) * 0.5 * (hi - lo)
     ee_z = ee[2]
     f = frame[PROPRIO_SIZE : PROPRIO_SIZE + NUM_TAXELS]
-    onehot = guard.get("link_onehot")
-    if onehot is None:
-        onehot = np.eye(guard["links"], dtype=np.float32)[np.asarray(guard["taxel_link"])]
-    per_link = f @ xp.asarray(onehot)
+    per_link = f @ xp.asarray(guard["link_onehot"])
     touching = xp.max(f) > guard["contact_threshold"]
     low = ee_z < guard["wall_top_m"]
     speed = xp.where(touching, guard["touch_speed"], xp.where(low, guard["low_speed"], 1.0))
