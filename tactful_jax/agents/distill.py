@@ -38,6 +38,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import shutil
 import time
 from collections.abc import Callable
@@ -171,6 +172,11 @@ class DistillConfig:
     epochs: int = 20
     batch_size: int = 256
     learning_rate: float = 1e-3
+    learning_rate_end: float | None = None
+    """With a value, each fit's learning rate falls from `learning_rate` to it along a cosine over
+    the fit's epochs (`epoch_learning_rate`, set at each epoch's start); None: constant."""
+    max_grad_norm: float | None = None
+    """With a value, each update's gradient is clipped to this global norm before Adam; None: unclipped."""
     memory_weight: float = 1.0
     """Weight of the teacher-memory MSE (`StudentConfig.memory_targets`) beside the actions' MSE."""
     randomize_latency: bool = True
@@ -187,6 +193,11 @@ class DistillConfig:
             )
         if self.eval_steps is not None and self.eval_steps < 1:
             raise ValueError(f"bad distill config: eval_steps must be >= 1 or None (the horizon): {self.eval_steps}")
+        if not self.learning_rate > 0 or not (self.learning_rate_end is None or self.learning_rate_end >= 0):
+            raise ValueError(f"bad distill config: learning_rate must be > 0 and learning_rate_end >= 0 or None, "
+                             f"got {self.learning_rate}, {self.learning_rate_end}")  # fmt: skip
+        if self.max_grad_norm is not None and not self.max_grad_norm > 0:
+            raise ValueError(f"bad distill config: max_grad_norm must be > 0 or None, got {self.max_grad_norm}")
         if self.memory_weight < 0:
             raise ValueError(f"bad distill config: memory_weight must be >= 0, got {self.memory_weight}")
         if not 0 <= self.beta <= 1 or not 0 <= self.beta_decay <= 1:
@@ -540,6 +551,28 @@ def _sequence_loss(params, x, y, m, h0, memory_weight: float = 1.0):
     return loss + memory_weight * memory, (h, loss)
 
 
+def epoch_learning_rate(config: DistillConfig, epoch: int) -> float:
+    """The learning rate of a fit's `epoch` (0-based): `learning_rate`, or with `learning_rate_end`
+    the cosine lr_end + (lr - lr_end) (1 + cos(pi epoch / epochs)) / 2 (lr at epoch 0, lr_end
+    after the last)."""
+    lr, end = config.learning_rate, config.learning_rate_end
+    return lr if end is None else end + (lr - end) * 0.5 * (1.0 + math.cos(math.pi * epoch / config.epochs))
+
+
+def _optimizer(config: DistillConfig) -> optax.GradientTransformation:
+    """Adam's direction, the gradient clipped to `max_grad_norm` first if set; an update steps
+    -epoch_learning_rate times it (`_step`), so one compiled update serves every epoch's rate
+    (with a constant rate: optax.adam's update, which is the same chain)."""
+    clip = [] if config.max_grad_norm is None else [optax.clip_by_global_norm(config.max_grad_norm)]
+    return optax.chain(*clip, optax.scale_by_adam())
+
+
+def _step(opt: optax.GradientTransformation, g, opt_state, params, lr):
+    """(params, opt_state) after one update of `opt` (`_optimizer`) at learning rate `lr`."""
+    updates, opt_state = opt.update(g, opt_state, params)
+    return optax.apply_updates(params, jax.tree.map(lambda u: -lr * u, updates)), opt_state
+
+
 FIT_SAVE_EVERY_S = 30.0
 """A fit with a progress file saves its state at the end of an epoch at most this often."""
 
@@ -580,7 +613,7 @@ def _fit_sequences(params, x, y, m, config: DistillConfig, key: jax.Array, progr
     in pieces of `sequence` steps, one update a piece, the state carried (not differentiated)
     into the next; pieces past every episode's end are skipped. A minibatch holds
     batch_size / sequence episodes, so an update sees about batch_size steps as in the MLP's fit."""
-    opt = optax.adam(config.learning_rate)
+    opt = _optimizer(config)
     opt_state = opt.init(params)
     n, steps = x.shape[:2]
     seq = config.student.sequence
@@ -593,14 +626,15 @@ def _fit_sequences(params, x, y, m, config: DistillConfig, key: jax.Array, progr
     done, (params, opt_state) = kept.load((params, opt_state))
 
     @jax.jit
-    def update(params, opt_state, xb, yb, mb, h):
+    def update(params, opt_state, xb, yb, mb, h, lr):
         (total, (h, loss)), g = jax.value_and_grad(_sequence_loss, has_aux=True)(params, xb, yb, mb, h,
                                                                                  config.memory_weight)  # fmt: skip
-        updates, opt_state = opt.update(g, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, total, loss, jax.lax.stop_gradient(h)
+        params, opt_state = _step(opt, g, opt_state, params, lr)
+        return params, opt_state, total, loss, jax.lax.stop_gradient(h)
 
     for e, k in enumerate(jax.random.split(key, config.epochs)[done:], done):
         perm = np.asarray(jax.random.permutation(k, n))
+        lr = jnp.float32(epoch_learning_rate(config, e))
         losses, totals, where = [], [], []
         for i in range(n // bs):
             idx = np.sort(perm[i * bs : (i + 1) * bs])
@@ -610,7 +644,7 @@ def _fit_sequences(params, x, y, m, config: DistillConfig, key: jax.Array, progr
                 if not mb.any():
                     break  # masks only end: every later piece is empty too
                 xb, yb = jnp.asarray(x[idx, t : t + seq]), jnp.asarray(y[idx, t : t + seq])
-                params, opt_state, total, loss, h = update(params, opt_state, xb, yb, jnp.asarray(mb), h)
+                params, opt_state, total, loss, h = update(params, opt_state, xb, yb, jnp.asarray(mb), h, lr)
                 losses.append(loss)  # the actions' (a memory head's is only fitted)
                 totals.append(total)
                 where.append(f"batch {i}, step {t}")
@@ -659,7 +693,7 @@ def fit(params, x: np.ndarray, y: np.ndarray, config: DistillConfig, key: jax.Ar
             raise ValueError(f"the student's parameters {'have' if 'memory' in params else 'lack'} a memory head, "
                              f"its config asks for memory_targets={config.student.memory_targets}")  # fmt: skip
         return _fit_sequences(params, x, y, mask, config, key, progress, on_epoch)
-    opt = optax.adam(config.learning_rate)
+    opt = _optimizer(config)
     opt_state = opt.init(params)
     n = len(x)
     bs = min(config.batch_size, n)
@@ -667,17 +701,17 @@ def fit(params, x: np.ndarray, y: np.ndarray, config: DistillConfig, key: jax.Ar
     done, (params, opt_state) = kept.load((params, opt_state))
 
     @jax.jit
-    def update(params, opt_state, xb, yb):
+    def update(params, opt_state, xb, yb, lr):
         loss, g = jax.value_and_grad(lambda p: jnp.mean((apply(p, xb) - yb) ** 2))(params)
-        updates, opt_state = opt.update(g, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, loss
+        return *_step(opt, g, opt_state, params, lr), loss
 
     for e, k in enumerate(jax.random.split(key, config.epochs)[done:], done):
         perm = np.asarray(jax.random.permutation(k, n))
+        lr = jnp.float32(epoch_learning_rate(config, e))
         losses = []
         for i in range(n // bs):
             idx = perm[i * bs : (i + 1) * bs]
-            params, opt_state, loss = update(params, opt_state, jnp.asarray(x[idx]), jnp.asarray(y[idx]))
+            params, opt_state, loss = update(params, opt_state, jnp.asarray(x[idx]), jnp.asarray(y[idx]), lr)
             losses.append(loss)
         losses = _epoch_losses(losses, [f"batch {i} of {n // bs}" for i in range(len(losses))])
         if on_epoch is not None:

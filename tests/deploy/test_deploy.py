@@ -8,6 +8,7 @@ import sys
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 from tactful_jax.agents import distill as ds
@@ -732,6 +733,50 @@ def test_a_fit_cut_off_goes_on_from_its_last_saved_epoch(env, student, tmp_path,
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     with pytest.raises(ValueError, match="000.fit holds the progress of another fit"):
         ds.fit(params, x, y, cfg, jax.random.PRNGKey(2), m, path)
+
+
+@pytest.mark.parametrize("kind", ["mlp", "gru"])
+def test_a_fit_follows_its_learning_rate_schedule_and_clips_its_gradients(env, student, kind):
+    """`learning_rate_end`'s cosine by hand (lr at epoch 0, halfway at epochs / 2), and a fit with
+    it and `max_grad_norm` (small enough to clip every update) ends where an independent loop does:
+    optax's own clip_by_global_norm + adam, its rate injected at each epoch, over the same single
+    full-batch update an epoch (the order within a batch does not change its mean)."""
+    cfg = ds.DistillConfig(student=student.config, epochs=4, learning_rate=1e-2, learning_rate_end=1e-3)
+    got = [ds.epoch_learning_rate(cfg, e) for e in range(4)]
+    np.testing.assert_allclose(got, [1e-2, 1e-3 + 9e-3 * (1 + 0.5**0.5) / 2, 5.5e-3, 1e-3 + 9e-3 * (1 - 0.5**0.5) / 2])
+    assert ds.epoch_learning_rate(dataclasses.replace(cfg, learning_rate_end=None), 3) == 1e-2
+    for bad in ({"learning_rate": 0.0}, {"learning_rate_end": -1e-3}, {"max_grad_norm": 0.0}):
+        with pytest.raises(ValueError, match="bad distill config"):
+            dataclasses.replace(cfg, **bad)
+    rng = np.random.default_rng(0)
+    if kind == "gru":
+        student = ds.make_student(env, dataclasses.replace(RECURRENT, hidden=(16,), sequence=6))
+        x = rng.normal(size=(4, 6, student.input_size)).astype(np.float32)
+        y = np.tanh(rng.normal(size=(4, 6, 12))).astype(np.float32)
+        m = np.ones((4, 6), bool)  # one piece (sequence >= 6) of all 4 episodes: one update an epoch
+        n_h = RECURRENT.recurrent
+        loss = lambda p: ds._sequence_losses(p, x, y, m, jnp.zeros((4, n_h)))[0]  # noqa: E731
+    else:
+        x = rng.normal(size=(16, student.input_size)).astype(np.float32)
+        y, m = np.tanh(rng.normal(size=(16, 12))).astype(np.float32), None
+        loss = lambda p: jnp.mean((ds.apply(p, x) - y) ** 2)  # noqa: E731
+    bs = 16 if kind == "mlp" else 4 * 6  # every sample, every episode
+    cfg = dataclasses.replace(cfg, student=student.config, batch_size=bs, max_grad_norm=0.01)
+    params = ds.init_params(student, jax.random.PRNGKey(0))
+    assert float(optax.global_norm(jax.grad(loss)(params))) > 0.05  # 5x the clip: it acts
+    got, _ = ds.fit(params, x, y, cfg, jax.random.PRNGKey(1), m)
+    clipped_adam = lambda learning_rate: optax.chain(optax.clip_by_global_norm(0.01), optax.adam(learning_rate))  # noqa: E731
+    opt = optax.inject_hyperparams(clipped_adam)(learning_rate=1e-2)
+    want, state = params, opt.init(params)
+    for e in range(4):
+        state.hyperparams["learning_rate"] = jnp.asarray(ds.epoch_learning_rate(cfg, e))
+        updates, state = opt.update(jax.grad(loss)(want), state, want)
+        want = optax.apply_updates(want, updates)
+    for a, b in zip(jax.tree.leaves(got), jax.tree.leaves(want), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+    leaves = zip(jax.tree.leaves(got), jax.tree.leaves(params), strict=True)
+    moved = max(float(np.abs(np.asarray(a) - np.asarray(b)).max()) for a, b in leaves)
+    assert moved > 1e-3  # it trained
 
 
 def test_a_recurrent_dagger_keeps_whole_episodes_resumes_exactly_and_drives_the_robot(env, tmp_path):
