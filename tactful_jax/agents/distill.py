@@ -183,6 +183,11 @@ class DistillConfig:
     eval_envs: int = 16
     eval_steps: int | None = None
     """Control steps of the student-vs-teacher evaluation; None: the task's horizon (whole episodes)."""
+    init_from: str | None = None
+    """A distill run folder whose newest student (`checkpoint/`) round 0 starts from instead of a
+    random init; its network must be this run's (`NETWORK_FIELDS`). With `beta` < 1, round 0 is then
+    a DAgger round of that student (its own states labelled by the teacher) without the rounds it
+    has had being rolled out and fitted again; their samples are not aggregated (only this run's)."""
     seed: int = 0
 
     def __post_init__(self):
@@ -227,6 +232,12 @@ class Student:
     @property
     def input_size(self) -> int:
         return self.config.frames * self.frame_size
+
+
+NETWORK_FIELDS = ("frames", "frame_offsets", "hidden", "cloud_features", "rff_scale", "bin_margin_m", "recurrent",
+                  "memory_targets")  # fmt: skip
+"""StudentConfig fields that decide the student's features and parameters (the others: its
+rollout's latency, its fit's sequence, its guard)."""
 
 
 def make_student(env: BinSearchEnv, config: StudentConfig = StudentConfig()) -> Student:
@@ -832,6 +843,19 @@ def _save_round(run_dir: Path, config: DistillConfig, r: int, params, history: l
     checkpoints.save(run_dir / "checkpoint", r + 1, {"params": params}, config, max_to_keep=2)
 
 
+def _init_from(config: DistillConfig, params, log) -> dict | list:
+    """The newest student of the run folder `config.init_from` (`params`: a fresh init, the template)."""
+    src = Path(config.init_from)
+    saved = build_config(DistillConfig, checkpoints.read_config(src / "checkpoint")).student
+    diff = [f for f in NETWORK_FIELDS if getattr(saved, f) != getattr(config.student, f)]
+    if diff:
+        raise ValueError(f"init_from {src}: its student's {', '.join(diff)} differ from this run's "
+                         f"({', '.join(f'{f}={getattr(saved, f)!r}' for f in diff)})")  # fmt: skip
+    step, state = checkpoints.restore_latest(src / "checkpoint", {"params": params})
+    log({"init_from": str(src), "round": step})
+    return state["params"]
+
+
 def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = DistillConfig(), log=print,
             run_dir=None, teacher_memory: Callable | None = None):  # fmt: skip
     """DAgger. Returns (student, params, history: one dict per round). With `run_dir`, each round
@@ -842,6 +866,8 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
     key = jax.random.PRNGKey(config.seed)
     key, k_init = jax.random.split(key)
     params = init_params(student, k_init)
+    if config.init_from is not None:
+        params = _init_from(config, params, log)
     start, xs, ys, ms, history = 0, [], [], [], []
     if run_dir is not None:
         run_dir = Path(run_dir)

@@ -13,6 +13,7 @@ import pytest
 
 from tactful_jax.agents import distill as ds
 from tactful_jax.agents import heuristic, rollout
+from tactful_jax.checkpoints import CheckpointError
 from tactful_jax.cli.config import load_config
 from tactful_jax.config_utils import build_config
 from tactful_jax.deploy import runtime as rt
@@ -425,6 +426,21 @@ def test_dagger_fits_the_teacher_exports_and_resumes_exactly(env, tmp_path, monk
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     with pytest.raises(ValueError, match="holds 2 DAgger rounds, more than the 1"):
         run(dataclasses.replace(cfg, rounds=1), tmp_path / "whole")
+    # A run whose round 0 starts from another run's newest student (init_from), the student driving
+    # half its scenes: its loss before the fit is that student's on the round's samples.
+    notes, src = [], str(tmp_path / "whole")
+    warm_cfg = dataclasses.replace(cfg, rounds=1, beta=0.5, init_from=src)
+    _, _, warm = ds.distill(env, teacher, heuristic.init_state(hcfg), warm_cfg, notes.append, tmp_path / "warm")
+    assert notes[0] == {"init_from": src, "round": 2}
+    with np.load(tmp_path / "warm" / "rounds" / "000.npz") as z:
+        wx, wy = z["x"], z["y"]
+    assert warm[0]["loss_before"] == pytest.approx(ds.imitation_loss(params, wx, wy), rel=1e-5)
+    fresh = ds.init_params(student, jax.random.split(jax.random.PRNGKey(cfg.seed))[1])
+    assert ds.imitation_loss(params, wx, wy) < 0.5 * ds.imitation_loss(fresh, wx, wy)
+    with pytest.raises(ValueError, match=r"init_from .*whole: its student's hidden differ .*hidden=\(32,\)"):
+        run(dataclasses.replace(warm_cfg, student=dataclasses.replace(SMALL, hidden=(16,))), tmp_path / "bad")
+    with pytest.raises(CheckpointError, match="not a tactful run folder"):
+        run(dataclasses.replace(warm_cfg, init_from=str(tmp_path / "nothing")), tmp_path / "bad")
     assert history[-1]["samples"] > history[0]["samples"] > 0
     assert history[-1]["train_loss"] < 0.5 * history[0]["loss_before"]  # it learns the teacher's actions
     ds.export(tmp_path, env, student, params)
