@@ -87,6 +87,9 @@ for what in "$@"; do
     # and runs/distill_gpu_memory.tar); DISTILL_CONFIG=distill_recurrent: the GRU student (likewise _recurrent);
     # DISTILL_CONFIG=distill_recurrent_long: the GRU fitted over whole episodes (_recurrent_long);
     # distill_recurrent_long_guard: the same with the student's guard (_recurrent_long_guard)
+    # DISTILL_SET='{"init_from": "benchmarks/results/raw_distill_h200_cd58f1b_epochs120", "beta": 0.5, "rounds": 1}'
+    # (with distill_recurrent_long_guard): a DAgger round of that run's student, guarded, driving half
+    # the scenes, fitted from it on this round's samples alone (DistillConfig.init_from): no round 0 again
     # DISTILL_TEACHER_PARTS="a/sensor_randomisation_false_teacher.json ...": the heuristic teacher's
     # evaluations kept by an earlier run of the same task (the same 256 scenes, seed, steps: the
     # part's tag says so, and a part whose tag differs is evaluated again), put into the run's
