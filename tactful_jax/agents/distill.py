@@ -187,7 +187,8 @@ class DistillConfig:
     """A distill run folder whose newest student (`checkpoint/`) round 0 starts from instead of a
     random init; its network must be this run's (`NETWORK_FIELDS`). With `beta` < 1, round 0 is then
     a DAgger round of that student (its own states labelled by the teacher) without the rounds it
-    has had being rolled out and fitted again; their samples are not aggregated (only this run's)."""
+    has had being rolled out and fitted again; their samples are not aggregated (only this run's).
+    Its teacher is not checked: a student of another teacher may be a deliberate start."""
     seed: int = 0
 
     def __post_init__(self):
