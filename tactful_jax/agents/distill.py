@@ -853,7 +853,7 @@ def _init_from(config: DistillConfig, params, log) -> dict | list:
         raise ValueError(f"init_from {src}: its student's {', '.join(diff)} differ from this run's "
                          f"({', '.join(f'{f}={getattr(saved, f)!r}' for f in diff)})")  # fmt: skip
     step, state = checkpoints.restore_latest(src / "checkpoint", {"params": params})
-    log({"init_from": str(src), "round": step})
+    log({"init_from": str(src), "its_rounds": step})  # no "round" key: not a round's row (cli.deploy)
     return state["params"]
 
 

@@ -431,7 +431,7 @@ def test_dagger_fits_the_teacher_exports_and_resumes_exactly(env, tmp_path, monk
     notes, src = [], str(tmp_path / "whole")
     warm_cfg = dataclasses.replace(cfg, rounds=1, beta=0.5, init_from=src)
     _, _, warm = ds.distill(env, teacher, heuristic.init_state(hcfg), warm_cfg, notes.append, tmp_path / "warm")
-    assert notes[0] == {"init_from": src, "round": 2}
+    assert notes[0] == {"init_from": src, "its_rounds": 2}
     with np.load(tmp_path / "warm" / "rounds" / "000.npz") as z:
         wx, wy = z["x"], z["y"]
     assert warm[0]["loss_before"] == pytest.approx(ds.imitation_loss(params, wx, wy), rel=1e-5)
