@@ -867,14 +867,14 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
     key = jax.random.PRNGKey(config.seed)
     key, k_init = jax.random.split(key)
     params = init_params(student, k_init)
-    if config.init_from is not None:
-        params = _init_from(config, params, log)
     start, xs, ys, ms, history = 0, [], [], [], []
     if run_dir is not None:
         run_dir = Path(run_dir)
         start, params, xs, ys, ms, history = _resume(run_dir, config, params)
         if start:
             log({"resumed_after_round": start - 1, "samples": history[-1]["samples"]})
+    if config.init_from is not None and not start:  # a resumed run has its own student (its source may be gone)
+        params = _init_from(config, params, log)
     rollout = make_rollout(env, student, teacher, config.envs, config.randomize_latency,
                            teacher_memory if config.student.memory_targets else None)  # fmt: skip
     for r in range(config.rounds):

@@ -437,6 +437,12 @@ def test_dagger_fits_the_teacher_exports_and_resumes_exactly(env, tmp_path, monk
     assert warm[0]["loss_before"] == pytest.approx(ds.imitation_loss(params, wx, wy), rel=1e-5)
     fresh = ds.init_params(student, jax.random.split(jax.random.PRNGKey(cfg.seed))[1])
     assert ds.imitation_loss(params, wx, wy) < 0.5 * ds.imitation_loss(fresh, wx, wy)
+    # Resumed, it has its own student: its source is not read again (here it is gone).
+    (tmp_path / "whole").rename(tmp_path / "whole_moved")
+    notes = []
+    _, _, again = ds.distill(env, teacher, heuristic.init_state(hcfg), warm_cfg, notes.append, tmp_path / "warm")
+    assert again == warm and notes == [{"resumed_after_round": 0, "samples": warm[0]["samples"]}]
+    (tmp_path / "whole_moved").rename(tmp_path / "whole")
     with pytest.raises(ValueError, match=r"init_from .*whole: its student's hidden differ .*hidden=\(32,\)"):
         run(dataclasses.replace(warm_cfg, student=dataclasses.replace(SMALL, hidden=(16,))), tmp_path / "bad")
     with pytest.raises(CheckpointError, match="not a tactful run folder"):
