@@ -183,6 +183,11 @@ class DistillConfig:
     eval_envs: int = 16
     eval_steps: int | None = None
     """Control steps of the student-vs-teacher evaluation; None: the task's horizon (whole episodes)."""
+    teacher_noise: float = 0.0
+    """Std of the Gaussian noise added to the teacher's action in the scenes it drives (DART, Laskey
+    et al. 2017; the stepped action is clipped to [-1, 1], the label stays the teacher's clean
+    action): its episodes wander off its course and the samples show how it recovers, without a
+    student in the loop. 0: the teacher's action as is. Evaluations never add it."""
     init_from: str | None = None
     """A distill run folder whose newest student (`checkpoint/`) round 0 starts from instead of a
     random init; its network must be this run's (`NETWORK_FIELDS`). With `beta` < 1, round 0 is then
@@ -204,6 +209,8 @@ class DistillConfig:
                              f"got {self.learning_rate}, {self.learning_rate_end}")  # fmt: skip
         if self.max_grad_norm is not None and not self.max_grad_norm > 0:
             raise ValueError(f"bad distill config: max_grad_norm must be > 0 or None, got {self.max_grad_norm}")
+        if not self.teacher_noise >= 0:
+            raise ValueError(f"bad distill config: teacher_noise must be >= 0, got {self.teacher_noise}")
         if self.memory_weight < 0:
             raise ValueError(f"bad distill config: memory_weight must be >= 0, got {self.memory_weight}")
         if not 0 <= self.beta <= 1 or not 0 <= self.beta_decay <= 1:
@@ -413,7 +420,7 @@ class Rollout(NamedTuple):
 
 
 def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, latency: bool,
-                 teacher_memory: Callable | None = None) -> Rollout:  # fmt: skip
+                 teacher_memory: Callable | None = None, teacher_noise: float = 0.0) -> Rollout:  # fmt: skip
     """The jitted DAgger rollout over `num_envs` scenes (each runs one episode, then holds).
 
     carry: (env state, teacher state, frames [B, max offset + 1 + L, D] newest last, delay [B],
@@ -422,8 +429,12 @@ def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, la
     scene was still running and the action stepped (the student's, or the teacher's where it
     drives). The student acts (and so updates its state) in every scene, also where the teacher
     drives. With `teacher_memory` (teacher state -> [M]), a label is the teacher's action then its
-    memory after the step ([12 + M]: `StudentConfig.memory_targets`).
+    memory after the step ([12 + M]: `StudentConfig.memory_targets`). With `teacher_noise` > 0 the
+    teacher's stepped action gets that much Gaussian noise (`DistillConfig.teacher_noise`), its label
+    none.
     """
+    if not teacher_noise >= 0:
+        raise ValueError(f"teacher_noise must be >= 0, got {teacher_noise}")
     sim.check_batch(env.scene, num_envs)
     lag = student.config.max_latency_steps
     offsets = np.asarray(student.config.offsets)
@@ -452,7 +463,11 @@ def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, la
             newest = x.reshape(num_envs, len(offsets), -1)[:, -1]
             a_student = jax.vmap(lambda a, f: guard(student, a, f))(a_student, newest)
         a_teacher, tstate = jax.vmap(teacher)(tstate, state.obs["state"], jax.random.split(key, num_envs))
-        action = jnp.where(drive[:, None], a_teacher, a_student)
+        a_drive = a_teacher
+        if teacher_noise:  # its own key (fold_in): the teacher's draws are those of a run without noise
+            noise = jax.random.normal(jax.random.fold_in(key, 1), a_teacher.shape, a_teacher.dtype)
+            a_drive = jnp.clip(a_teacher + teacher_noise * noise, -1.0, 1.0)
+        action = jnp.where(drive[:, None], a_drive, a_student)
         nxt = jax.vmap(env.step)(state, action)
         nxt = hold_finished(finished, nxt, state)
         f = jax.vmap(lambda s: hardware_frame(student, s))(nxt)
@@ -876,7 +891,7 @@ def distill(env: BinSearchEnv, teacher, teacher_state, config: DistillConfig = D
     if config.init_from is not None and not start:  # a resumed run has its own student (its source may be gone)
         params = _init_from(config, params, log)
     rollout = make_rollout(env, student, teacher, config.envs, config.randomize_latency,
-                           teacher_memory if config.student.memory_targets else None)  # fmt: skip
+                           teacher_memory if config.student.memory_targets else None, config.teacher_noise)  # fmt: skip
     for r in range(config.rounds):
         key, k_roll, k_fit = jax.random.split(key, 3)
         if r < start:  # the keys of a saved round are drawn again, so a resumed run matches

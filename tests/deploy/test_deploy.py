@@ -578,6 +578,41 @@ def test_a_guarded_students_rollout_steps_the_guarded_action(env, student):
     assert any(np.abs(rec["label"][:, :12] - rec["action"]).max() > 1e-3 for rec in seen)  # labels: the teacher's
 
 
+def test_teacher_noise_perturbs_the_teachers_course_not_its_labels(env, student):
+    """DART: where the teacher drives, the stepped action is its label plus N(0, sigma) noise (clipped
+    to [-1, 1]); the labels stay its clean actions (equal to a noiseless run's at the first step,
+    the same state); the noise moves the episode off the noiseless one's course."""
+    hcfg = heuristic.make_heuristic(env)
+    teacher = lambda s, obs, key: heuristic.act(hcfg, s, obs)  # noqa: E731
+    sigma, steps, key = 0.1, 16, jax.random.PRNGKey(3)
+    recs = {}
+    for noise in (0.0, sigma):
+        rollout = ds.make_rollout(env, student, teacher, 2, latency=False, teacher_noise=noise)
+        recs[noise] = seen = []
+        params = ds.init_params(student, jax.random.PRNGKey(0))
+        ds.run_round(rollout, params, heuristic.init_state(hcfg), 1.0, steps, key, record=False,
+                     on_step=lambda t, carry, rec, seen=seen: seen.append(jax.device_get(rec)))  # fmt: skip
+    clean = recs[0.0]
+    for rec in clean:  # no noise: the teacher's own action is stepped
+        np.testing.assert_allclose(rec["action"], rec["label"][:, :12], atol=1e-6)
+    noisy = recs[sigma]
+    np.testing.assert_array_equal(noisy[0]["label"], clean[0]["label"])
+    label = np.stack([r["label"][:, :12] for r in noisy])
+    action = np.stack([r["action"] for r in noisy])
+    assert np.abs(action).max() <= 1.0
+    inner = np.abs(label) < 1 - 4 * sigma  # where the clip cannot act
+    resid = (action - label)[inner]
+    assert resid.size > 50  # the heuristic's actions are mostly +-1 or 0
+    assert abs(resid.mean()) < 4 * sigma / np.sqrt(resid.size)
+    np.testing.assert_allclose(resid.std(), sigma, rtol=4 / np.sqrt(2 * resid.size))  # 4 standard errors
+    top = label >= 1  # clipped: the noise can only pull it down
+    assert top.any() and (action[top] <= 1).all() and (action[top] < 1 - 1e-3).mean() > 0.3
+    later = np.stack([r["x"] for r in noisy[4:]]) - np.stack([r["x"] for r in clean[4:]])
+    assert np.abs(later).max() > 1e-3, "the noise did not move the episode"
+    with pytest.raises(ValueError, match="teacher_noise must be >= 0"):
+        ds.DistillConfig(teacher_noise=-0.1)
+
+
 def test_frame_offsets_show_the_same_past_in_training_and_on_the_robot(env, tmp_path):
     """A student that sees frames 3 and 1 steps back besides the newest: the DAgger rollout's
     inputs equal what `FrameHistory` builds on the robot from the same frames (the first frame
