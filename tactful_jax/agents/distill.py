@@ -415,6 +415,7 @@ class Rollout(NamedTuple):
 
     init: Callable  # (key, teacher_state, beta) -> carry
     step: Callable  # (params, carry, key) -> (carry, record)
+    steps: Callable  # (params, carry, keys [K, 2]) -> (carry, records [K, ...]): K steps in one program
     frame_size: int  # an input is `frames` frames of this size, oldest first
     objects: tuple[str, ...] = ()  # the bin's objects (a scene's target indexes them)
 
@@ -428,8 +429,11 @@ def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, la
     `step` returns (carry, record) with what the student saw, the teacher's label, whether the
     scene was still running and the action stepped (the student's, or the teacher's where it
     drives). The student acts (and so updates its state) in every scene, also where the teacher
-    drives. With `teacher_memory` (teacher state -> [M]), a label is the teacher's action then its
-    memory after the step ([12 + M]: `StudentConfig.memory_targets`). With `teacher_noise` > 0 the
+    drives; `ended` [B]: whether the scene's episode has ended after the step. `steps` runs K
+    steps in one compiled scan and returns their records stacked (one transfer, no host round trip
+    a step; an evaluation's compile is a recording round's). With `teacher_memory` (teacher state
+    -> [M]), a label is the teacher's action then its memory after the step ([12 + M]:
+    `StudentConfig.memory_targets`). With `teacher_noise` > 0 the
     teacher's stepped action gets that much Gaussian noise (`DistillConfig.teacher_noise`), its label
     none.
     """
@@ -454,7 +458,6 @@ def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, la
     def window(ring, delay):  # the frames `offsets` steps before the newest one the student has (delay late)
         return ring[ring_len - 1 - delay - offsets].reshape(-1)
 
-    @jax.jit
     def step(params, carry, key):
         state, tstate, ring, delay, drive, finished, memory = carry
         x = jax.vmap(window)(ring, delay)
@@ -475,14 +478,25 @@ def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, la
         label = jnp.clip(a_teacher, -1.0, 1.0)
         if teacher_memory is not None:
             label = jnp.concatenate([label, jax.vmap(teacher_memory)(tstate)], axis=-1)
-        record = {"x": x, "label": label, "active": ~finished, "action": action}
-        return (nxt, tstate, ring, delay, drive, finished | (nxt.done > 0), memory), record
+        ended = finished | (nxt.done > 0)
+        record = {"x": x, "label": label, "active": ~finished, "action": action, "ended": ended}
+        return (nxt, tstate, ring, delay, drive, ended, memory), record
 
-    return Rollout(jax.jit(init), step, student.frame_size, tuple(env.config.scene.objects))
+    @jax.jit
+    def steps(params, carry, keys):
+        return jax.lax.scan(lambda c, k: step(params, c, k), carry, keys)
+
+    return Rollout(jax.jit(init), jax.jit(step), steps, student.frame_size, tuple(env.config.scene.objects))
+
+
+def _chunk_steps(steps: int, chunk: int) -> int:
+    """The largest divisor of `steps` not above `chunk`: every chunk of a round is one compile."""
+    return max(d for d in range(1, min(steps, chunk) + 1) if steps % d == 0)
 
 
 def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, key: jax.Array,
-              record: bool = True, record_every: int = 1, on_step: Callable | None = None):  # fmt: skip
+              record: bool = True, record_every: int = 1, on_step: Callable | None = None,
+              chunk: int = 50):  # fmt: skip
     """(inputs, labels, mask, final metrics {name: [B]}, `teacher_drove` [B] bool among them) of one
     round. A feed-forward student's
     samples are those of steps 0, record_every, 2 record_every, ... of the running scenes (the
@@ -491,18 +505,39 @@ def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, 
     [S, steps, input], labels [S, steps, 12] and mask [S, steps] (the scene still ran; inputs
     after its end are 0). With record=False (evaluation) all three are None.
 
-    `on_step(t, carry, record)`, if given, is called on the host after step t (0-based) with the
-    carry after it (see `make_rollout`) and that step's record; the rollout is unchanged by it."""
+    The steps run `chunk` (at most; a divisor of `steps`) at a time in one compiled scan
+    (`Rollout.steps`), the records coming to the host once a chunk; the episodes are those of
+    stepping one at a time (the same keys and program; tested). `on_step(t, carry, record)`, if
+    given, is called on the host after step t (0-based) with the carry after it (see
+    `make_rollout`) and that step's record; the rollout is unchanged by it (it steps one at a time)."""
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk}")
     k_init, k_run = jax.random.split(key)
     carry = rollout.init(k_init, teacher_state, beta)
     drive = np.asarray(carry[4])  # who drives each scene: fixed for the round
     episodes = recurrent(params)
     scenes = np.arange(0, len(carry[4]), record_every) if episodes else None
     xs, ys, ms = [], [], []
-    for i, k in enumerate(jax.random.split(k_run, steps)):
-        carry, rec = rollout.step(params, carry, k)
-        if on_step is not None:
-            on_step(i, carry, rec)
+    keys = jax.random.split(k_run, steps)
+    size = 1 if on_step is not None else _chunk_steps(steps, chunk)
+
+    def records():  # (t, record) for each step, ours to stop after any
+        nonlocal carry
+        for c0 in range(0, steps, size):
+            if size == 1:
+                carry, rec = rollout.step(params, carry, keys[c0])
+                if on_step is not None:
+                    on_step(c0, carry, rec)
+                yield c0, rec
+                continue
+            carry, recs = rollout.steps(params, carry, keys[c0 : c0 + size])
+            recs = jax.device_get(recs if record else recs["ended"])  # an evaluation needs no inputs here
+            if not record:
+                recs = {"ended": recs}
+            for j in range(size):
+                yield c0 + j, {f: v[j] for f, v in recs.items()}
+
+    for i, rec in records():
         if record and episodes:
             active, x, y = (np.asarray(rec[n][scenes]) for n in ("active", "x", "label"))
             _check_samples(x[active], y[active], i, rollout.frame_size, active, drive[scenes])
@@ -514,7 +549,7 @@ def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, 
             xs.append(np.asarray(rec["x"])[active])
             ys.append(np.asarray(rec["label"])[active])
             _check_samples(xs[-1], ys[-1], i, rollout.frame_size, active, drive)
-        if bool(np.all(np.asarray(carry[5]))):
+        if bool(np.all(np.asarray(rec["ended"]))):
             break
     metrics = {**{k: np.asarray(v) for k, v in carry[0].metrics.items()}, "teacher_drove": drive}
     if not record:

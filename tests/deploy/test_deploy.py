@@ -523,6 +523,12 @@ def test_evaluation_equals_the_recording_rollout_and_a_finished_run_needs_no_sam
         x_all, y_all, mask, want = ds.run_round(rollout, params, tstate, beta, 12, key)
         *nothing, got = ds.run_round(rollout, params, tstate, beta, 12, key, record=False)
         x3, y3, _, got3 = ds.run_round(rollout, params, tstate, beta, 12, key, record_every=3)
+        # one step at a time (chunk 1; the default runs the 12 in one scan): the same samples
+        x1, y1, _, got1 = ds.run_round(rollout, params, tstate, beta, 12, key, chunk=1)
+        np.testing.assert_allclose(x1, x_all, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(y1, y_all, rtol=1e-5, atol=1e-6)
+        for k in want:
+            np.testing.assert_allclose(got1[k], want[k], rtol=1e-5, atol=1e-6, err_msg=k)
         assert mask is None and nothing == [None, None, None]
         assert want.keys() == got.keys() == got3.keys()
         for k in want:
@@ -553,6 +559,42 @@ def test_evaluation_equals_the_recording_rollout_and_a_finished_run_needs_no_sam
     assert ds.distill(env, teacher, tstate, cfg, lambda r: None, tmp_path)[2] == history
     with pytest.raises(ValueError, match=r"lacks rounds/000.npz \(further rounds train on them\)"):
         ds.distill(env, teacher, tstate, dataclasses.replace(cfg, rounds=2), lambda r: None, tmp_path)
+
+
+def test_a_round_stops_at_the_step_its_last_episode_ends_inside_a_chunk(env, student):
+    """Every scene ending after step 5 (forced on the host, the compiled programs unchanged): a
+    chunked round keeps the samples of steps 0-5 as stepping one at a time does, not its chunk's
+    rest. Chunks are divisors of the round's steps (one compile a round)."""
+    assert [ds._chunk_steps(n, 50) for n in (2000, 12, 37, 1, 60)] == [50, 12, 37, 1, 30]
+    assert ds._chunk_steps(12, 5) == 4 and ds._chunk_steps(7, 5) == 1
+    with pytest.raises(ValueError, match="chunk must be >= 1"):
+        ds.run_round(None, None, None, 1.0, 12, jax.random.PRNGKey(0), chunk=0)
+    hcfg = heuristic.make_heuristic(env)
+    teacher = lambda s, obs, key: heuristic.act(hcfg, s, obs)  # noqa: E731
+    rollout = ds.make_rollout(env, student, teacher, 2, latency=True)
+    t = [0]
+
+    def forced(fn):
+        def run(params, carry, k):
+            carry, rec = fn(params, carry, k)
+            n = 1 if k.ndim == 1 else len(k)
+            ended = (t[0] + np.arange(n) >= 5)[:, None] | np.asarray(rec["ended"]).reshape(n, -1)
+            t[0] += n
+            return carry, dict(rec, ended=ended[0] if k.ndim == 1 else ended)
+
+        return run
+
+    forced_rollout = rollout._replace(step=forced(rollout.step), steps=forced(rollout.steps))
+    params, tstate = ds.init_params(student, jax.random.PRNGKey(3)), heuristic.init_state(hcfg)
+    key = jax.random.PRNGKey(5)
+    x_all, y_all, *_ = ds.run_round(rollout, params, tstate, 1.0, 12, key)
+    assert len(x_all) == 24  # no episode ended in 12 steps: 2 samples a step
+    for size in (12, 1):
+        t[0] = 0
+        x, y, *_ = ds.run_round(forced_rollout, params, tstate, 1.0, 12, key, chunk=size)
+        assert t[0] == (12 if size == 12 else 6)
+        np.testing.assert_allclose(x, x_all[:12], rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(y, y_all[:12], rtol=1e-5, atol=1e-6)
 
 
 def test_a_guarded_students_rollout_steps_the_guarded_action(env, student):
