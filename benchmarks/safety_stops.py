@@ -11,7 +11,9 @@ and the contacts loading that link at the stop (the other geom's name and the no
   python benchmarks/safety_stops.py --config experiment_paper --envs 12 --steps 2000 --seed 7 --out s.jsonl
 
 With `--student RUN` (a `tactful distill` folder) the episodes are the student's evaluation
-(`distill.evaluate`'s scenes for `--envs` and `--seed`, `--randomised` for the sensor randomisation),
+(`distill.evaluate`'s scenes for `--envs` and `--seed`, `--randomised` for the sensor randomisation;
+stepped one at a time, where the evaluation steps 50 in one compiled scan: the same to float rounding,
+which a long episode's contacts may amplify),
 the action is the student's and each row also has the teacher's label for the same steps (the
 heuristic runs beside the student on its states; phase and timer are the teacher's):
 

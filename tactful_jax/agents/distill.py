@@ -507,7 +507,8 @@ def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, 
 
     The steps run `chunk` (at most; a divisor of `steps`) at a time in one compiled scan
     (`Rollout.steps`), the records coming to the host once a chunk; the episodes are those of
-    stepping one at a time (the same keys and program; tested). `on_step(t, carry, record)`, if
+    stepping one at a time (the same keys and step function; equal to float rounding, tested over
+    12 steps: a long episode's contacts may part them). `on_step(t, carry, record)`, if
     given, is called on the host after step t (0-based) with the carry after it (see
     `make_rollout`) and that step's record; the rollout is unchanged by it (it steps one at a time)."""
     if chunk < 1:
