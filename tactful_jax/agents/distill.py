@@ -433,9 +433,8 @@ def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, la
     steps in one compiled scan and returns their records stacked (one transfer, no host round trip
     a step; an evaluation's compile is a recording round's). With `teacher_memory` (teacher state
     -> [M]), a label is the teacher's action then its memory after the step ([12 + M]:
-    `StudentConfig.memory_targets`). With `teacher_noise` > 0 the
-    teacher's stepped action gets that much Gaussian noise (`DistillConfig.teacher_noise`), its label
-    none.
+    `StudentConfig.memory_targets`). With `teacher_noise` > 0 the teacher's stepped action gets
+    that much Gaussian noise (`DistillConfig.teacher_noise`), its label none.
     """
     if not teacher_noise >= 0:
         raise ValueError(f"teacher_noise must be >= 0, got {teacher_noise}")
