@@ -51,7 +51,7 @@ import numpy as np
 import optax
 
 from tactful_jax import checkpoints, sim
-from tactful_jax.agents.rollout import broadcast_batch, episode_results, hold_finished, summarise
+from tactful_jax.agents.rollout import broadcast_batch, chunk_steps, episode_results, hold_finished, summarise
 from tactful_jax.config_utils import build_config
 from tactful_jax.deploy import student as np_student
 from tactful_jax.envs.bin_search import BinSearchEnv
@@ -488,11 +488,6 @@ def make_rollout(env: BinSearchEnv, student: Student, teacher, num_envs: int, la
     return Rollout(jax.jit(init), jax.jit(step), steps, student.frame_size, tuple(env.config.scene.objects))
 
 
-def _chunk_steps(steps: int, chunk: int) -> int:
-    """The largest divisor of `steps` not above `chunk`: every chunk of a round is one compile."""
-    return max(d for d in range(1, min(steps, chunk) + 1) if steps % d == 0)
-
-
 def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, key: jax.Array,
               record: bool = True, record_every: int = 1, on_step: Callable | None = None,
               chunk: int = 50):  # fmt: skip
@@ -510,8 +505,7 @@ def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, 
     12 steps: a long episode's contacts may part them). `on_step(t, carry, record)`, if
     given, is called on the host after step t (0-based) with the carry after it (see
     `make_rollout`) and that step's record; the rollout is unchanged by it (it steps one at a time)."""
-    if chunk < 1:
-        raise ValueError(f"chunk must be >= 1, got {chunk}")
+    size = 1 if on_step is not None else chunk_steps(steps, chunk)
     k_init, k_run = jax.random.split(key)
     carry = rollout.init(k_init, teacher_state, beta)
     drive = np.asarray(carry[4])  # who drives each scene: fixed for the round
@@ -519,7 +513,6 @@ def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, 
     scenes = np.arange(0, len(carry[4]), record_every) if episodes else None
     xs, ys, ms = [], [], []
     keys = jax.random.split(k_run, steps)
-    size = 1 if on_step is not None else _chunk_steps(steps, chunk)
 
     def records():  # (t, record) for each step, ours to stop after any
         nonlocal carry

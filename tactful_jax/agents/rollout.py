@@ -157,15 +157,26 @@ def hold_finished(finished: jax.Array, new, old):
     return jax.vmap(sim.where)(finished, new, old)
 
 
+def chunk_steps(steps: int, chunk: int) -> int:
+    """The largest divisor of `steps` not above `chunk` (>= 1): the steps of a run go in chunks of
+    this many, one compiled scan each and one compile in all."""
+    if chunk < 1:
+        raise ValueError(f"chunk must be >= 1, got {chunk}")
+    return max(d for d in range(1, min(steps, chunk) + 1) if steps % d == 0)
+
+
 def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.Array, record: bool = False,
-                 mesh=None, on_step=None):  # fmt: skip
+                 mesh=None, on_step=None, chunk: int = 50):  # fmt: skip
     """(EpisodeResults, Demos | None). `policy_state` is one scene's (broadcast to the batch).
     `mesh` (`agents.sharding.data_mesh()`): split the scenes over its devices.
     `on_step(t, state, policy_state, action, done)`, when given, is called on the host after each step t
     (from 0) with the batch's env state and policy state after it, the actions taken and which episodes
-    have ended [B] (NumPy): a diagnostic reads what it wants there, and the stepped program is the one
-    an evaluation runs (the same episodes)."""
+    have ended [B] (NumPy): a diagnostic reads what it wants there; it steps one at a time. Without it
+    the steps run `chunk` (at most, a divisor of `steps`) at a time in one compiled scan whose records
+    come to the host at once: the same episodes as stepping one at a time, to float rounding
+    (tested), without a host round trip a step."""
     sim.check_batch(getattr(env, "scene", None), num_envs)
+    size = 1 if on_step is not None else chunk_steps(steps, chunk)
     k_reset, k_run = jax.random.split(key)
     reset = jax.jit(jax.vmap(env.reset))
     state = reset(jax.random.split(k_reset, num_envs))
@@ -191,21 +202,42 @@ def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.
             "extra": state.obs["privileged_state"][:, -n_extra:] if n_extra else jnp.zeros((num_envs, 0)),
             "action": action,
             "active": ~finished,
+            "done": done,
+            "chamfer_m": nxt.metrics["chamfer_m"],
         }
         return (nxt, pstate, done, nxt.metrics), record_t
 
+    @jax.jit
+    def many(carry, keys):
+        return jax.lax.scan(one, carry, keys)
+
     carry = (state, pstate, jnp.zeros(num_envs, bool), state.metrics)
     records, curve = [], []
-    active = np.ones(num_envs, bool)  # on the host: one transfer per step brings done and Chamfer
-    for t, kk in enumerate(jax.random.split(k_run, steps)):
-        carry, rec = one(carry, kk)
-        done, c = jax.device_get((carry[2], carry[3]["chamfer_m"]))
-        if on_step is not None:
-            on_step(t, carry[0], carry[1], rec["action"], done)
+    active = np.ones(num_envs, bool)  # on the host: done and Chamfer come each step (or chunk)
+    keys = jax.random.split(k_run, steps)
+
+    def host_records():  # (t, record on the host) for each step, ours to stop after any
+        nonlocal carry
+        light = ("done", "chamfer_m") if not record else None
+        for c0 in range(0, steps, size):
+            if size == 1:
+                carry, rec = one(carry, keys[c0])
+                host = jax.device_get(rec if record else {n: rec[n] for n in light})
+                if on_step is not None:
+                    on_step(c0, carry[0], carry[1], rec["action"], host["done"])
+                yield host
+                continue
+            carry, recs = many(carry, keys[c0 : c0 + size])
+            recs = jax.device_get(recs if record else {n: recs[n] for n in light})
+            for j in range(size):
+                yield {n: v[j] for n, v in recs.items()}
+
+    for rec in host_records():
+        done, c = rec.pop("done"), rec.pop("chamfer_m")
         curve.append(np.where(active & (c >= 0), c.astype(np.float64), np.nan))
         active = ~done
         if record:
-            records.append(jax.device_get(rec))
+            records.append(rec)
         if not active.any():
             break
     results = episode_results(carry[3], carry[0].pipeline_state.target,
