@@ -1,8 +1,10 @@
 """What led to each safety stop of the heuristic's (or a distilled student's) evaluation: the steps
 before it, as the hand felt them.
 
-Runs `tactful eval`'s episodes (the same scenes, seed and stepped program: `run_episodes(on_step=...)`
-reads the state after each step without changing what is stepped) and, for every episode a safety stop
+Runs `tactful eval`'s episodes (the same scenes, seed and step function: `run_episodes(on_step=...)`
+reads the state after each step without changing what is stepped; it steps one at a time where the
+evaluation steps 50 in one compiled scan, the same to float rounding, which a long episode's contacts
+may amplify) and, for every episode a safety stop
 ends, writes one row: the rules it broke, the step, and for the `--window` steps before it the largest
 hand link's simulator force, what its taxels read (sum and peak, fractions of full scale: what the
 heuristic's link backoff sees), the heuristic's phase, timer and hand action, the end-effector height,
@@ -12,8 +14,7 @@ and the contacts loading that link at the stop (the other geom's name and the no
 
 With `--student RUN` (a `tactful distill` folder) the episodes are the student's evaluation
 (`distill.evaluate`'s scenes for `--envs` and `--seed`, `--randomised` for the sensor randomisation;
-stepped one at a time, where the evaluation steps 50 in one compiled scan: the same to float rounding,
-which a long episode's contacts may amplify),
+one step at a time, likewise),
 the action is the student's and each row also has the teacher's label for the same steps (the
 heuristic runs beside the student on its states; phase and timer are the teacher's):
 
