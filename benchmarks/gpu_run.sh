@@ -72,6 +72,11 @@ for what in "$@"; do
         --steps 2000 ${HEURISTIC_OBJECTS:+--objects $HEURISTIC_OBJECTS} ${HEURISTIC_SET:+--set "$HEURISTIC_SET"} \
         --eval-out "$E" --out "$OUT/task_quality.jsonl"
         cp "$E"/eval_heuristic*.json "$E"/episodes_heuristic*.jsonl "$E"/chamfer_heuristic*.png "$OUT/" ;;
+    # a distill student's rollout (256 scenes, ROLLSPEED_STEPS steps, unguarded) one step a host round
+    # trip against 50 a compiled scan (benchmarks/rollout_speed.py): two compiles, ~4 runs of the steps each
+    rollspeed) timeout ${ROLLSPEED_S:-240} python3 benchmarks/rollout_speed.py \
+        --run ${ROLLSPEED_RUN:-benchmarks/results/raw_distill_h200_cd58f1b_epochs120} --envs ${ROLLSPEED_ENVS:-256} \
+        --steps ${ROLLSPEED_STEPS:-100} --out "$OUT/rollout_speed.jsonl" ;;
     fitspeed) timeout ${FITSPEED_S:-200} python3 benchmarks/distill_fit_speed.py --out "$OUT/distill_fit_speed.jsonl" ;;
     profile) for t in physics task; do timeout ${PROFILE_S:-200} python3 benchmarks/step_profile.py --target $t --config paper \
         --batch 4096 --out "$OUT/step_profile.jsonl"; done ;;
