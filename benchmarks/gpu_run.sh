@@ -73,7 +73,7 @@ for what in "$@"; do
         --eval-out "$E" --out "$OUT/task_quality.jsonl"
         cp "$E"/eval_heuristic*.json "$E"/episodes_heuristic*.jsonl "$E"/chamfer_heuristic*.png "$OUT/" ;;
     # a distill student's rollout (256 scenes, ROLLSPEED_STEPS steps, unguarded) one step a host round
-    # trip against 50 a compiled scan (benchmarks/rollout_speed.py): two compiles, ~4 runs of the steps each
+    # trip against 50 a compiled scan (benchmarks/rollout_speed.py): two compiles, three runs of the steps each
     rollspeed) timeout ${ROLLSPEED_S:-240} python3 benchmarks/rollout_speed.py \
         --run ${ROLLSPEED_RUN:-benchmarks/results/raw_distill_h200_cd58f1b_epochs120} --envs ${ROLLSPEED_ENVS:-256} \
         --steps ${ROLLSPEED_STEPS:-100} --out "$OUT/rollout_speed.jsonl" ;;
