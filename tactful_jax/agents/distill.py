@@ -524,9 +524,7 @@ def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, 
                 yield c0, rec
                 continue
             carry, recs = rollout.steps(params, carry, keys[c0 : c0 + size])
-            recs = jax.device_get(recs if record else recs["ended"])  # an evaluation needs no inputs here
-            if not record:
-                recs = {"ended": recs}
+            recs = jax.device_get(recs if record else {"ended": recs["ended"]})  # an evaluation needs no inputs
             for j in range(size):
                 yield c0 + j, {f: v[j] for f, v in recs.items()}
 
