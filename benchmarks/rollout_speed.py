@@ -36,7 +36,7 @@ def main() -> None:
     import jax
 
     from tactful_jax.agents import distill as ds
-    from tactful_jax.agents.rollout import chunk_steps
+    from tactful_jax.agents.rollout import chunk_sizes
     from tactful_jax.cli.deploy import heuristic_taught_rollout
 
     run = Path(args.run)
@@ -44,7 +44,7 @@ def main() -> None:
     key = jax.random.PRNGKey(args.seed)
     fields = dict(student=str(run), guard=student.guard is not None, steps=args.steps, seed=args.seed)
     for chunk in args.chunks:
-        size = chunk_steps(args.steps, chunk)
+        size = chunk_sizes(args.steps, chunk)[0]
         for call, record in (("compile", False), ("evaluation", False), ("recording", True)):
             t0 = time.perf_counter()
             ds.run_round(rollout, params, tstate, 0.0, args.steps, key, record=record, chunk=chunk)

@@ -51,7 +51,7 @@ import numpy as np
 import optax
 
 from tactful_jax import checkpoints, sim
-from tactful_jax.agents.rollout import broadcast_batch, chunk_steps, episode_results, hold_finished, summarise
+from tactful_jax.agents.rollout import broadcast_batch, chunk_sizes, chunked, episode_results, hold_finished, summarise
 from tactful_jax.config_utils import build_config
 from tactful_jax.deploy import student as np_student
 from tactful_jax.envs.bin_search import BinSearchEnv
@@ -499,36 +499,26 @@ def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, 
     [S, steps, input], labels [S, steps, 12] and mask [S, steps] (the scene still ran; inputs
     after its end are 0). With record=False (evaluation) all three are None.
 
-    The steps run `chunk` (at most; a divisor of `steps`) at a time in one compiled scan
+    The steps run `chunk` at most at a time (`chunk_sizes`) in one compiled scan
     (`Rollout.steps`), the records coming to the host once a chunk; the episodes are those of
     stepping one at a time (the same keys and step function; equal to float rounding, tested over
     12 steps: a long episode's contacts may part them). `on_step(t, carry, record)`, if
     given, is called on the host after step t (0-based) with the carry after it (see
     `make_rollout`) and that step's record; the rollout is unchanged by it (it steps one at a time)."""
-    size = 1 if on_step is not None else chunk_steps(steps, chunk)
+    chunk_sizes(steps, chunk)  # a bad chunk fails before the reset compiles
     k_init, k_run = jax.random.split(key)
-    carry = rollout.init(k_init, teacher_state, beta)
-    drive = np.asarray(carry[4])  # who drives each scene: fixed for the round
+    carry = start = rollout.init(k_init, teacher_state, beta)
+    drive = np.asarray(start[4])  # who drives each scene: fixed for the round
     episodes = recurrent(params)
-    scenes = np.arange(0, len(carry[4]), record_every) if episodes else None
+    scenes = np.arange(0, len(drive), record_every) if episodes else None
     xs, ys, ms = [], [], []
     keys = jax.random.split(k_run, steps)
 
-    def records():  # (t, record) for each step, ours to stop after any
-        nonlocal carry
-        for c0 in range(0, steps, size):
-            if size == 1:
-                carry, rec = rollout.step(params, carry, keys[c0])
-                if on_step is not None:
-                    on_step(c0, carry, rec)
-                yield c0, rec
-                continue
-            carry, recs = rollout.steps(params, carry, keys[c0 : c0 + size])
-            recs = jax.device_get(recs if record else {"ended": recs["ended"]})  # an evaluation needs no inputs
-            for j in range(size):
-                yield c0 + j, {f: v[j] for f, v in recs.items()}
-
-    for i, rec in records():
+    # an evaluation needs no inputs
+    fetch = (lambda rec: rec) if record else (lambda rec: {"ended": rec["ended"]})  # noqa: E731
+    one = lambda c, k: rollout.step(params, c, k)  # noqa: E731
+    many = lambda c, k: rollout.steps(params, c, k)  # noqa: E731
+    for i, carry, rec in chunked(one, many, start, keys, chunk, fetch, on_step):  # noqa: B007 (read after it)
         if record and episodes:
             active, x, y = (np.asarray(rec[n][scenes]) for n in ("active", "x", "label"))
             _check_samples(x[active], y[active], i, rollout.frame_size, active, drive[scenes])

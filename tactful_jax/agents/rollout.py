@@ -12,6 +12,8 @@ observations from them, so BC trains on what the policy will see.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -157,12 +159,45 @@ def hold_finished(finished: jax.Array, new, old):
     return jax.vmap(sim.where)(finished, new, old)
 
 
-def chunk_steps(steps: int, chunk: int) -> int:
-    """The largest divisor of `steps` not above `chunk` (>= 1): the steps of a run go in chunks of
-    this many, one compiled scan each and one compile in all."""
+def chunk_sizes(steps: int, chunk: int) -> list[int]:
+    """How a run's `steps` go in chunks of at most `chunk` steps, one compiled scan each: the
+    largest divisor d of `steps` up to `chunk` where d is at least half as long as a chunk could be
+    (min(steps, chunk)), so that one compile serves every chunk; otherwise (a prime count, say)
+    full chunks and a shorter last one, which compiles once more."""
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1, got {chunk}")
-    return max(d for d in range(1, min(steps, chunk) + 1) if steps % d == 0)
+    if steps < 0:
+        raise ValueError(f"steps must be >= 0, got {steps}")
+    longest = min(steps, chunk)
+    d = max((d for d in range(1, longest + 1) if steps % d == 0), default=0)
+    if 2 * d >= longest:
+        return [d] * (steps // d) if d else []
+    return [longest] * (steps // longest) + [steps % longest]
+
+
+def chunked(one: Callable, many: Callable, carry, keys: jax.Array, chunk: int, fetch: Callable,
+            each: Callable | None = None):  # fmt: skip
+    """Step a rollout over `keys` [T, 2], yielding (t, carry, record on the host) for each step t
+    (the caller may stop after any). `one(carry, key)` -> (carry, record) is a step and
+    `many(carry, keys [K, 2])` -> (carry, records [K, ...]) K of them in one compiled scan;
+    `fetch(records)` picks what the host needs of them. With `each(t, carry, record)` (the device's
+    record) called after every step, the steps go one at a time; without it, in chunks
+    (`chunk_sizes`), a chunk's records coming to the host in one transfer, each of its steps yielded
+    with the chunk's last carry (a rollout holds its finished scenes, so a stop inside a chunk
+    keeps their end)."""
+    if each is not None:
+        for t in range(len(keys)):
+            carry, rec = one(carry, keys[t])
+            each(t, carry, rec)
+            yield t, carry, jax.device_get(fetch(rec))
+        return
+    t0 = 0
+    for size in chunk_sizes(len(keys), chunk):
+        carry, recs = many(carry, keys[t0 : t0 + size])
+        recs = jax.device_get(fetch(recs))
+        for j in range(size):
+            yield t0 + j, carry, {n: v[j] for n, v in recs.items()}
+        t0 += size
 
 
 def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.Array, record: bool = False,
@@ -172,11 +207,11 @@ def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.
     `on_step(t, state, policy_state, action, done)`, when given, is called on the host after each step t
     (from 0) with the batch's env state and policy state after it, the actions taken and which episodes
     have ended [B] (NumPy): a diagnostic reads what it wants there; it steps one at a time. Without it
-    the steps run `chunk` (at most, a divisor of `steps`) at a time in one compiled scan whose records
+    the steps run `chunk` at most at a time (`chunk_sizes`) in one compiled scan whose records
     come to the host at once: the same episodes as stepping one at a time, to float rounding
     (tested), without a host round trip a step."""
     sim.check_batch(getattr(env, "scene", None), num_envs)
-    size = 1 if on_step is not None else chunk_steps(steps, chunk)
+    chunk_sizes(steps, chunk)  # a bad chunk fails before the reset compiles
     k_reset, k_run = jax.random.split(key)
     reset = jax.jit(jax.vmap(env.reset))
     state = reset(jax.random.split(k_reset, num_envs))
@@ -211,28 +246,17 @@ def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.
     def many(carry, keys):
         return jax.lax.scan(one, carry, keys)
 
-    carry = (state, pstate, jnp.zeros(num_envs, bool), state.metrics)
+    carry = start = (state, pstate, jnp.zeros(num_envs, bool), state.metrics)
     records, curve = [], []
     active = np.ones(num_envs, bool)  # on the host: done and Chamfer come each step (or chunk)
     keys = jax.random.split(k_run, steps)
 
-    def host_records():  # (t, record on the host) for each step, ours to stop after any
-        nonlocal carry
-        light = ("done", "chamfer_m") if not record else None
-        for c0 in range(0, steps, size):
-            if size == 1:
-                carry, rec = one(carry, keys[c0])
-                host = jax.device_get(rec if record else {n: rec[n] for n in light})
-                if on_step is not None:
-                    on_step(c0, carry[0], carry[1], rec["action"], host["done"])
-                yield host
-                continue
-            carry, recs = many(carry, keys[c0 : c0 + size])
-            recs = jax.device_get(recs if record else {n: recs[n] for n in light})
-            for j in range(size):
-                yield {n: v[j] for n, v in recs.items()}
-
-    for rec in host_records():
+    light = ("done", "chamfer_m")
+    fetch = (lambda rec: rec) if record else (lambda rec: {n: rec[n] for n in light})  # noqa: E731
+    each = None if on_step is None else (
+        lambda t, c, rec: on_step(t, c[0], c[1], rec["action"], np.asarray(rec["done"])))  # fmt: skip
+    for _, carry, rec in chunked(one, many, start, keys, chunk, fetch, each):  # noqa: B007 (read after it)
+        rec = dict(rec)
         done, c = rec.pop("done"), rec.pop("chamfer_m")
         curve.append(np.where(active & (c >= 0), c.astype(np.float64), np.nan))
         active = ~done

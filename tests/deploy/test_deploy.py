@@ -564,9 +564,7 @@ def test_evaluation_equals_the_recording_rollout_and_a_finished_run_needs_no_sam
 def test_a_round_stops_at_the_step_its_last_episode_ends_inside_a_chunk(env, student):
     """Every scene ending after step 5 (forced on the host, the compiled programs unchanged): a
     chunked round keeps the samples of steps 0-5 as stepping one at a time does, not its chunk's
-    rest. Chunks are divisors of the round's steps (one compile a round)."""
-    assert [ds.chunk_steps(n, 50) for n in (2000, 12, 37, 1, 60)] == [50, 12, 37, 1, 30]
-    assert ds.chunk_steps(12, 5) == 4 and ds.chunk_steps(7, 5) == 1
+    rest."""
     with pytest.raises(ValueError, match="chunk must be >= 1"):
         ds.run_round(None, None, None, 1.0, 12, jax.random.PRNGKey(0), chunk=0)
     hcfg = heuristic.make_heuristic(env)
