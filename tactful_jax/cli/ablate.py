@@ -28,6 +28,7 @@ import csv
 import dataclasses
 import json
 import sys
+import time
 from pathlib import Path
 
 TABLES = ("main", "rewards", "completion")
@@ -63,7 +64,8 @@ def variants(table: str) -> list[Variant]:
 
 
 def _namespace(args, **kw) -> argparse.Namespace:
-    base = {"config": args.config, "set": "", "devices": args.devices, "distributed": False, "cache_dir": None}
+    base = {"config": args.config, "set": "", "devices": args.devices, "distributed": False, "cache_dir": None,
+            "time_limit": None}  # fmt: skip
     return argparse.Namespace(**{**base, **kw})
 
 
@@ -87,8 +89,14 @@ def _has_checkpoint(run: Path) -> bool:
     return checkpoints.latest_step(run) is not None
 
 
-def _prepare(args, out: Path, needed: list[Variant]) -> dict[str, str]:
-    """Demos, BC and the trainings the variants need; returns variant name -> what `eval` loads."""
+class Stopped(Exception):
+    """A variant's training stopped before its last update (`--time-limit`, SIGTERM, Ctrl-C), its
+    checkpoint kept: the same `tactful ablate` again goes on."""
+
+
+def _prepare(args, out: Path, needed: list[Variant], deadline: float | None = None) -> dict[str, str]:
+    """Demos, BC and the trainings the variants need; returns variant name -> what `eval` loads.
+    `deadline` (time.monotonic()): a training still running then stops, its checkpoint saved (`Stopped`)."""
     from tactful_jax.cli import learn
 
     exp = learn._experiment(args)
@@ -113,8 +121,16 @@ def _prepare(args, out: Path, needed: list[Variant]) -> dict[str, str]:
             if done is not True:
                 _stage("train" + (" (resumed)" if done is False else ""), run)
                 resume = done is False
+                left = None if deadline is None else max(deadline - time.monotonic(), 0.0)
+                if left == 0.0:
+                    raise Stopped(f"the time limit was reached before the training of {v.name} ({run}): "
+                                  "the same `tactful ablate` again goes on")  # fmt: skip
                 learn.cmd_train(_namespace(args, set="" if resume else _set(args, v.overrides), out=str(run),
-                                           bc=str(out / "bc" / "bc") if v.from_bc else "", resume=resume))  # fmt: skip
+                                           bc=str(out / "bc" / "bc") if v.from_bc else "", resume=resume,
+                                           time_limit=left))  # fmt: skip
+                if _trained(run, exp.ppo.total_updates) is not True:
+                    raise Stopped(f"the training of {v.name} ({run}) stopped before update {exp.ppo.total_updates}, "
+                                  "its checkpoint kept: the same `tactful ablate` again goes on")  # fmt: skip
             where[v.name] = str(run)
     return where
 
@@ -224,6 +240,10 @@ def run_ablation(args) -> dict:
         raise ValueError(f"--tables: unknown {unknown or tables}; known {list(TABLES)}")
     if args.envs < 0 or args.steps < 0:
         raise ValueError("--envs and --steps must be >= 0 (0: the config's)")
+    limit = getattr(args, "time_limit", None)
+    if limit is not None and not limit >= 0:
+        raise ValueError(f"--time-limit must be >= 0 seconds, got {limit}")
+    deadline = None if limit is None else time.monotonic() + limit
     out = Path(args.out)
     evals_dir = eval_dir(out, args.objects)  # checks the names before anything is trained
     tables_dir = evals_dir if args.objects else out
@@ -231,7 +251,7 @@ def run_ablation(args) -> dict:
     out.mkdir(parents=True, exist_ok=True)
     per_table = {t: variants(t) for t in tables}
     needed = list({v.name: v for vs in per_table.values() for v in vs}.values())
-    where = _prepare(args, out, needed)
+    where = _prepare(args, out, needed, deadline)
     evals = {v.name: _evaluate(args, evals_dir, v, where[v.name]) for v in needed}
     written = {}
     for t, vs in per_table.items():
@@ -249,7 +269,14 @@ def run_ablation(args) -> dict:
 
 
 def cmd_ablate(args) -> int:
-    print(json.dumps(run_ablation(args), indent=2))
+    from tactful_jax.cli.learn import STOPPED
+
+    try:
+        written = run_ablation(args)
+    except Stopped as e:
+        print(f"[ablate] {e}", file=sys.stderr)
+        return STOPPED
+    print(json.dumps(written, indent=2))
     return 0
 
 
@@ -267,5 +294,8 @@ def add_parsers(sub, cache_arg) -> None:
                    help="evaluate the variants (trained in the config's bin) in a bin of these objects, e.g. the "
                         "held-out sphere bottle torus; evaluations and tables go into evals_<names>/")  # fmt: skip
     a.add_argument("--devices", type=int, default=0, help="shard the scenes over this many devices (0: all)")
+    a.add_argument("--time-limit", type=float, default=None, metavar="S",
+                   help="stop the training running S seconds after the start, its checkpoint saved (exit status "
+                        "3); the same command again goes on (a GPU call's limit)")  # fmt: skip
     cache_arg(a)
     a.set_defaults(fn=cmd_ablate)

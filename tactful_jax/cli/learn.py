@@ -156,6 +156,7 @@ def cmd_train(args) -> int:
     from tactful_jax.config_utils import build_config
     from tactful_jax.envs.bin_search import OBS_SIZE
 
+    stop = _Stop(getattr(args, "time_limit", None))  # the limit counts from here, compiles included
     out = Path(args.out)
     if args.resume:
         from tactful_jax.agents.experiment import ExperimentConfig
@@ -186,7 +187,7 @@ def cmd_train(args) -> int:
         print(f"resumed {out} at update {step}", file=sys.stderr)
     writer = _tensorboard(out)
     t0, start = time.perf_counter(), int(state.update)
-    with (out / "metrics.jsonl").open("a") as log:
+    with stop, (out / "metrics.jsonl").open("a") as log:
         while int(state.update) < exp.ppo.total_updates:
             state, metrics = ppo.update(state)
             u = int(state.update)
@@ -202,8 +203,13 @@ def cmd_train(args) -> int:
                     writer.add_scalar(k, v, u)
             msg = f"[{u}/{exp.ppo.total_updates}] reward/step {rec['reward_per_step']:.4f} kl {rec['approx_kl']:.4f}"
             print(f"\r{msg} {rec['env_steps_per_s']:.0f} env steps/s", end="", file=sys.stderr)
-            if u % exp.checkpoint_every == 0 or u == exp.ppo.total_updates:
+            stopping = stop.reason()
+            if u % exp.checkpoint_every == 0 or u == exp.ppo.total_updates or stopping:
                 checkpoints.save(out, u, state, exp)
+            if stopping:
+                print(f"\nstopped after update {u} of {exp.ppo.total_updates} ({stopping}), checkpoint saved: "
+                      f"`tactful train --out {out} --resume` goes on", file=sys.stderr)  # fmt: skip
+                break
     if writer is not None:
         writer.close()
     print(file=sys.stderr)
@@ -211,8 +217,56 @@ def cmd_train(args) -> int:
 
     curves = plots.training_curves(plots.read_jsonl(out / "metrics.jsonl"), out / "training_curves.png")
     print(json.dumps({"run": str(out), "updates": int(state.update), "env_steps": float(state.env_steps),
-                      "curves": str(curves)}))  # fmt: skip
-    return 0
+                      "curves": str(curves), "stopped": stop.reason()}))  # fmt: skip
+    return STOPPED if int(state.update) < exp.ppo.total_updates else 0
+
+
+STOPPED = 3
+"""`tactful train`'s exit status when it stopped before its last update (`--time-limit`, SIGTERM,
+Ctrl-C), its checkpoint saved: `--resume` goes on."""
+
+
+class _Stop:
+    """When a training should stop early, its checkpoint saved: after `time_limit` seconds (None: no
+    limit; an update that has begun finishes), or at SIGTERM (`timeout`, a cluster's preemption) or
+    SIGINT (Ctrl-C) while it is held (a `with` block; main thread only: elsewhere signals are left
+    as they were). `reason()`: why, or None."""
+
+    def __init__(self, time_limit: float | None):
+        if time_limit is not None and not time_limit >= 0:
+            raise ValueError(f"--time-limit must be >= 0 seconds, got {time_limit}")
+        self.time_limit, self.t0, self.signal, self._old = time_limit, time.monotonic(), None, {}
+
+    def __enter__(self):
+        import signal
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                self._old[sig] = signal.signal(sig, self._on_signal)
+        return self
+
+    def __exit__(self, *exc):
+        import signal
+
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        self._old = {}
+        return False
+
+    def _on_signal(self, signum, frame):
+        import signal
+
+        if self.signal is not None:  # a second one: stop now, as without this handler
+            raise KeyboardInterrupt
+        self.signal = signal.Signals(signum).name
+
+    def reason(self) -> str | None:
+        if self.signal is not None:
+            return self.signal
+        if self.time_limit is not None and time.monotonic() - self.t0 >= self.time_limit:
+            return f"time limit {self.time_limit:g} s"
+        return None
 
 
 def _tensorboard(out: Path):
@@ -346,6 +400,9 @@ def add_parsers(sub, cache_arg) -> None:
     common(t)
     t.add_argument("--bc", default="", help="BC folder (…/bc) whose actor and normaliser initialise PPO")
     t.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
+    t.add_argument("--time-limit", type=float, default=None, metavar="S",
+                   help="stop after the update that passes S seconds from the start, saving a checkpoint "
+                        f"(SIGTERM and Ctrl-C do the same; exit status {STOPPED}); --resume goes on")  # fmt: skip
     t.set_defaults(fn=cmd_train)
     e = sub.add_parser("eval", help="per-object success, Chamfer mean/std, Init Δ for a run or the heuristic")
     common(e)

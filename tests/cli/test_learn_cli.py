@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from tactful_jax import checkpoints
 from tactful_jax.cli.main import main as _main
 from tactful_jax.sim.objects import PAPER_OBJECTS
 
@@ -40,8 +41,14 @@ def test_demos_bc_ppo_resume_eval(tmp_path, capsys):
     bc = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     assert math.isfinite(bc["train_loss"]) and math.isfinite(bc["val_loss"])
     run = f"{out}/ppo"
-    assert main(["train", "--set", SMALL, "--out", run, "--bc", f"{out}/bc"]) == 0
-    capsys.readouterr()
+    # A time limit stops the training after the update that passes it, its checkpoint saved (update 1,
+    # though checkpoints come every 5 updates here), exit status 3; --resume goes on (below).
+    small_every_5 = json.dumps(dict(json.loads(SMALL), checkpoint_every=5))
+    assert main(["train", "--set", small_every_5, "--out", run, "--bc", f"{out}/bc", "--time-limit", "0"]) == 3
+    got = capsys.readouterr()
+    assert "stopped after update 1 of 2 (time limit 0 s), checkpoint saved" in got.err
+    assert json.loads(got.out.strip().splitlines()[-1])["updates"] == 1
+    assert [json.loads(x)["update"] for x in open(f"{run}/metrics.jsonl")] == [1]
     # A second fresh start into the same folder would lose the run: refused.
     assert main(["train", "--set", SMALL, "--out", run]) == 2
     assert "already holds checkpoints" in capsys.readouterr().err
@@ -49,6 +56,7 @@ def test_demos_bc_ppo_resume_eval(tmp_path, capsys):
     capsys.readouterr()
     lines = [json.loads(x) for x in open(f"{run}/metrics.jsonl")]
     assert [r["update"] for r in lines] == [1, 2, 3]
+    assert checkpoints.latest_step(run) == 3
     assert all(math.isfinite(r["policy_loss"]) and math.isfinite(r["reward_per_step"]) for r in lines)
     assert _image_size(f"{run}/training_curves.png")[0] > 300
     for who, method in ((run, "ours"), (f"{out}/bc", "bc"), ("heuristic", "heuristic")):
