@@ -72,6 +72,16 @@ for what in "$@"; do
         --steps 2000 ${HEURISTIC_OBJECTS:+--objects $HEURISTIC_OBJECTS} ${HEURISTIC_SET:+--set "$HEURISTIC_SET"} \
         --eval-out "$E" --out "$OUT/task_quality.jsonl"
         cp "$E"/eval_heuristic*.json "$E"/episodes_heuristic*.jsonl "$E"/chamfer_heuristic*.png "$OUT/" ;;
+    # Ours end to end (benchmarks/learn_pipeline.sh: configs/experiment_paper.json with LEARN_SET; demos,
+    # BC, PPO from the BC actor, Table I's rows) in /tmp/learn_run over calls on one warm machine, LEARN_S
+    # a call: PPO stops at the call's end, its checkpoint saved (train --max-minutes), and the next call
+    # resumes it. The PPO state (11 M parameters and Adam's two moments, ~126 MiB) cannot travel to a
+    # fresh machine (64 MiB a call): a run lives on one warm machine. Back: $OUT/learn_run.tar (configs,
+    # logs, Table I's rows and plots; no demos, no checkpoints) and $OUT/task_quality.jsonl once evaluated.
+    learn) R=/tmp/learn_run; JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache bash benchmarks/learn_pipeline.sh $R ${LEARN_S:-560}
+        echo "learn: exit $?"; [ ! -f $R/task_quality.jsonl ] || cp $R/task_quality.jsonl "$OUT/"
+        (cd $R && tar -cf "$OUT/learn_run.tar" $(ls -d experiment.json demos.json bc_metrics.jsonl ppo/experiment.json \
+          ppo/metrics.jsonl ppo/training_curves.png eval_* 2>/dev/null)) ;;
     # a distill student's rollout (256 scenes, ROLLSPEED_STEPS steps, unguarded) one step a host round
     # trip against 50 a compiled scan (benchmarks/rollout_speed.py): two compiles, three runs of the steps each
     rollspeed) timeout ${ROLLSPEED_S:-240} python3 benchmarks/rollout_speed.py \

@@ -65,7 +65,7 @@ def variants(table: str) -> list[Variant]:
 
 def _namespace(args, **kw) -> argparse.Namespace:
     base = {"config": args.config, "set": "", "devices": args.devices, "distributed": False, "cache_dir": None,
-            "time_limit": None}  # fmt: skip
+            "max_minutes": 0.0}  # fmt: skip
     return argparse.Namespace(**{**base, **kw})
 
 
@@ -90,7 +90,7 @@ def _has_checkpoint(run: Path) -> bool:
 
 
 class Stopped(Exception):
-    """A variant's training stopped before its last update (`--time-limit`, SIGTERM, Ctrl-C), its
+    """A variant's training stopped before its last update (`--max-minutes`, SIGTERM, Ctrl-C), its
     checkpoint kept: the same `tactful ablate` again goes on."""
 
 
@@ -121,13 +121,13 @@ def _prepare(args, out: Path, needed: list[Variant], deadline: float | None = No
             if done is not True:
                 _stage("train" + (" (resumed)" if done is False else ""), run)
                 resume = done is False
-                left = None if deadline is None else max(deadline - time.monotonic(), 0.0)
-                if left == 0.0:
+                left = 0.0 if deadline is None else max(deadline - time.monotonic(), 0.0) / 60
+                if deadline is not None and left == 0.0:
                     raise Stopped(f"the time limit was reached before the training of {v.name} ({run}): "
                                   "the same `tactful ablate` again goes on")  # fmt: skip
                 learn.cmd_train(_namespace(args, set="" if resume else _set(args, v.overrides), out=str(run),
                                            bc=str(out / "bc" / "bc") if v.from_bc else "", resume=resume,
-                                           time_limit=left))  # fmt: skip
+                                           max_minutes=left))  # fmt: skip
                 if _trained(run, exp.ppo.total_updates) is not True:
                     raise Stopped(f"the training of {v.name} ({run}) stopped before update {exp.ppo.total_updates}, "
                                   "its checkpoint kept: the same `tactful ablate` again goes on")  # fmt: skip
@@ -240,10 +240,10 @@ def run_ablation(args) -> dict:
         raise ValueError(f"--tables: unknown {unknown or tables}; known {list(TABLES)}")
     if args.envs < 0 or args.steps < 0:
         raise ValueError("--envs and --steps must be >= 0 (0: the config's)")
-    limit = getattr(args, "time_limit", None)
+    limit = getattr(args, "max_minutes", 0.0)
     if limit is not None and not limit >= 0:
-        raise ValueError(f"--time-limit must be >= 0 seconds, got {limit}")
-    deadline = None if limit is None else time.monotonic() + limit
+        raise ValueError(f"--max-minutes must be >= 0 (0: no limit), got {limit}")
+    deadline = time.monotonic() + 60 * limit if limit else None
     out = Path(args.out)
     evals_dir = eval_dir(out, args.objects)  # checks the names before anything is trained
     tables_dir = evals_dir if args.objects else out
@@ -294,8 +294,8 @@ def add_parsers(sub, cache_arg) -> None:
                    help="evaluate the variants (trained in the config's bin) in a bin of these objects, e.g. the "
                         "held-out sphere bottle torus; evaluations and tables go into evals_<names>/")  # fmt: skip
     a.add_argument("--devices", type=int, default=0, help="shard the scenes over this many devices (0: all)")
-    a.add_argument("--time-limit", type=float, default=None, metavar="S",
-                   help="stop the training running S seconds after the start, its checkpoint saved (exit status "
-                        "3); the same command again goes on (a GPU call's limit)")  # fmt: skip
+    a.add_argument("--max-minutes", type=float, default=0.0,
+                   help="stop the training running this long after the start, its checkpoint saved (exit status "
+                        "3); 0 = no limit; the same command again goes on (a GPU call's limit)")  # fmt: skip
     cache_arg(a)
     a.set_defaults(fn=cmd_ablate)

@@ -156,7 +156,7 @@ def cmd_train(args) -> int:
     from tactful_jax.config_utils import build_config
     from tactful_jax.envs.bin_search import OBS_SIZE
 
-    stop = _Stop(getattr(args, "time_limit", None))  # the limit counts from here, compiles included
+    stop = _Stop(getattr(args, "max_minutes", 0.0))  # the limit counts from here, compiles included
     out = Path(args.out)
     if args.resume:
         from tactful_jax.agents.experiment import ExperimentConfig
@@ -222,20 +222,20 @@ def cmd_train(args) -> int:
 
 
 STOPPED = 3
-"""`tactful train`'s exit status when it stopped before its last update (`--time-limit`, SIGTERM,
+"""`tactful train`'s exit status when it stopped before its last update (`--max-minutes`, SIGTERM,
 Ctrl-C), its checkpoint saved: `--resume` goes on."""
 
 
 class _Stop:
-    """When a training should stop early, its checkpoint saved: after `time_limit` seconds (None: no
+    """When a training should stop early, its checkpoint saved: after `max_minutes` (0 or None: no
     limit; an update that has begun finishes), or at SIGTERM (`timeout`, a cluster's preemption) or
     SIGINT (Ctrl-C) while it is held (a `with` block; main thread only: elsewhere signals are left
     as they were). `reason()`: why, or None."""
 
-    def __init__(self, time_limit: float | None):
-        if time_limit is not None and not time_limit >= 0:
-            raise ValueError(f"--time-limit must be >= 0 seconds, got {time_limit}")
-        self.time_limit, self.t0, self.signal, self._old = time_limit, time.monotonic(), None, {}
+    def __init__(self, max_minutes: float | None):
+        if max_minutes is not None and not max_minutes >= 0:
+            raise ValueError(f"--max-minutes must be >= 0 (0: no limit), got {max_minutes}")
+        self.max_minutes, self.t0, self.signal, self._old = max_minutes or None, time.monotonic(), None, {}
 
     def __enter__(self):
         import signal
@@ -264,8 +264,8 @@ class _Stop:
     def reason(self) -> str | None:
         if self.signal is not None:
             return self.signal
-        if self.time_limit is not None and time.monotonic() - self.t0 >= self.time_limit:
-            return f"time limit {self.time_limit:g} s"
+        if self.max_minutes is not None and time.monotonic() - self.t0 >= 60 * self.max_minutes:
+            return f"--max-minutes {self.max_minutes:g}"
         return None
 
 
@@ -400,9 +400,10 @@ def add_parsers(sub, cache_arg) -> None:
     common(t)
     t.add_argument("--bc", default="", help="BC folder (…/bc) whose actor and normaliser initialise PPO")
     t.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
-    t.add_argument("--time-limit", type=float, default=None, metavar="S",
-                   help="stop after the update that passes S seconds from the start, saving a checkpoint "
-                        f"(SIGTERM and Ctrl-C do the same; exit status {STOPPED}); --resume goes on")  # fmt: skip
+    t.add_argument("--max-minutes", type=float, default=0.0,
+                   help="stop after the update that passes this long from the start, saving a checkpoint; 0 = "
+                        f"no limit (SIGTERM and Ctrl-C stop it the same way; exit status {STOPPED}); --resume goes "
+                        "on")  # fmt: skip
     t.set_defaults(fn=cmd_train)
     e = sub.add_parser("eval", help="per-object success, Chamfer mean/std, Init Δ for a run or the heuristic")
     common(e)

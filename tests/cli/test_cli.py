@@ -21,8 +21,8 @@ def test_help_lists_the_commands(capsys):
         (["rollout", "--config", "nope"], "named configs"),
         (["rollout", "--set", '{"target": "sphere"}'], "not in the scene"),
         (["eval", "--run", "heuristic", "--objects", "torus", "sphere", "torus"], "names ['torus'] more than once"),
-        (["train", "--time-limit", "-1"], "--time-limit must be >= 0 seconds"),
-        (["ablate", "--time-limit", "-5"], "--time-limit must be >= 0 seconds"),
+        (["train", "--max-minutes", "-1"], "--max-minutes must be >= 0"),
+        (["ablate", "--max-minutes", "-5"], "--max-minutes must be >= 0"),
     ],
 )
 def test_bad_input_is_a_clear_error_not_a_trace(argv, message, capsys):

@@ -44,9 +44,9 @@ def test_demos_bc_ppo_resume_eval(tmp_path, capsys):
     # A time limit stops the training after the update that passes it, its checkpoint saved (update 1,
     # though checkpoints come every 5 updates here), exit status 3; --resume goes on (below).
     small_every_5 = json.dumps(dict(json.loads(SMALL), checkpoint_every=5))
-    assert main(["train", "--set", small_every_5, "--out", run, "--bc", f"{out}/bc", "--time-limit", "0"]) == 3
+    assert main(["train", "--set", small_every_5, "--out", run, "--bc", f"{out}/bc", "--max-minutes", "1e-9"]) == 3
     got = capsys.readouterr()
-    assert "stopped after update 1 of 2 (time limit 0 s), checkpoint saved" in got.err
+    assert "stopped after update 1 of 2 (--max-minutes 1e-09), checkpoint saved" in got.err
     assert json.loads(got.out.strip().splitlines()[-1])["updates"] == 1
     assert [json.loads(x)["update"] for x in open(f"{run}/metrics.jsonl")] == [1]
     # A second fresh start into the same folder would lose the run: refused.

@@ -13,19 +13,20 @@ from tactful_jax.cli import ablate, learn
 
 
 def test_a_stop_comes_from_its_time_limit_or_a_signal_and_gives_the_signal_back():
-    with learn._Stop(None) as stop:
-        assert stop.reason() is None
-    with learn._Stop(0.0) as stop:
-        assert stop.reason() == "time limit 0 s"
+    for none in (None, 0.0):
+        with learn._Stop(none) as stop:
+            assert stop.reason() is None
+    with learn._Stop(1e-9) as stop:
+        assert stop.reason() == "--max-minutes 1e-09"
     before = signal.getsignal(signal.SIGTERM)
-    with learn._Stop(3600.0) as stop:
+    with learn._Stop(60.0) as stop:
         assert signal.getsignal(signal.SIGTERM) != before
         os.kill(os.getpid(), signal.SIGTERM)
         assert stop.reason() == "SIGTERM"  # the update under way finishes; the loop stops after it
         with pytest.raises(KeyboardInterrupt):  # a second signal stops at once
             os.kill(os.getpid(), signal.SIGINT)
     assert signal.getsignal(signal.SIGTERM) == before
-    with pytest.raises(ValueError, match="--time-limit must be >= 0 seconds, got -1"):
+    with pytest.raises(ValueError, match=r"--max-minutes must be >= 0 \(0: no limit\), got -1"):
         learn._Stop(-1.0)
 
 
@@ -45,12 +46,12 @@ def test_an_ablation_stops_where_its_training_stopped_and_not_after_its_time_lim
     rl = [v for v in ablate.variants("main") if v.name == "rl_no_bc"]
     with pytest.raises(ablate.Stopped, match=r"training of rl_no_bc .* stopped before update 4"):
         ablate._prepare(_args(tmp_path), tmp_path, rl, deadline=1e18)
-    assert len(calls) == 1 and 0 < calls[0].time_limit < 1e18 and not calls[0].resume
+    assert len(calls) == 1 and 0 < calls[0].max_minutes < 1e18 and not calls[0].resume
     with pytest.raises(ablate.Stopped, match="time limit was reached before the training of rl_no_bc"):
         ablate._prepare(_args(tmp_path), tmp_path, rl, deadline=0.0)
     assert len(calls) == 1  # nothing started after the deadline
     monkeypatch.setattr(learn, "cmd_train", lambda args: fake_train(args, reach=4))
     where = ablate._prepare(_args(tmp_path), tmp_path, rl)
     assert where == {"rl_no_bc": str(tmp_path / "rl_no_bc")}
-    assert calls[-1].resume and calls[-1].time_limit is None  # the stopped run went on from its checkpoint
+    assert calls[-1].resume and calls[-1].max_minutes == 0.0  # no limit; the stopped run went on from its checkpoint
     assert ablate._prepare(_args(tmp_path), tmp_path, rl) == where and len(calls) == 2  # done: not trained again

@@ -1,0 +1,53 @@
+#!/usr/bin/env bash
+# Ours (the paper's pipeline: heuristic demonstrations -> BC -> PPO from the BC actor -> evaluation)
+# in a run folder over as many calls as it takes, each within SECONDS: a call does what is left
+# (collect-demos and pretrain-bc once, then PPO until the call's time is nearly up: `train
+# --max-minutes`, its checkpoint saved, exit status 3; the next call resumes it), and the evaluation
+# once the training is done (Table I's rows: benchmarks/task_quality.py into RUN_DIR/task_quality.jsonl,
+# tables and plots into RUN_DIR/eval_ours/). Exit status 0: all done; 3: call again; else a failure.
+#
+#   bash benchmarks/learn_pipeline.sh RUN_DIR SECONDS
+#
+# LEARN_CONFIG (experiment_paper), LEARN_SET (JSON overrides of the first call; a resumed training
+# keeps its own), LEARN_EVAL_ENVS (0: the config's eval_envs), LEARN_EVAL_BC (set: evaluate the BC
+# actor alone too, method bc), LEARN_CACHE (the JAX compilation
+# cache, /tmp/jax_cache), PY (python3). gpu_run.sh learn calls it on the device.
+set -uo pipefail
+[ $# -eq 2 ] || { echo "usage: $0 RUN_DIR SECONDS" >&2; exit 2; }
+R=$1; L=$2; t0=$SECONDS; PY=${PY:-python3}
+MARGIN=60  # seconds kept for the update under way and its checkpoint when the limit comes
+left() { echo $((L - (SECONDS - t0))); }
+minutes() { awk -v s="$1" 'BEGIN { printf "%.4f", s / 60 }'; }
+TJ=("$PY" -m tactful_jax.cli.main); K=(--cache-dir "${LEARN_CACHE:-/tmp/jax_cache}")
+C=(--config "${LEARN_CONFIG:-experiment_paper}" --set "${LEARN_SET:-}")
+mkdir -p "$R"
+if [ ! -f "$R/bc_metrics.jsonl" ]; then
+  if [ ! -f "$R/demos.json" ]; then
+    echo "[learn] collect-demos ($(left) s left)"; timeout "$(left)" "${TJ[@]}" collect-demos "${C[@]}" --out "$R" "${K[@]}" || exit 1
+  fi
+  echo "[learn] pretrain-bc ($(left) s left)"
+  timeout "$(left)" "${TJ[@]}" pretrain-bc "${C[@]}" --out "$R" --demos "$R/demos.npz" "${K[@]}" || exit 1
+fi
+if [ ! -f "$R/ppo/done" ]; then
+  limit=$(($(left) - MARGIN))
+  [ "$limit" -gt 0 ] || { echo "[learn] no time left for PPO this call: call again"; exit 3; }
+  if [ -f "$R/ppo/experiment.json" ]; then
+    echo "[learn] train --resume (time limit $limit s)"
+    timeout "$(left)" "${TJ[@]}" train --out "$R/ppo" --resume --max-minutes "$(minutes $limit)" "${K[@]}"
+  else
+    echo "[learn] train from the BC actor (time limit $limit s)"
+    timeout "$(left)" "${TJ[@]}" train "${C[@]}" --out "$R/ppo" --bc "$R/bc" --max-minutes "$(minutes $limit)" "${K[@]}"
+  fi
+  rc=$?
+  [ $rc -eq 3 ] && { echo "[learn] PPO stopped at its time limit, checkpoint saved: call again"; exit 3; }
+  [ $rc -eq 0 ] || exit 1
+  touch "$R/ppo/done"
+fi
+for m in ours ${LEARN_EVAL_BC:+bc}; do  # Table I's rows (benchmarks/task_quality.py) into $R/task_quality.jsonl
+  run=$R/ppo; [ $m = bc ] && run=$R/bc
+  [ -f "$R/eval_$m/eval_$m.json" ] && continue
+  echo "[learn] eval $m ($(left) s left)"
+  timeout "$(left)" "$PY" benchmarks/task_quality.py --run "$run" --method $m --config "${LEARN_CONFIG:-experiment_paper}" \
+    --envs "${LEARN_EVAL_ENVS:-0}" --eval-out "$R/eval_$m" --out "$R/task_quality.jsonl" || exit 1
+done
+echo "[learn] done: $R/task_quality.jsonl"
