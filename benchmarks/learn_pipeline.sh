@@ -38,8 +38,8 @@ if [ ! -f "$R/ppo/done" ]; then
     echo "[learn] train from the BC actor (time limit $limit s)"
     timeout "$(left)" "${TJ[@]}" train "${C[@]}" --out "$R/ppo" --bc "$R/bc" --max-minutes "$(minutes $limit)" "${K[@]}"
   fi
-  rc=$?
-  [ $rc -eq 3 ] && { echo "[learn] PPO stopped at its time limit, checkpoint saved: call again"; exit 3; }
+  rc=$?  # 124: the call's time ran out (SIGTERM: the update under way finished and was saved, then it ended)
+  [ $rc -eq 3 ] || [ $rc -eq 124 ] && { echo "[learn] PPO stopped (exit $rc), checkpoint saved: call again"; exit 3; }
   [ $rc -eq 0 ] || exit 1
   touch "$R/ppo/done"
 fi
