@@ -186,7 +186,7 @@ def cmd_train(args) -> int:
         step, state = checkpoints.restore_latest(out, state)
         print(f"resumed {out} at update {step}", file=sys.stderr)
     writer = _tensorboard(out)
-    t0, start = time.perf_counter(), int(state.update)
+    t0, start, stopped = time.perf_counter(), int(state.update), None
     with stop, (out / "metrics.jsonl").open("a") as log:
         while int(state.update) < exp.ppo.total_updates:
             state, metrics = ppo.update(state)
@@ -203,11 +203,11 @@ def cmd_train(args) -> int:
                     writer.add_scalar(k, v, u)
             msg = f"[{u}/{exp.ppo.total_updates}] reward/step {rec['reward_per_step']:.4f} kl {rec['approx_kl']:.4f}"
             print(f"\r{msg} {rec['env_steps_per_s']:.0f} env steps/s", end="", file=sys.stderr)
-            stopping = stop.reason()
-            if u % exp.checkpoint_every == 0 or u == exp.ppo.total_updates or stopping:
+            stopped = stop.reason() if u < exp.ppo.total_updates else None
+            if u % exp.checkpoint_every == 0 or u == exp.ppo.total_updates or stopped:
                 checkpoints.save(out, u, state, exp)
-            if stopping:
-                print(f"\nstopped after update {u} of {exp.ppo.total_updates} ({stopping}), checkpoint saved: "
+            if stopped:
+                print(f"\nstopped after update {u} of {exp.ppo.total_updates} ({stopped}), checkpoint saved: "
                       f"`tactful train --out {out} --resume` goes on", file=sys.stderr)  # fmt: skip
                 break
     if writer is not None:
@@ -217,8 +217,8 @@ def cmd_train(args) -> int:
 
     curves = plots.training_curves(plots.read_jsonl(out / "metrics.jsonl"), out / "training_curves.png")
     print(json.dumps({"run": str(out), "updates": int(state.update), "env_steps": float(state.env_steps),
-                      "curves": str(curves), "stopped": stop.reason()}))  # fmt: skip
-    return STOPPED if int(state.update) < exp.ppo.total_updates else 0
+                      "curves": str(curves), "stopped": stopped}))  # fmt: skip
+    return STOPPED if stopped else 0
 
 
 STOPPED = 3
