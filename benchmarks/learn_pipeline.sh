@@ -10,22 +10,23 @@
 #
 # LEARN_CONFIG (experiment_paper), LEARN_SET (JSON overrides of the first call; a resumed training
 # keeps its own), LEARN_EVAL_ENVS (0: the config's eval_envs), LEARN_EVAL_BC (set: evaluate the BC
-# actor alone too, method bc), LEARN_CACHE (the JAX compilation
-# cache, /tmp/jax_cache), PY (python3). gpu_run.sh learn calls it on the device.
+# actor alone too, method bc), LEARN_CACHE (the JAX compilation cache, /tmp/jax_cache), PY (python3).
+# gpu_run.sh learn calls it on the device.
 set -uo pipefail
 [ $# -eq 2 ] || { echo "usage: $0 RUN_DIR SECONDS" >&2; exit 2; }
 R=$1; L=$2; t0=$SECONDS; PY=${PY:-python3}
 MARGIN=60  # seconds kept for the update under way and its checkpoint when the limit comes
 left() { echo $((L - (SECONDS - t0))); }
 minutes() { awk -v s="$1" 'BEGIN { printf "%.4f", s / 60 }'; }
+need() { [ "$(left)" -gt 0 ] || { echo "[learn] out of time before $1: call again"; exit 3; }; }  # timeout 0 = none
 TJ=("$PY" -m tactful_jax.cli.main); K=(--cache-dir "${LEARN_CACHE:-/tmp/jax_cache}")
 C=(--config "${LEARN_CONFIG:-experiment_paper}" --set "${LEARN_SET:-}")
 mkdir -p "$R"
 if [ ! -f "$R/bc_metrics.jsonl" ]; then
   if [ ! -f "$R/demos.json" ]; then
-    echo "[learn] collect-demos ($(left) s left)"; timeout "$(left)" "${TJ[@]}" collect-demos "${C[@]}" --out "$R" "${K[@]}" || exit 1
+    need collect-demos; echo "[learn] collect-demos ($(left) s left)"; timeout "$(left)" "${TJ[@]}" collect-demos "${C[@]}" --out "$R" "${K[@]}" || exit 1
   fi
-  echo "[learn] pretrain-bc ($(left) s left)"
+  need pretrain-bc; echo "[learn] pretrain-bc ($(left) s left)"
   timeout "$(left)" "${TJ[@]}" pretrain-bc "${C[@]}" --out "$R" --demos "$R/demos.npz" "${K[@]}" || exit 1
 fi
 if [ ! -f "$R/ppo/done" ]; then
@@ -46,7 +47,7 @@ fi
 for m in ours ${LEARN_EVAL_BC:+bc}; do  # Table I's rows (benchmarks/task_quality.py) into $R/task_quality.jsonl
   run=$R/ppo; [ $m = bc ] && run=$R/bc
   [ -f "$R/eval_$m/eval_$m.json" ] && continue
-  echo "[learn] eval $m ($(left) s left)"
+  need "eval $m"; echo "[learn] eval $m ($(left) s left)"
   timeout "$(left)" "$PY" benchmarks/task_quality.py --run "$run" --method $m --config "${LEARN_CONFIG:-experiment_paper}" \
     --envs "${LEARN_EVAL_ENVS:-0}" --eval-out "$R/eval_$m" --out "$R/task_quality.jsonl" || exit 1
 done

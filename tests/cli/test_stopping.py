@@ -55,3 +55,15 @@ def test_an_ablation_stops_where_its_training_stopped_and_not_after_its_time_lim
     assert where == {"rl_no_bc": str(tmp_path / "rl_no_bc")}
     assert calls[-1].resume and calls[-1].max_minutes == 0.0  # no limit; the stopped run went on from its checkpoint
     assert ablate._prepare(_args(tmp_path), tmp_path, rl) == where and len(calls) == 2  # done: not trained again
+
+
+def test_a_stopped_ablation_exits_3_saying_so_and_writes_no_tables(tmp_path, monkeypatch, capsys):
+    from tactful_jax.cli.main import main
+
+    def stopped(*a, **k):
+        raise ablate.Stopped("the training of ours stopped before update 4")
+
+    monkeypatch.setattr(ablate, "_prepare", stopped)
+    assert main(["ablate", "--out", str(tmp_path), "--max-minutes", "5"]) == learn.STOPPED == 3
+    assert "[ablate] the training of ours stopped before update 4" in capsys.readouterr().err
+    assert not list(tmp_path.glob("table_*")) and not (tmp_path / "ablation.json").exists()
