@@ -518,7 +518,8 @@ def run_round(rollout: Rollout, params, teacher_state, beta: float, steps: int, 
     fetch = (lambda rec: rec) if record else (lambda rec: {"ended": rec["ended"]})  # noqa: E731
     one = lambda c, k: rollout.step(params, c, k)  # noqa: E731
     many = lambda c, k: rollout.steps(params, c, k)  # noqa: E731
-    for i, carry, rec in chunked(one, many, start, keys, chunk, fetch, on_step):  # noqa: B007 (read after it)
+    each = None if on_step is None else (lambda t, c, rec, host: on_step(t, c, rec))
+    for i, carry, rec in chunked(one, many, start, keys, chunk, fetch, each):  # noqa: B007 (read after it)
         if record and episodes:
             active, x, y = (np.asarray(rec[n][scenes]) for n in ("active", "x", "label"))
             _check_samples(x[active], y[active], i, rollout.frame_size, active, drive[scenes])

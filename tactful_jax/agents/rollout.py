@@ -180,16 +180,17 @@ def chunked(one: Callable, many: Callable, carry, keys: jax.Array, chunk: int, f
     """Step a rollout over `keys` [T, 2], yielding (t, carry, record on the host) for each step t
     (the caller may stop after any). `one(carry, key)` -> (carry, record) is a step and
     `many(carry, keys [K, 2])` -> (carry, records [K, ...]) K of them in one compiled scan;
-    `fetch(records)` picks what the host needs of them. With `each(t, carry, record)` (the device's
-    record) called after every step, the steps go one at a time; without it, in chunks
-    (`chunk_sizes`), a chunk's records coming to the host in one transfer, each of its steps yielded
-    with the chunk's last carry (a rollout holds its finished scenes, so a stop inside a chunk
-    keeps their end)."""
+    `fetch(records)` picks what the host needs of them. With `each(t, carry, record, host record)`
+    (the device's record and what `fetch` brought of it, one transfer) called after every step,
+    the steps go one at a time; without it, in chunks (`chunk_sizes`), a chunk's records coming to
+    the host in one transfer, each of its steps yielded with the chunk's last carry (a rollout
+    holds its finished scenes, so a stop inside a chunk keeps their end)."""
     if each is not None:
         for t in range(len(keys)):
             carry, rec = one(carry, keys[t])
-            each(t, carry, rec)
-            yield t, carry, jax.device_get(fetch(rec))
+            host = jax.device_get(fetch(rec))
+            each(t, carry, rec, host)
+            yield t, carry, host
         return
     t0 = 0
     for size in chunk_sizes(len(keys), chunk):
@@ -254,9 +255,8 @@ def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.
     light = ("done", "chamfer_m")
     fetch = (lambda rec: rec) if record else (lambda rec: {n: rec[n] for n in light})  # noqa: E731
     each = None if on_step is None else (
-        lambda t, c, rec: on_step(t, c[0], c[1], rec["action"], np.asarray(rec["done"])))  # fmt: skip
+        lambda t, c, rec, host: on_step(t, c[0], c[1], rec["action"], host["done"]))  # fmt: skip
     for _, carry, rec in chunked(one, many, start, keys, chunk, fetch, each):  # noqa: B007 (read after it)
-        rec = dict(rec)
         done, c = rec.pop("done"), rec.pop("chamfer_m")
         curve.append(np.where(active & (c >= 0), c.astype(np.float64), np.nan))
         active = ~done

@@ -121,14 +121,16 @@ def _prepare(args, out: Path, needed: list[Variant], deadline: float | None = No
             if done is not True:
                 _stage("train" + (" (resumed)" if done is False else ""), run)
                 resume = done is False
-                left = 0.0 if deadline is None else max(deadline - time.monotonic(), 0.0) / 60
-                if deadline is not None and left == 0.0:
-                    raise Stopped(f"the time limit was reached before the training of {v.name} ({run}): "
-                                  "the same `tactful ablate` again goes on")  # fmt: skip
-                learn.cmd_train(_namespace(args, set="" if resume else _set(args, v.overrides), out=str(run),
-                                           bc=str(out / "bc" / "bc") if v.from_bc else "", resume=resume,
-                                           max_minutes=left))  # fmt: skip
-                if _trained(run, exp.ppo.total_updates) is not True:
+                left = 0.0  # minutes; 0: no limit
+                if deadline is not None:
+                    left = (deadline - time.monotonic()) / 60
+                    if left <= 0:
+                        raise Stopped(f"the time limit was reached before the training of {v.name} ({run}): "
+                                      "the same `tactful ablate` again goes on")  # fmt: skip
+                rc = learn.cmd_train(_namespace(args, set="" if resume else _set(args, v.overrides), out=str(run),
+                                                bc=str(out / "bc" / "bc") if v.from_bc else "", resume=resume,
+                                                max_minutes=left))  # fmt: skip
+                if rc == learn.STOPPED:
                     raise Stopped(f"the training of {v.name} ({run}) stopped before update {exp.ppo.total_updates}, "
                                   "its checkpoint kept: the same `tactful ablate` again goes on")  # fmt: skip
             where[v.name] = str(run)
@@ -240,9 +242,10 @@ def run_ablation(args) -> dict:
         raise ValueError(f"--tables: unknown {unknown or tables}; known {list(TABLES)}")
     if args.envs < 0 or args.steps < 0:
         raise ValueError("--envs and --steps must be >= 0 (0: the config's)")
+    from tactful_jax.cli.learn import check_max_minutes
+
     limit = getattr(args, "max_minutes", 0.0)
-    if limit is not None and not limit >= 0:
-        raise ValueError(f"--max-minutes must be >= 0 (0: no limit), got {limit}")
+    check_max_minutes(limit)
     deadline = time.monotonic() + 60 * limit if limit else None
     out = Path(args.out)
     evals_dir = eval_dir(out, args.objects)  # checks the names before anything is trained

@@ -226,6 +226,12 @@ STOPPED = 3
 Ctrl-C), its checkpoint saved: `--resume` goes on."""
 
 
+def check_max_minutes(max_minutes: float | None) -> None:
+    """`--max-minutes` (train, ablate): a duration, 0 or None for no limit."""
+    if max_minutes is not None and not max_minutes >= 0:
+        raise ValueError(f"--max-minutes must be >= 0 (0: no limit), got {max_minutes}")
+
+
 class _Stop:
     """When a training should stop early, its checkpoint saved: after `max_minutes` (0 or None: no
     limit; an update that has begun finishes), or at SIGTERM (`timeout`, a cluster's preemption) or
@@ -233,8 +239,7 @@ class _Stop:
     as they were). `reason()`: why, or None."""
 
     def __init__(self, max_minutes: float | None):
-        if max_minutes is not None and not max_minutes >= 0:
-            raise ValueError(f"--max-minutes must be >= 0 (0: no limit), got {max_minutes}")
+        check_max_minutes(max_minutes)
         self.max_minutes, self.t0, self.signal, self._old = max_minutes or None, time.monotonic(), None, {}
 
     def __enter__(self):
