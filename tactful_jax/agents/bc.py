@@ -18,6 +18,7 @@ from flax import struct
 
 from tactful_jax.agents import losses
 from tactful_jax.agents.ppo import init_normalizer
+from tactful_jax.agents.rollout import Demos
 from tactful_jax.networks import PolicyConfig, PolicyNetworks
 
 
@@ -44,32 +45,55 @@ class BCResult:
     val_loss: jax.Array  # [epochs]
 
 
+CHUNK = 4096  # rows a step of the normaliser's pass and of the validation loss (bounded memory)
+
+
 def fit_normalizer(obs: jax.Array) -> running_statistics.RunningStatisticsState:
     """Running statistics of a dataset [N, P] (the normaliser PPO continues to update)."""
     return running_statistics.update(init_normalizer(obs.shape[-1]), obs)
 
 
-def train_bc(networks: PolicyNetworks, obs: jax.Array, actions: jax.Array, config: BCConfig) -> BCResult:
-    """Fit the actor to (privileged obs [N, P], expert actions [N, A]) with minibatch AdamW."""
-    if obs.ndim != 2 or actions.ndim != 2 or obs.shape[0] != actions.shape[0]:
-        raise ValueError(f"BC wants obs [N, P] and actions [N, A] with the same N, got {obs.shape}, {actions.shape}")
-    if obs.shape[1] != networks.critic_obs_size or actions.shape[1] != networks.actor.action_size:
+def _chunks(index: jax.Array, size: int) -> tuple[jax.Array, jax.Array]:
+    """`index` [n] padded to whole chunks: indices [c, size] and their weights (0 = padding)."""
+    n = index.shape[0]
+    pad = -n % size
+    idx = jnp.concatenate([index, jnp.zeros(pad, index.dtype)]).reshape(-1, size)
+    return idx, (jnp.arange(n + pad) < n).astype(jnp.float32).reshape(-1, size)
+
+
+def train_bc(networks: PolicyNetworks, obs: jax.Array | Demos, actions: jax.Array, config: BCConfig) -> BCResult:
+    """Fit the actor to (privileged obs [N, P], expert actions [N, A]) with minibatch AdamW.
+
+    `obs` is the observations themselves or the `Demos` that rebuild them (`Demos.rows`, a
+    minibatch at a time on the device: the paper's 256 x 2000 demonstration steps take 4.4 GB so
+    and would take 44 GB as windows). The normaliser and the validation loss pass over the data in
+    chunks of `CHUNK` rows."""
+    if isinstance(obs, Demos):
+        data, rows, shape = jax.device_put(obs), Demos.rows, (len(obs.t), obs.window_size)
+        if obs.obs.ndim != 2 or not (len(obs.obs) == len(obs.extra) == len(obs.episode) == len(obs.t)):
+            raise ValueError(f"Demos fields disagree: obs {obs.obs.shape}, extra {obs.extra.shape}, "
+                             f"episode {obs.episode.shape}, t {obs.t.shape}")  # fmt: skip
+    else:
+        data, rows, shape = jnp.asarray(obs), lambda d, i: d[i], jnp.shape(obs)
+    if len(shape) != 2 or actions.ndim != 2 or shape[0] != actions.shape[0]:
+        raise ValueError(f"BC wants obs [N, P] and actions [N, A] with the same N, got {shape}, {actions.shape}")
+    if shape[1] != networks.critic_obs_size or actions.shape[1] != networks.actor.action_size:
         raise ValueError(
-            f"BC data sizes {obs.shape[1]}, {actions.shape[1]} do not match the networks "
+            f"BC data sizes {shape[1]}, {actions.shape[1]} do not match the networks "
             f"({networks.critic_obs_size} privileged obs, {networks.actor.action_size} actions)"
         )
+    actions = jnp.asarray(actions)
     if jnp.max(jnp.abs(actions)) > 1.0:
         raise ValueError("expert actions must lie in [-1, 1] (the env's action range)")
     key = jax.random.PRNGKey(config.seed)
     k_split, k_init, k_train = jax.random.split(key, 3)
-    n = obs.shape[0]
+    n = shape[0]
     n_val = int(n * config.validation_fraction)
     perm = jax.random.permutation(k_split, n)
     val_idx, train_idx = perm[:n_val], perm[n_val:]
     n_train = train_idx.shape[0]
     batch = min(config.batch_size, n_train)
     steps_per_epoch = max(n_train // batch, 1)
-    normalizer = fit_normalizer(obs[train_idx])
     n_policy = networks.policy_obs_size
     params = networks.init(k_init)
     opt = optax.adamw(
@@ -78,31 +102,49 @@ def train_bc(networks: PolicyNetworks, obs: jax.Array, actions: jax.Array, confi
     )
     opt_state = opt.init(params["actor"])
 
+    @jax.jit
+    def normalizer_of(data, chunks):
+        def add(state, c):
+            return running_statistics.update(state, rows(data, c[0]), weights=c[1]), None
+
+        return jax.lax.scan(add, init_normalizer(shape[1]), chunks)[0]
+
+    normalizer = normalizer_of(data, _chunks(train_idx, min(CHUNK, n_train)))
+
     def predict(actor, o):
         return networks.mode({"actor": actor}, running_statistics.normalize(o, normalizer)[..., :n_policy])
 
     def loss(actor, o, a):
         return losses.bc_loss(predict(actor, o), a)
 
+    def val_loss(actor, data, actions, chunks):  # L_BC over the validation samples, a chunk at a time
+        def add(total, c):
+            err = jnp.sum((predict(actor, rows(data, c[0])) - actions[c[0]]) ** 2, axis=-1)
+            return total + jnp.sum(err * c[1]), None
+
+        return jax.lax.scan(add, jnp.zeros(()), chunks)[0] / n_val
+
+    val_chunks = _chunks(val_idx, min(CHUNK, max(n_val, 1)))
+
     @jax.jit
-    def epoch(carry, k):
+    def epoch(carry, k, data, actions):
         actor, opt_state = carry
         idx = train_idx[jax.random.permutation(k, n_train)[: steps_per_epoch * batch]].reshape(steps_per_epoch, batch)
 
         def step(c, i):
             actor, s = c
-            value, g = jax.value_and_grad(loss)(actor, obs[i], actions[i])
+            value, g = jax.value_and_grad(loss)(actor, rows(data, i), actions[i])
             u, s = opt.update(g, s, actor)
             return (optax.apply_updates(actor, u), s), value
 
         (actor, opt_state), values = jax.lax.scan(step, (actor, opt_state), idx)
-        val = loss(actor, obs[val_idx], actions[val_idx]) if n_val else jnp.mean(values)
+        val = val_loss(actor, data, actions, val_chunks) if n_val else jnp.mean(values)
         return (actor, opt_state), (jnp.mean(values), val)
 
     actor = params["actor"]
     train_losses, val_losses = [], []
     for k in jax.random.split(k_train, config.epochs):
-        (actor, opt_state), (tl, vl) = epoch((actor, opt_state), k)
+        (actor, opt_state), (tl, vl) = epoch((actor, opt_state), k, data, actions)
         train_losses.append(tl)
         val_losses.append(vl)
     return BCResult({**params, "actor": actor}, normalizer, jnp.stack(train_losses), jnp.stack(val_losses))

@@ -6,8 +6,9 @@ control steps (no auto-reset: each scene runs one episode and then holds), retur
 episode's outcome and, with `record=True`, a compact demonstration record.
 
 Demonstrations store each step's *newest* observation o_t (2171) and the critic's extra values,
-not the k-long windows (10x smaller); `Demos.windows()` rebuilds exactly the env's flat
-observations from them, so BC trains on what the policy will see.
+not the k-long windows (10x smaller); `Demos.rows` rebuilds exactly the env's flat
+observations from them (inside BC's jitted step, a minibatch at a time), so BC trains on what
+the policy will see.
 """
 
 from __future__ import annotations
@@ -120,20 +121,30 @@ class Demos:
     t: np.ndarray  # [N] int step within the episode (0 = first action)
     history: int = struct.field(pytree_node=False)
 
-    def windows(self, index: np.ndarray | None = None) -> np.ndarray:
-        """The env's flat privileged observations [n, k*2171 + k + E] for the given samples."""
-        index = np.arange(len(self.t)) if index is None else np.asarray(index)
+    @property
+    def window_size(self) -> int:
+        """The length of a flat privileged observation: k*2171 + k + E."""
+        return self.history * OBS_SIZE + self.history + self.extra.shape[1]
+
+    def rows(self, index: jax.Array) -> jax.Array:
+        """The env's flat privileged observations [n, k*2171 + k + E] of the samples `index` [n]
+        (traceable: a jitted BC step builds its minibatch's windows from the newest observations
+        on the device, so a dataset needs N x 2171 floats there, not N x k x 2171)."""
         k = self.history
-        out = np.zeros((len(index), k * OBS_SIZE + k + self.extra.shape[1]), np.float32)
-        for slot in range(k):
-            lag = k - 1 - slot
-            src = index - lag
-            ok = (self.t[index] - lag >= 0) & (src >= 0)
-            ok[ok] &= self.episode[src[ok]] == self.episode[index[ok]]
-            out[ok, slot * OBS_SIZE : (slot + 1) * OBS_SIZE] = self.obs[src[ok]]
-            out[:, k * OBS_SIZE + slot] = ok
-        out[:, k * OBS_SIZE + k :] = self.extra[index]
-        return out
+        lag = k - 1 - jnp.arange(k)  # slot 0 is the oldest, slot k-1 the sample's own step
+        src = index[:, None] - lag[None, :]
+        ok = (jnp.asarray(self.t)[index][:, None] - lag[None, :] >= 0) & (src >= 0)
+        src = jnp.maximum(src, 0)
+        episode = jnp.asarray(self.episode)
+        ok &= episode[src] == episode[index][:, None]
+        hist = jnp.where(ok[..., None], jnp.asarray(self.obs, jnp.float32)[src], 0.0)
+        extra = jnp.asarray(self.extra, jnp.float32)[index]
+        return jnp.concatenate([hist.reshape(len(index), k * OBS_SIZE), ok.astype(jnp.float32), extra], axis=1)
+
+    def windows(self, index: np.ndarray | None = None) -> np.ndarray:
+        """`rows` on the host: all samples, or the given ones."""
+        index = np.arange(len(self.t)) if index is None else np.asarray(index)
+        return np.asarray(jax.jit(Demos.rows)(self, jnp.asarray(index)))
 
     def save(self, path) -> None:
         np.savez_compressed(path, obs=self.obs, extra=self.extra, action=self.action, episode=self.episode, t=self.t,

@@ -112,7 +112,7 @@ def cmd_pretrain_bc(args) -> int:
         raise ValueError(f"demos were recorded with k = {demos.history}, the task has k = {env.config.history}")
     nets = _networks(env, exp)
     bc_cfg = dataclasses.replace(exp.bc, policy=exp.ppo.policy)
-    res = train_bc(nets, jnp.asarray(demos.windows()), jnp.asarray(demos.action), bc_cfg)
+    res = train_bc(nets, demos, jnp.asarray(demos.action), bc_cfg)
     checkpoints.save(out / "bc", 0, {"params": res.params, "normalizer": res.normalizer}, exp)
     log = [{"epoch": i, "train_loss": float(a), "val_loss": float(b)}
            for i, (a, b) in enumerate(zip(res.train_loss, res.val_loss, strict=True))]  # fmt: skip

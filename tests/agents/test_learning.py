@@ -13,6 +13,8 @@ from tactful_jax import checkpoints
 from tactful_jax.agents import losses
 from tactful_jax.agents.bc import BCConfig, train_bc
 from tactful_jax.agents.ppo import PPOConfig, learning_rate, make_ppo
+from tactful_jax.agents.rollout import Demos
+from tactful_jax.envs.bin_search import OBS_SIZE
 from tactful_jax.networks import PolicyConfig, make_policy_networks, split_observation
 
 TINY = PolicyConfig(width=16, layers=1, heads=2, head_hidden=(32,))
@@ -92,6 +94,47 @@ def test_bc_fits_a_scripted_policy():
         train_bc(nets, obs, actions[:10], BCConfig(policy=TINY))
     with pytest.raises(ValueError, match=r"\[-1, 1\]"):
         train_bc(nets, obs, actions * 5, BCConfig(policy=TINY))
+
+
+def _demos(lengths, k, n_extra, seed=0):
+    """Episodes of random observations in time order, as `record=True` stores them."""
+    rng = np.random.default_rng(seed)
+    n = sum(lengths)
+    episode = np.repeat(np.arange(len(lengths)), lengths)
+    t = np.concatenate([np.arange(m) for m in lengths])
+    obs = rng.normal(size=(n, OBS_SIZE)).astype(np.float32) * rng.uniform(0.1, 3.0, OBS_SIZE).astype(np.float32)
+    extra = rng.normal(size=(n, n_extra)).astype(np.float32)
+    return Demos(obs, extra, rng.uniform(-0.9, 0.9, (n, A)).astype(np.float32), episode, t, k)
+
+
+def test_bc_on_demos_builds_its_windows_a_minibatch_at_a_time(monkeypatch):
+    """BC from `Demos` (windows rebuilt on the device per minibatch, the normaliser and the
+    validation loss in padded chunks) is BC on the materialised windows in one piece; with no
+    validation split its normaliser is the NumPy mean and std of every window."""
+    from tactful_jax.agents import bc
+
+    k, n_extra = 3, 2
+    demos = _demos([7, 130, 1, 40, 95], k, n_extra)  # 273 samples: 245 train, 27 validation
+    windows = demos.windows()
+    nets = make_policy_networks(TINY, k, OBS_SIZE, A, n_extra)
+    cfg = BCConfig(policy=TINY, epochs=2, batch_size=32)
+    whole = train_bc(nets, jnp.asarray(windows), jnp.asarray(demos.action), cfg)
+    monkeypatch.setattr(bc, "CHUNK", 50)  # 5 chunks (the last padded) of training rows, 1 of validation
+    chunked = train_bc(nets, demos, jnp.asarray(demos.action), cfg)
+    np.testing.assert_allclose(chunked.normalizer.mean, whole.normalizer.mean, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(chunked.normalizer.std, whole.normalizer.std, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(chunked.train_loss, whole.train_loss, rtol=1e-4)
+    np.testing.assert_allclose(chunked.val_loss, whole.val_loss, rtol=1e-4)
+    jax.tree.map(lambda a, b: np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-6),
+                 chunked.params["actor"], whole.params["actor"])  # fmt: skip
+    all_rows = train_bc(nets, demos, jnp.asarray(demos.action), dataclasses.replace(cfg, validation_fraction=0.0))
+    np.testing.assert_allclose(all_rows.normalizer.mean, windows.astype(np.float64).mean(0), rtol=1e-4, atol=1e-5)
+    want_std = np.clip(windows.astype(np.float64).std(0), 1e-6, 1e6)
+    np.testing.assert_allclose(all_rows.normalizer.std, want_std, rtol=1e-4, atol=1e-5)
+    with pytest.raises(ValueError, match="do not match the networks"):
+        train_bc(make_policy_networks(TINY, k + 1, OBS_SIZE, A, n_extra), demos, jnp.asarray(demos.action), cfg)
+    with pytest.raises(ValueError, match="same N"):
+        train_bc(nets, demos, jnp.asarray(demos.action[:-1]), cfg)
 
 
 CFG = PPOConfig(policy=TINY, num_envs=64, unroll_length=8, num_minibatches=4, epochs=4, total_updates=40,
