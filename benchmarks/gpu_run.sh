@@ -77,9 +77,10 @@ for what in "$@"; do
     # a call: PPO stops at the call's end, its checkpoint saved (train --max-minutes), and the next call
     # resumes it. The PPO state (11 M parameters and Adam's two moments, ~126 MiB) cannot travel to a
     # fresh machine (64 MiB a call): a run lives on one warm machine. Back: $OUT/learn_run.tar (configs,
-    # logs, Table I's rows and plots; no demos, no checkpoints) and $OUT/task_quality.jsonl once evaluated.
+    # logs, Table I's rows and plots; no demos, no checkpoints), $OUT/train_time.jsonl once trained and
+    # $OUT/task_quality.jsonl once evaluated.
     learn) R=/tmp/learn_run; JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache bash benchmarks/learn_pipeline.sh $R ${LEARN_S:-560}
-        echo "learn: exit $?"; [ ! -f $R/task_quality.jsonl ] || cp $R/task_quality.jsonl "$OUT/"
+        echo "learn: exit $?"; for f in task_quality.jsonl train_time.jsonl; do [ ! -f $R/$f ] || cp $R/$f "$OUT/"; done
         (cd $R && tar -cf "$OUT/learn_run.tar" $(ls -d experiment.json demos.json bc_metrics.jsonl ppo/experiment.json \
           ppo/metrics.jsonl ppo/training_curves.png eval_* 2>/dev/null)) ;;
     # a distill student's rollout (256 scenes, ROLLSPEED_STEPS steps, unguarded) one step a host round

@@ -3,7 +3,8 @@
 # in a run folder over as many calls as it takes, each within SECONDS: a call does what is left
 # (collect-demos and pretrain-bc once, then PPO until the call's time is nearly up: `train
 # --max-minutes`, its checkpoint saved, exit status 3; the next call resumes it), and the evaluation
-# once the training is done (Table I's rows: benchmarks/task_quality.py into RUN_DIR/task_quality.jsonl,
+# once the training is done (its time: benchmarks/train_time.py into RUN_DIR/train_time.jsonl; Table I's
+# rows: benchmarks/task_quality.py into RUN_DIR/task_quality.jsonl,
 # tables and plots into RUN_DIR/eval_ours/). Exit status 0: all done; 3: call again; else a failure.
 #
 #   bash benchmarks/learn_pipeline.sh RUN_DIR SECONDS
@@ -43,6 +44,12 @@ if [ ! -f "$R/ppo/done" ]; then
   [ $rc -eq 3 ] || [ $rc -eq 124 ] && { echo "[learn] PPO stopped (exit $rc), checkpoint saved: call again"; exit 3; }
   [ $rc -eq 0 ] || exit 1
   touch "$R/ppo/done"
+fi
+# its training time (to the paper's 77 % on its own episodes, if reached) into $R/train_time.jsonl
+if [ ! -f "$R/train_time.jsonl" ]; then
+  rm -f "$R/train_time.jsonl.part"
+  "$PY" benchmarks/train_time.py --run "$R/ppo" --method ours --out "$R/train_time.jsonl.part" || exit 1
+  mv "$R/train_time.jsonl.part" "$R/train_time.jsonl"
 fi
 for m in ours ${LEARN_EVAL_BC:+bc}; do  # Table I's rows (benchmarks/task_quality.py) into $R/task_quality.jsonl
   run=$R/ppo; [ $m = bc ] && run=$R/bc

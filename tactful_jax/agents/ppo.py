@@ -20,6 +20,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from brax.envs.wrappers import training as brax_training
 from brax.training.acme import running_statistics, specs
@@ -147,8 +148,9 @@ def episode_metrics(env_metrics: dict, done: jax.Array, target_names: tuple[str,
     """An update's `episode_*` metrics, over the steps where an episode ended (`done`, any shape the
     env metrics share): success, Chamfer (over the episodes that ended with a reconstruction: the env
     writes -1 without one) and, per target object too, when the env names its targets (metric `target`);
-    how the others ended (ENDINGS). NaN where no episode ended."""
-    out = {}
+    how the others ended (ENDINGS). NaN where no episode ended. `episodes_ended`: how many ended (the
+    weight of these means when they are pooled over updates: `experiment.minutes_to_target`)."""
+    out = {"episodes_ended": jnp.sum(done)}
     for name in ("success", "chamfer_m"):
         if name in env_metrics:
             v = env_metrics[name]
@@ -158,6 +160,45 @@ def episode_metrics(env_metrics: dict, done: jax.Array, target_names: tuple[str,
                 out[f"episode_{name}/{obj}"] = _masked_mean(v, ended * (env_metrics["target"] == i))
     for name in [k for k in ENDINGS if k in env_metrics]:
         out[f"episode_{name}"] = _masked_mean(env_metrics[name], done)
+    return out
+
+
+def minutes_to_target(records: list[dict], target: float, window: int = 100) -> dict:
+    """When a training's own episodes first reached `target` success, from its `metrics.jsonl`
+    records (`tactful train`: `episode_success`, `episodes_ended`, `train_s` each update; a resumed
+    run's records appended, and records replaced where a run went on from an earlier checkpoint).
+
+    After each update, the success of the newest whole updates whose ended episodes number at least
+    `window` (their means weighted by `episodes_ended`). These episodes are the training's, with
+    sampled actions. Returns {"update", "minutes" (`train_s` / 60 there: the wall time of the
+    training commands up to that update, compiles and restarts included), "success" (the trailing
+    success there), "best" and "best_update" (the highest trailing success and where it was),
+    "updates" and "minutes_total" (of the whole run)}; "update", "minutes" and "success" are None
+    when the target was not reached, "best" None when fewer than `window` episodes ended."""
+    if not 0.0 < target <= 1.0 or window < 1:
+        raise ValueError(f"target must be in (0, 1] and window >= 1, got {target}, {window}")
+    lineage: dict[int, dict] = {}
+    for r in records:  # a record for an update already logged: the run went on from an earlier checkpoint
+        for u in [u for u in lineage if u >= r["update"]]:
+            del lineage[u]
+        lineage[r["update"]] = r
+    rows = [lineage[u] for u in sorted(lineage)]
+    if not rows or any("episodes_ended" not in r or "train_s" not in r for r in rows):
+        raise ValueError("the records need episodes_ended and train_s each update (a run of `tactful train`)")
+    n = np.array([r["episodes_ended"] for r in rows], float)
+    wins = np.where(n > 0, np.nan_to_num(np.array([r["episode_success"] for r in rows], float)), 0.0) * n
+    cn, cw = np.concatenate([[0.0], np.cumsum(n)]), np.concatenate([[0.0], np.cumsum(wins)])
+    out = {"update": None, "minutes": None, "success": None, "best": None, "best_update": None,
+           "updates": rows[-1]["update"], "minutes_total": rows[-1]["train_s"] / 60}  # fmt: skip
+    for i, r in enumerate(rows, start=1):
+        j = np.searchsorted(cn, cn[i] - window, side="right") - 1  # the latest start with >= window episodes
+        if j < 0:
+            continue
+        rate = (cw[i] - cw[j]) / (cn[i] - cn[j])
+        if out["best"] is None or rate > out["best"]:
+            out["best"], out["best_update"] = float(rate), r["update"]
+        if out["update"] is None and rate >= target:
+            out["update"], out["minutes"], out["success"] = r["update"], r["train_s"] / 60, float(rate)
     return out
 
 

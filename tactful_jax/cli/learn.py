@@ -2,7 +2,8 @@
 
 Each writes into `--out` (a run folder): the resolved `experiment.json`, its outputs, and for
 `train` orbax checkpoints every `checkpoint_every` updates plus `metrics.jsonl` (one line per
-update) and TensorBoard event files; `train --resume` continues exactly from the newest
+update: losses, episode outcomes, env steps/s, `train_s` the wall time of the run's training
+commands so far and the `device`) and TensorBoard event files; `train --resume` continues exactly from the newest
 checkpoint.
 """
 
@@ -155,8 +156,11 @@ def cmd_train(args) -> int:
     from tactful_jax.agents.ppo import make_ppo
     from tactful_jax.config_utils import build_config
     from tactful_jax.envs.bin_search import OBS_SIZE
+    from tactful_jax.provenance import device_name
+    from tactful_jax.viz import plots
 
     stop = _Stop(getattr(args, "max_minutes", 0.0))  # the limit counts from here, compiles included
+    t_cmd = time.monotonic()
     out = Path(args.out)
     if args.resume:
         from tactful_jax.agents.experiment import ExperimentConfig
@@ -187,6 +191,9 @@ def cmd_train(args) -> int:
         print(f"resumed {out} at update {step}", file=sys.stderr)
     writer = _tensorboard(out)
     t0, start, stopped = time.perf_counter(), int(state.update), None
+    # train_s: the wall time of this run's training commands so far (the earlier ones' from the log)
+    logged = plots.read_jsonl(out / "metrics.jsonl") if (out / "metrics.jsonl").is_file() else []
+    before_s, device = max((r.get("train_s", 0.0) for r in logged), default=0.0), device_name()
     with stop, (out / "metrics.jsonl").open("a") as log:
         while int(state.update) < exp.ppo.total_updates:
             state, metrics = ppo.update(state)
@@ -196,6 +203,7 @@ def cmd_train(args) -> int:
                 t0 = time.perf_counter()
             rate = (u - start - 1) * exp.ppo.num_envs * exp.ppo.unroll_length / max(time.perf_counter() - t0, 1e-9)
             rec["env_steps_per_s"] = rate if u > start + 1 else float("nan")
+            rec["train_s"], rec["device"] = before_s + time.monotonic() - t_cmd, device
             log.write(json.dumps(rec) + "\n")
             log.flush()
             for k, v in rec.items():
@@ -213,8 +221,6 @@ def cmd_train(args) -> int:
     if writer is not None:
         writer.close()
     print(file=sys.stderr)
-    from tactful_jax.viz import plots
-
     curves = plots.training_curves(plots.read_jsonl(out / "metrics.jsonl"), out / "training_curves.png")
     print(json.dumps({"run": str(out), "updates": int(state.update), "env_steps": float(state.env_steps),
                       "curves": str(curves), "stopped": stopped}))  # fmt: skip

@@ -251,6 +251,32 @@ def test_episode_means_skip_the_no_reconstruction_sentinel():
     assert np.isnan(_masked_mean(chamfer, jnp.zeros(4)))
 
 
+def test_minutes_to_target_pools_the_newest_updates_with_enough_episodes():
+    """Hand-pooled: after each update, the newest whole updates with >= 60 ended episodes; a run
+    that went on from an earlier checkpoint replaces the records it logged again."""
+    from tactful_jax.agents.ppo import minutes_to_target
+
+    rec = lambda u, n, s, t: {"update": u, "episodes_ended": n, "episode_success": s, "train_s": t}  # noqa: E731
+    first = [rec(1, 0, float("nan"), 60), rec(2, 40, 0.5, 120), rec(3, 30, 1.0, 180), rec(4, 40, 0.75, 240)]
+    got = minutes_to_target(first, target=0.8, window=60)
+    # update 3: updates 2-3, (20 + 30) / 70; update 4: updates 3-4, (30 + 30) / 70
+    assert got["update"] == 4 and got["minutes"] == pytest.approx(4.0) and got["success"] == pytest.approx(60 / 70)
+    assert got["best"] == pytest.approx(60 / 70) and got["best_update"] == 4
+    assert got["updates"] == 4 and got["minutes_total"] == pytest.approx(4.0)
+    assert minutes_to_target(first, target=0.9, window=60)["update"] is None
+    assert minutes_to_target(first[:2], target=0.5, window=60)["best"] is None  # 40 episodes < 60
+    # resumed from update 2's checkpoint: updates 3 and 4 again, with other outcomes
+    again = first + [rec(3, 30, 0.0, 300), rec(4, 40, 0.75, 360)]
+    got = minutes_to_target(again, target=0.8, window=60)
+    assert got["update"] is None and got["success"] is None
+    assert got["best"] == pytest.approx(30 / 70) and got["best_update"] == 4  # update 3: 20 / 70
+    assert got["minutes_total"] == pytest.approx(6.0)
+    with pytest.raises(ValueError, match="episodes_ended and train_s"):
+        minutes_to_target([{"update": 1, "episode_success": 0.5}], target=0.5)
+    with pytest.raises(ValueError, match="target must be"):
+        minutes_to_target(first, target=77)
+
+
 def test_episode_metrics_say_how_the_ended_episodes_ended():
     """Over the ended episodes of an update ([steps, envs]): success and Chamfer per object, the other
     endings and each safety rule; a step where no episode ended does not count."""
@@ -268,7 +294,7 @@ def test_episode_metrics_say_how_the_ended_episodes_ended():
          "timeout": jnp.array([[0.0, 0.0, 0.0], [0.0, 0.0, 1.0]]),
          "reward": jnp.ones((2, 3)), "safety_events": jnp.ones((2, 3))}  # fmt: skip
     got = {k: float(v) for k, v in episode_metrics(m, done, ("cube", "cup")).items()}  # no reward, safety_events
-    want = {"episode_success": 1 / 4, "episode_success/cube": 1 / 2, "episode_success/cup": 0.0,
+    want = {"episodes_ended": 4, "episode_success": 1 / 4, "episode_success/cube": 1 / 2, "episode_success/cup": 0.0,
             "episode_chamfer_m": (0.01 + 0.03 + 0.05) / 3, "episode_chamfer_m/cube": 0.01,
             "episode_chamfer_m/cup": 0.04, "episode_failure_safety": 2 / 4, "episode_timeout": 1 / 4,
             "episode_safety_force": 1 / 4, "episode_safety_workspace": 1 / 4}  # fmt: skip

@@ -9,6 +9,7 @@ import pytest
 from PIL import Image
 
 from tactful_jax import checkpoints
+from tactful_jax.agents.ppo import minutes_to_target
 from tactful_jax.cli.main import main as _main
 from tactful_jax.sim.objects import PAPER_OBJECTS
 
@@ -58,6 +59,10 @@ def test_demos_bc_ppo_resume_eval(tmp_path, capsys):
     assert [r["update"] for r in lines] == [1, 2, 3]
     assert checkpoints.latest_step(run) == 3
     assert all(math.isfinite(r["policy_loss"]) and math.isfinite(r["reward_per_step"]) for r in lines)
+    # train_s goes on from the stopped command's (its compile too) and the device is named
+    t = [r["train_s"] for r in lines]
+    assert 0 < t[0] < t[1] < t[2] and all(r["device"] == "cpu:cpu" and r["episodes_ended"] >= 0 for r in lines)
+    assert minutes_to_target(lines, target=1.0, window=1)["minutes_total"] == pytest.approx(t[2] / 60)
     assert _image_size(f"{run}/training_curves.png")[0] > 300
     for who, method in ((run, "ours"), (f"{out}/bc", "bc"), ("heuristic", "heuristic")):
         args = ["eval", "--run", who, "--method", method, "--out", out]
