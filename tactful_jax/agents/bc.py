@@ -61,13 +61,15 @@ def _chunks(index: jax.Array, size: int) -> tuple[jax.Array, jax.Array]:
     return idx, (jnp.arange(n + pad) < n).astype(jnp.float32).reshape(-1, size)
 
 
-def train_bc(networks: PolicyNetworks, obs: jax.Array | Demos, actions: jax.Array, config: BCConfig) -> BCResult:
+def train_bc(networks: PolicyNetworks, obs: jax.Array | Demos, actions: jax.Array, config: BCConfig,
+             on_epoch=None) -> BCResult:  # fmt: skip
     """Fit the actor to (privileged obs [N, P], expert actions [N, A]) with minibatch AdamW.
 
     `obs` is the observations themselves or the `Demos` that rebuild them (`Demos.rows`, a
     minibatch at a time on the device: the paper's 256 x 2000 demonstration steps take 4.4 GB so
     and would take 44 GB as windows). The normaliser and the validation loss pass over the data in
-    chunks of `CHUNK` rows."""
+    chunks of `CHUNK` rows. `on_epoch(epoch, train loss, validation loss)` after each epoch (floats:
+    a progress bar; it waits for the epoch)."""
     if isinstance(obs, Demos):
         data, rows, shape = jax.device_put(obs), Demos.rows, (len(obs.t), obs.window_size)
         if obs.obs.ndim != 2 or not (len(obs.obs) == len(obs.extra) == len(obs.episode) == len(obs.t)):
@@ -143,8 +145,10 @@ def train_bc(networks: PolicyNetworks, obs: jax.Array | Demos, actions: jax.Arra
 
     actor = params["actor"]
     train_losses, val_losses = [], []
-    for k in jax.random.split(k_train, config.epochs):
+    for i, k in enumerate(jax.random.split(k_train, config.epochs)):
         (actor, opt_state), (tl, vl) = epoch((actor, opt_state), k, data, actions)
         train_losses.append(tl)
         val_losses.append(vl)
+        if on_epoch is not None:
+            on_epoch(i, float(tl), float(vl))
     return BCResult({**params, "actor": actor}, normalizer, jnp.stack(train_losses), jnp.stack(val_losses))

@@ -213,7 +213,7 @@ def chunked(one: Callable, many: Callable, carry, keys: jax.Array, chunk: int, f
 
 
 def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.Array, record: bool = False,
-                 mesh=None, on_step=None, chunk: int = 50):  # fmt: skip
+                 mesh=None, on_step=None, chunk: int = 50, on_progress=None):  # fmt: skip
     """(EpisodeResults, Demos | None). `policy_state` is one scene's (broadcast to the batch).
     `mesh` (`agents.sharding.data_mesh()`): split the scenes over its devices.
     `on_step(t, state, policy_state, action, done)`, when given, is called on the host after each step t
@@ -221,7 +221,8 @@ def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.
     have ended [B] (NumPy): a diagnostic reads what it wants there; it steps one at a time. Without it
     the steps run `chunk` at most at a time (`chunk_sizes`) in one compiled scan whose records
     come to the host at once: the same episodes as stepping one at a time, to float rounding
-    (tested), without a host round trip a step."""
+    (tested), without a host round trip a step. `on_progress(n)`: n steps are done (a progress bar;
+    a chunk's steps come together)."""
     sim.check_batch(getattr(env, "scene", None), num_envs)
     chunk_sizes(steps, chunk)  # a bad chunk fails before the reset compiles
     k_reset, k_run = jax.random.split(key)
@@ -267,7 +268,9 @@ def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.
     fetch = (lambda rec: rec) if record else (lambda rec: {n: rec[n] for n in light})  # noqa: E731
     each = None if on_step is None else (
         lambda t, c, rec, host: on_step(t, c[0], c[1], rec["action"], host["done"]))  # fmt: skip
-    for _, carry, rec in chunked(one, many, start, keys, chunk, fetch, each):  # noqa: B007 (read after it)
+    for t, carry, rec in chunked(one, many, start, keys, chunk, fetch, each):  # noqa: B007 (read after it)
+        if on_progress is not None:
+            on_progress(t + 1)
         done, c = rec.pop("done"), rec.pop("chamfer_m")
         curve.append(np.where(active & (c >= 0), c.astype(np.float64), np.nan))
         active = ~done

@@ -15,6 +15,8 @@ import sys
 import time
 from pathlib import Path
 
+from tactful_jax.cli.progress import progress
+
 HEURISTIC = "heuristic"
 
 
@@ -65,6 +67,11 @@ def heuristic_memory(env, exp):
     return partial(heuristic.memory_features, heuristic.make_heuristic(env, exp.heuristic))
 
 
+def _advance(bar):
+    """`run_episodes`' on_progress for a progress bar: n steps done."""
+    return lambda n: bar.update(n - bar.n)
+
+
 def cmd_collect_demos(args) -> int:
     import jax
 
@@ -76,8 +83,9 @@ def cmd_collect_demos(args) -> int:
     env = _env(exp)
     policy, pstate = _heuristic_policy(env, exp)
     t0 = time.perf_counter()
-    results, demos = run_episodes(env, policy, pstate, exp.demo_envs, exp.demo_steps, jax.random.PRNGKey(exp.seed),
-                                  record=True, mesh=_mesh(args))  # fmt: skip
+    with progress(total=exp.demo_steps, desc="demonstrations", unit="step") as bar:
+        results, demos = run_episodes(env, policy, pstate, exp.demo_envs, exp.demo_steps, jax.random.PRNGKey(exp.seed),
+                                      record=True, mesh=_mesh(args), on_progress=_advance(bar))  # fmt: skip
     demos.save(out / "demos.npz")
     summary = {"samples": int(len(demos.t)), "episodes": exp.demo_envs, "success_rate": float(results.success.mean()),
                "wall_s": round(time.perf_counter() - t0, 1)}  # fmt: skip
@@ -113,7 +121,13 @@ def cmd_pretrain_bc(args) -> int:
         raise ValueError(f"demos were recorded with k = {demos.history}, the task has k = {env.config.history}")
     nets = _networks(env, exp)
     bc_cfg = dataclasses.replace(exp.bc, policy=exp.ppo.policy)
-    res = train_bc(nets, demos, jnp.asarray(demos.action), bc_cfg)
+    with progress(total=bc_cfg.epochs, desc="BC", unit="epoch") as bar:
+
+        def on_epoch(i, train_loss, val_loss):
+            bar.update()
+            bar.set_postfix(train=f"{train_loss:.4f}", val=f"{val_loss:.4f}")
+
+        res = train_bc(nets, demos, jnp.asarray(demos.action), bc_cfg, on_epoch=on_epoch)
     checkpoints.save(out / "bc", 0, {"params": res.params, "normalizer": res.normalizer}, exp)
     log = [{"epoch": i, "train_loss": float(a), "val_loss": float(b)}
            for i, (a, b) in enumerate(zip(res.train_loss, res.val_loss, strict=True))]  # fmt: skip
@@ -349,8 +363,10 @@ def evaluate(run: str, args, envs: int, steps: int, seed: int):
     if envs < 0 or steps < 0:
         raise ValueError("--envs and --steps must be >= 0 (0: the config's)")
     exp, env, policy, pstate, kind = load_policy(run, args)
-    results, _ = run_episodes(env, policy, pstate, envs or exp.eval_envs, steps or exp.eval_steps,
-                              jax.random.PRNGKey(seed), mesh=_mesh(args))  # fmt: skip
+    steps = steps or exp.eval_steps
+    with progress(total=steps, desc="evaluation", unit="step") as bar:
+        results, _ = run_episodes(env, policy, pstate, envs or exp.eval_envs, steps, jax.random.PRNGKey(seed),
+                                  mesh=_mesh(args), on_progress=_advance(bar))  # fmt: skip
     return env, results, exp, kind
 
 

@@ -120,7 +120,9 @@ def test_bc_on_demos_builds_its_windows_a_minibatch_at_a_time(monkeypatch):
     cfg = BCConfig(policy=TINY, epochs=2, batch_size=32)
     whole = train_bc(nets, jnp.asarray(windows), jnp.asarray(demos.action), cfg)
     monkeypatch.setattr(bc, "CHUNK", 50)  # 5 chunks (the last padded) of training rows, 1 of validation
-    chunked = train_bc(nets, demos, jnp.asarray(demos.action), cfg)
+    epochs = []
+    chunked = train_bc(nets, demos, jnp.asarray(demos.action), cfg, on_epoch=lambda *e: epochs.append(e))
+    assert [e[0] for e in epochs] == [0, 1] and epochs[-1][2] == pytest.approx(float(chunked.val_loss[-1]))
     np.testing.assert_allclose(chunked.normalizer.mean, whole.normalizer.mean, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(chunked.normalizer.std, whole.normalizer.std, rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(chunked.train_loss, whole.train_loss, rtol=1e-4)

@@ -35,7 +35,10 @@ def test_chunked_episodes_equal_stepping_one_at_a_time_and_stop_where_the_last_e
     policy = lambda s, obs, key: (jnp.zeros(12).at[2].set(-1.0).at[0].set(0.3).at[6:].set(0.5), s)  # noqa: E731
     key = jax.random.PRNGKey(4)
     assert chunk_sizes(7, 5) == [5, 2]
-    got = {size: run_episodes(env, policy, jnp.zeros(()), 2, 7, key, record=True, chunk=size) for size in (5, 1)}
+    done = {5: [], 1: []}  # on_progress: steps done after each, up to the last episode's end
+    got = {size: run_episodes(env, policy, jnp.zeros(()), 2, 7, key, record=True, chunk=size,
+                              on_progress=done[size].append) for size in (5, 1)}  # fmt: skip
+    assert done[5] == done[1] == [1, 2, 3, 4, 5, 6]
     (res, demos), (want, want_demos) = got[5], got[1]
     np.testing.assert_array_equal(np.asarray(res.steps), [6, 6])
     np.testing.assert_array_equal(np.asarray(res.steps), np.asarray(want.steps))
