@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Build .whl/ (git-ignored, ~21 MB): the wheels a device call carries, for the GPU machine's
+# Build .whl/ (git-ignored, ~18 MB): the wheels a device call carries, for the GPU machine's
 # Python 3.12 (it has JAX with CUDA, flax, optax, orbax, but no MuJoCo). Run here, then pass
 # carry [".whl"] to the device call; benchmarks/gpu_*.sh install them into /tmp/site.
 set -euo pipefail
@@ -7,6 +7,10 @@ cd "$(dirname "$0")/.."
 mkdir -p .whl
 python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 --implementation cp \
   --platform manylinux_2_28_x86_64 --platform manylinux2014_x86_64 --platform manylinux_2_17_x86_64 -d .whl \
-  "mujoco==4.0.1" "mujoco-core==4.0.1" "mujoco-mjx==3.17.0" trimesh "brax==0.14.2" jaxopt glfw pyopengl \
+  "mujoco==4.0.1" "mujoco-core==4.0.1" "mujoco-mjx==3.17.0" trimesh "brax==0.14.2" jaxopt \
   ml_collections  # Brax's PPO trainer imports it (train_speed.py's Brax half failed without it)
+# Not glfw or pyopengl (mujoco's requirements, 3.3 MB): mujoco imports its renderers inside
+# try/except ImportError, and a device call renders nothing (MUJOCO_GL=disable). Checked here:
+# mujoco, mjx and the task import and build with both imports made to fail. Every MB counts:
+# the tree (~44 MB) and the wheels travel together under the 64 MiB a call.
 du -sh .whl
