@@ -149,7 +149,7 @@ def episode_metrics(env_metrics: dict, done: jax.Array, target_names: tuple[str,
     env metrics share): success, Chamfer (over the episodes that ended with a reconstruction: the env
     writes -1 without one) and, per target object too, when the env names its targets (metric `target`);
     how the others ended (ENDINGS). NaN where no episode ended. `episodes_ended`: how many ended (the
-    weight of these means when they are pooled over updates: `experiment.minutes_to_target`)."""
+    weight of these means when they are pooled over updates: `minutes_to_target`)."""
     out = {"episodes_ended": jnp.sum(done)}
     for name in ("success", "chamfer_m"):
         if name in env_metrics:
@@ -186,7 +186,7 @@ def minutes_to_target(records: list[dict], target: float, window: int = 100) -> 
     if not rows or any("episodes_ended" not in r or "train_s" not in r for r in rows):
         raise ValueError("the records need episodes_ended and train_s each update (a run of `tactful train`)")
     n = np.array([r["episodes_ended"] for r in rows], float)
-    wins = np.where(n > 0, np.nan_to_num(np.array([r["episode_success"] for r in rows], float)), 0.0) * n
+    wins = np.where(n > 0, np.nan_to_num(np.array([r.get("episode_success", np.nan) for r in rows], float)), 0.0) * n
     cn, cw = np.concatenate([[0.0], np.cumsum(n)]), np.concatenate([[0.0], np.cumsum(wins)])
     out = {"update": None, "minutes": None, "success": None, "best": None, "best_update": None,
            "updates": rows[-1]["update"], "minutes_total": rows[-1]["train_s"] / 60}  # fmt: skip

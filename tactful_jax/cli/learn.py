@@ -3,8 +3,8 @@
 Each writes into `--out` (a run folder): the resolved `experiment.json`, its outputs, and for
 `train` orbax checkpoints every `checkpoint_every` updates plus `metrics.jsonl` (one line per
 update: losses, episode outcomes, env steps/s, `train_s` the wall time of the run's training
-commands so far and the `device`) and TensorBoard event files; `train --resume` continues exactly from the newest
-checkpoint.
+commands so far and the `device`) and TensorBoard event files; `train --resume` continues
+exactly from the newest checkpoint.
 """
 
 from __future__ import annotations
