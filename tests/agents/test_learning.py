@@ -266,13 +266,14 @@ def test_minutes_to_target_pools_the_newest_updates_with_enough_episodes():
     assert got["best"] == pytest.approx(60 / 70) and got["best_update"] == 4
     assert got["updates"] == 4 and got["minutes_total"] == pytest.approx(4.0)
     assert minutes_to_target(first, target=0.9, window=60)["update"] is None
+    assert minutes_to_target(first, target=0.7, window=70)["update"] == 3  # updates 2-3 hold exactly 70
     assert minutes_to_target(first[:2], target=0.5, window=60)["best"] is None  # 40 episodes < 60
-    # resumed from update 2's checkpoint: updates 3 and 4 again, with other outcomes
-    again = first + [rec(3, 30, 0.0, 300), rec(4, 40, 0.75, 360)]
+    # resumed from update 2's checkpoint: update 3 again, with another outcome; the old 4 is gone
+    again = first + [rec(3, 30, 0.0, 300)]
     got = minutes_to_target(again, target=0.8, window=60)
-    assert got["update"] is None and got["success"] is None
-    assert got["best"] == pytest.approx(30 / 70) and got["best_update"] == 4  # update 3: 20 / 70
-    assert got["minutes_total"] == pytest.approx(6.0)
+    assert got["update"] is None and got["success"] is None and got["updates"] == 3
+    assert got["best"] == pytest.approx(20 / 70) and got["best_update"] == 3
+    assert got["minutes_total"] == pytest.approx(5.0)
     with pytest.raises(ValueError, match="episodes_ended and train_s"):
         minutes_to_target([{"update": 1, "episode_success": 0.5}], target=0.5)
     with pytest.raises(ValueError, match="target must be"):
