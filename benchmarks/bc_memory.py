@@ -49,7 +49,8 @@ def fit(source: str, samples: int, episode_steps: int, epochs: int, config: str)
     res = train_bc(nets, obs, jnp.asarray(demos.action), BCConfig(policy=exp.ppo.policy, epochs=epochs))
     float(res.val_loss[-1])
     return {"fit_s": time.perf_counter() - t0, "rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
-            "rss_before_gb": before, "device_gb": peak_memory_gb(), "val_loss": float(res.val_loss[-1])}  # fmt: skip
+            "rss_before_gb": before, "device_gb": peak_memory_gb(), "val_loss": float(res.val_loss[-1]),
+            "window_gb": samples * demos.window_size * 4 / 2**30}  # fmt: skip
 
 
 def main() -> None:
@@ -70,7 +71,7 @@ def main() -> None:
                str(args.episode_steps), "--epochs", str(args.epochs), "--config", args.config]  # fmt: skip
         got = json.loads(subprocess.run(cmd, check=True, capture_output=True, text=True).stdout.splitlines()[-1])
         fields = dict(method=method, batch=args.samples, epochs=args.epochs, config=args.config,
-                      window_gb=args.samples * (10 * 2171 + 10 + 7) * 4 / 2**30, rss_before_gb=got["rss_before_gb"],
+                      window_gb=got["window_gb"], rss_before_gb=got["rss_before_gb"],
                       val_loss=got["val_loss"])  # fmt: skip
         emit("bc_memory", "bc_peak_rss_gb", got["rss_gb"], "GiB", args.out, **fields)
         if got["device_gb"] is not None:

@@ -48,11 +48,6 @@ class BCResult:
 CHUNK = 4096  # rows a step of the normaliser's pass and of the validation loss (bounded memory)
 
 
-def fit_normalizer(obs: jax.Array) -> running_statistics.RunningStatisticsState:
-    """Running statistics of a dataset [N, P] (the normaliser PPO continues to update)."""
-    return running_statistics.update(init_normalizer(obs.shape[-1]), obs)
-
-
 def _chunks(index: jax.Array, size: int) -> tuple[jax.Array, jax.Array]:
     """`index` [n] padded to whole chunks: indices [c, size] and their weights (0 = padding)."""
     n = index.shape[0]

@@ -144,7 +144,7 @@ class Demos:
     def windows(self, index: np.ndarray | None = None) -> np.ndarray:
         """`rows` on the host: all samples, or the given ones."""
         index = np.arange(len(self.t)) if index is None else np.asarray(index)
-        return np.asarray(jax.jit(Demos.rows)(self, jnp.asarray(index)))
+        return np.asarray(_rows(self, jnp.asarray(index)))
 
     def save(self, path) -> None:
         np.savez_compressed(path, obs=self.obs, extra=self.extra, action=self.action, episode=self.episode, t=self.t,
@@ -157,6 +157,9 @@ class Demos:
             if missing:
                 raise ValueError(f"{path} is not a demonstration file (missing {sorted(missing)})")
             return Demos(z["obs"], z["extra"], z["action"], z["episode"], z["t"], int(z["history"]))
+
+
+_rows = jax.jit(Demos.rows)  # one wrapper: `windows` compiles once per index length
 
 
 def broadcast_batch(tree, num_envs: int):
