@@ -51,3 +51,30 @@ def peak_memory_gb() -> float | None:
     stats = jax.devices()[0].memory_stats() or {}
     peak = stats.get("peak_bytes_in_use")
     return None if peak is None else peak / 2**30
+
+
+def synthetic_demos(config: str, samples: int, episode_steps: int = 2000, seed: int = 0, saturate: float = 0.0):
+    """(experiment, the paper task's policy networks under `config`'s ppo.policy, `Demos` of standard-normal
+    observations in its layout, k = 10). Expert actions uniform in [-1, 1], or with `saturate` > 0
+    clip(N(0, saturate), -1, 1) (the heuristic's clipped commands: many exactly at the bounds)."""
+    import argparse
+
+    import numpy as np
+
+    from tactful_jax.agents.rollout import Demos
+    from tactful_jax.cli import learn
+    from tactful_jax.envs.bin_search import OBS_SIZE
+    from tactful_jax.networks import make_policy_networks
+
+    exp = learn._experiment(argparse.Namespace(config=config, set=""))
+    k, n_extra, n_actions = 10, 7, 12
+    rng = np.random.default_rng(seed)
+    episode = np.arange(samples) // episode_steps
+    if saturate > 0:
+        action = np.clip(rng.normal(0, saturate, (samples, n_actions)), -1, 1)
+    else:
+        action = rng.uniform(-1, 1, (samples, n_actions))
+    demos = Demos(rng.normal(size=(samples, OBS_SIZE)).astype(np.float32),
+                  rng.normal(size=(samples, n_extra)).astype(np.float32), action.astype(np.float32), episode,
+                  np.arange(samples) % episode_steps, k)  # fmt: skip
+    return exp, make_policy_networks(exp.ppo.policy, k, OBS_SIZE, n_actions, n_extra), demos

@@ -21,28 +21,15 @@ import time
 
 sys.path.insert(0, os.path.dirname(__file__))
 
-from _common import emit, peak_memory_gb  # noqa: E402
+from _common import emit, peak_memory_gb, synthetic_demos  # noqa: E402
 
 
 def fit(source: str, samples: int, episode_steps: int, epochs: int, config: str) -> dict:
     import jax.numpy as jnp
-    import numpy as np
 
     from tactful_jax.agents.bc import BCConfig, train_bc
-    from tactful_jax.agents.rollout import Demos
-    from tactful_jax.cli import learn
-    from tactful_jax.envs.bin_search import OBS_SIZE
-    from tactful_jax.networks import make_policy_networks
 
-    exp = learn._experiment(argparse.Namespace(config=config, set=""))
-    k, n_extra, n_actions = 10, 7, 12
-    rng = np.random.default_rng(0)
-    episode = np.arange(samples) // episode_steps
-    demos = Demos(rng.normal(size=(samples, OBS_SIZE)).astype(np.float32),
-                  rng.normal(size=(samples, n_extra)).astype(np.float32),
-                  rng.uniform(-1, 1, (samples, n_actions)).astype(np.float32), episode,
-                  np.arange(samples) % episode_steps, k)  # fmt: skip
-    nets = make_policy_networks(exp.ppo.policy, k, OBS_SIZE, n_actions, n_extra)
+    exp, nets, demos = synthetic_demos(config, samples, episode_steps)
     before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20
     t0 = time.perf_counter()
     obs = demos if source == "rows" else jnp.asarray(demos.windows())

@@ -8,7 +8,9 @@ decaying learning rate (to 0 at update `total_updates`, a runtime input of the p
 resumed with a larger `total_updates` runs the same compiled update). KL early stop: before
 each minibatch step the approximate KL between the rollout policy and the current one is
 measured on that minibatch; once above `target_kl`, that and all later steps of the update are
-skipped (masked, so the function stays one graph).
+skipped (masked, so the function stays one graph). `lr_schedule="adaptive"` instead: the rate
+follows that KL (rsl_rl's rule, `adapt_learning_rate`) and no step is skipped. Each update logs
+`learning_rate` (the mean over its minibatch steps).
 
 `PPOState` holds everything needed for an exact resume (params, optimiser, normaliser, env
 state, key, counters); checkpointing is the caller's (the CLI's) job.
@@ -31,6 +33,8 @@ from tactful_jax.agents import losses
 from tactful_jax.envs.bin_search import SAFETY_RULES
 from tactful_jax.networks import PolicyConfig, PolicyNetworks, make_policy_networks
 
+LR_SCHEDULES = ("linear", "adaptive")
+
 
 @dataclasses.dataclass(frozen=True)
 class PPOConfig:
@@ -49,6 +53,13 @@ class PPOConfig:
     entropy_cost: float = 1e-3
     value_cost: float = 0.5
     target_kl: float = 0.016
+    lr_schedule: str = "linear"
+    """"linear": `learning_rate` decaying linearly to 0 (the paper's; KL early stop at `target_kl`). "adaptive":
+    rsl_rl's KL-adaptive rate (mjlab's default), no early stop: before each minibatch step the rate, starting at
+    `learning_rate`, is divided by 1.5 where the approximate KL exceeds 2 x `target_kl` and multiplied by 1.5 where
+    it is below `target_kl` / 2, within [`lr_min`, `lr_max`]; it lives in the optimiser state (checkpointed)."""
+    lr_min: float = 1e-5
+    lr_max: float = 1e-2
     max_grad_norm: float = 0.5
     normalize_observations: bool = True
     episode_length: int | None = None
@@ -65,6 +76,11 @@ class PPOConfig:
             raise ValueError("num_envs, unroll_length, num_minibatches, epochs and total_updates must be >= 1")
         if not (0 < self.discount <= 1 and 0 <= self.gae_lambda <= 1 and self.clip > 0 and self.target_kl > 0):
             raise ValueError("need 0 < discount <= 1, 0 <= gae_lambda <= 1, clip > 0, target_kl > 0")
+        if self.lr_schedule not in LR_SCHEDULES:
+            raise ValueError(f"unknown lr_schedule {self.lr_schedule!r} (one of {', '.join(LR_SCHEDULES)})")
+        if self.lr_schedule == "adaptive" and not 0 < self.lr_min <= self.learning_rate <= self.lr_max:
+            raise ValueError(f"the adaptive schedule needs 0 < lr_min <= learning_rate <= lr_max, got {self.lr_min}, "
+                             f"{self.learning_rate}, {self.lr_max}")  # fmt: skip
 
 
 @struct.dataclass
@@ -114,7 +130,8 @@ class PPO:
 def learning_rate(config: PPOConfig, total_updates: int | jax.Array | None = None):
     """count -> learning rate: `config.learning_rate` decaying linearly to 0 over `total_updates` (default
     `config.total_updates`) x epochs x minibatches optimiser steps, then 0 (optax's `linear_schedule`, with a
-    length that may be traced)."""
+    length that may be traced). The count is of the steps taken: KL-stopped steps do not advance it, so
+    a run that stops early ends above 0 (its logged `learning_rate` says where)."""
     total = config.total_updates if total_updates is None else total_updates
     steps = jnp.asarray(total, jnp.int32) * (config.epochs * config.num_minibatches)
 
@@ -125,8 +142,26 @@ def learning_rate(config: PPOConfig, total_updates: int | jax.Array | None = Non
 
 
 def make_optimizer(config: PPOConfig, total_updates: int | jax.Array | None = None) -> optax.GradientTransformation:
-    schedule = learning_rate(config, total_updates)
-    return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), optax.adam(schedule))
+    if config.lr_schedule == "adaptive":  # the rate a hyper-parameter in the state, set by `minibatch_step`
+        adam = optax.inject_hyperparams(optax.adam)(learning_rate=config.learning_rate)
+    else:
+        adam = optax.adam(learning_rate(config, total_updates))
+    return optax.chain(optax.clip_by_global_norm(config.max_grad_norm), adam)
+
+
+def adapt_learning_rate(lr: jax.Array, kl: jax.Array, config: PPOConfig) -> jax.Array:
+    """rsl_rl's KL-adaptive rule: lr / 1.5 (not below `lr_min`) where kl > 2 target_kl, lr x 1.5 (not above
+    `lr_max`) where 0 < kl < target_kl / 2, else lr (a NaN KL too)."""
+    lr = jnp.where(kl > 2.0 * config.target_kl, jnp.maximum(lr / 1.5, config.lr_min), lr)
+    return jnp.where((kl > 0.0) & (kl < config.target_kl / 2.0), jnp.minimum(lr * 1.5, config.lr_max), lr)
+
+
+def current_learning_rate(config: PPOConfig, opt_state, total_updates: int | jax.Array | None = None) -> jax.Array:
+    """The rate the optimiser's next step takes (`make_optimizer`'s state)."""
+    adam = opt_state[1]
+    if config.lr_schedule == "adaptive":
+        return adam.hyperparams["learning_rate"]
+    return learning_rate(config, total_updates)(adam[1].count)
 
 
 def init_normalizer(size: int) -> running_statistics.RunningStatisticsState:
@@ -278,19 +313,25 @@ def make_ppo(
         total = pg + config.value_cost * vl - config.entropy_cost * entropy
         return total, {"policy_loss": pg, "value_loss": vl, "entropy": entropy}
 
-    def make_minibatch_step(normalizer, optimizer):
+    def make_minibatch_step(normalizer, optimizer, total_updates):
         def minibatch_step(carry, xs):
             params, opt_state, stopped = carry
             batch, key = xs
             obs, raw, old_log_prob = batch[0], batch[1], batch[2]
             logits = networks.actor_logits(params, policy_obs(normalizer, obs))
             kl = losses.approx_kl(networks.dist.log_prob(logits, raw), old_log_prob)
-            stopped = stopped | (kl > config.target_kl)
+            if config.lr_schedule == "adaptive":  # the rate follows the KL; every step is taken
+                clip_state, adam = opt_state
+                lr = adapt_learning_rate(adam.hyperparams["learning_rate"], kl, config)
+                opt_state = (clip_state, adam._replace(hyperparams={**adam.hyperparams, "learning_rate": lr}))
+            else:
+                stopped = stopped | (kl > config.target_kl)
+            lr = current_learning_rate(config, opt_state, total_updates)
             (_, info), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, normalizer, batch, key)
             updates, new_opt = optimizer.update(grads, opt_state, params)
             new_params = optax.apply_updates(params, updates)
             keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(stopped, b, a), new, old)  # noqa: E731
-            info = {**info, "approx_kl": kl, "applied": 1.0 - stopped.astype(jnp.float32)}
+            info = {**info, "approx_kl": kl, "applied": 1.0 - stopped.astype(jnp.float32), "learning_rate": lr}
             return (keep(new_params, params), keep(new_opt, opt_state), stopped), info
 
         return minibatch_step
@@ -301,7 +342,7 @@ def make_ppo(
         normalizer = state.normalizer
         if config.normalize_observations:
             normalizer = running_statistics.update(normalizer, tr.obs.reshape(-1, tr.obs.shape[-1]))
-        minibatch_step = make_minibatch_step(normalizer, make_optimizer(config, total_updates))
+        minibatch_step = make_minibatch_step(normalizer, make_optimizer(config, total_updates), total_updates)
         # Old log-probs and values under the updated normaliser, so the first ratio is exactly 1.
         logits = networks.actor_logits(state.params, policy_obs(normalizer, tr.obs))
         old_log_prob = networks.dist.log_prob(logits, tr.raw_action)

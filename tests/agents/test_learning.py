@@ -12,7 +12,7 @@ from toy_env import A, D, K, ToyEnv
 from tactful_jax import checkpoints
 from tactful_jax.agents import losses
 from tactful_jax.agents.bc import BCConfig, train_bc
-from tactful_jax.agents.ppo import PPOConfig, learning_rate, make_ppo
+from tactful_jax.agents.ppo import PPOConfig, adapt_learning_rate, current_learning_rate, learning_rate, make_ppo
 from tactful_jax.agents.rollout import Demos
 from tactful_jax.envs.bin_search import OBS_SIZE
 from tactful_jax.networks import PolicyConfig, make_policy_networks, split_observation
@@ -148,7 +148,10 @@ def ppo():
     return make_ppo(ToyEnv(), CFG, K, D)
 
 
-def test_ppo_learns_the_trivial_env(ppo):
+@pytest.mark.parametrize("schedule", ["linear", "adaptive"])
+def test_ppo_learns_the_trivial_env(ppo, schedule):
+    if schedule == "adaptive":
+        ppo = make_ppo(ToyEnv(), dataclasses.replace(CFG, lr_schedule="adaptive"), K, D)
     state = ppo.init(jax.random.PRNGKey(0))
     rewards = []
     for _ in range(CFG.total_updates):
@@ -168,6 +171,38 @@ def test_kl_early_stop_skips_updates():
     _, m = ppo.update(ppo.init(jax.random.PRNGKey(0)))
     assert float(m["early_stopped"]) == 1.0
     assert 0.0 < float(m["applied"]) < 1.0  # some steps ran, then the rest were skipped
+    # the logged rate: minibatch i's is the linear schedule's at the steps taken before it (a skipped step takes none)
+    steps, taken = cfg.epochs * cfg.num_minibatches, round(float(m["applied"]) * cfg.epochs * cfg.num_minibatches)
+    hand = [cfg.learning_rate * (1 - min(i, taken) / (cfg.total_updates * steps)) for i in range(steps)]
+    np.testing.assert_allclose(float(m["learning_rate"]), np.mean(hand), rtol=1e-5)
+
+
+def test_the_adaptive_learning_rate_follows_the_kl(tmp_path):
+    cfg = PPOConfig(lr_schedule="adaptive", target_kl=0.01, learning_rate=1e-3, lr_min=1e-4, lr_max=2e-3)
+    for kl, want in [(0.03, 1e-3 / 1.5), (0.0201, 1e-3 / 1.5), (0.02, 1e-3), (0.01, 1e-3), (0.005, 1e-3),
+                     (0.0049, 1.5e-3), (0.0, 1e-3), (np.nan, 1e-3), (np.inf, 1e-3 / 1.5)]:  # fmt: skip
+        np.testing.assert_allclose(float(adapt_learning_rate(jnp.float32(1e-3), jnp.float32(kl), cfg)), want, rtol=1e-6)
+    np.testing.assert_allclose(float(adapt_learning_rate(jnp.float32(1.2e-4), jnp.float32(1.0), cfg)), 1e-4)
+    np.testing.assert_allclose(float(adapt_learning_rate(jnp.float32(1.9e-3), jnp.float32(1e-3), cfg)), 2e-3)
+    with pytest.raises(ValueError, match="unknown lr_schedule 'cosine'"):
+        PPOConfig(lr_schedule="cosine")
+    with pytest.raises(ValueError, match="lr_min <= learning_rate <= lr_max"):
+        PPOConfig(lr_schedule="adaptive", learning_rate=1e-6)
+    # In PPO: a rate far too large for a tiny KL target is cut at every step whose KL (from the rollout policy,
+    # measured before the step) is above 2 x target, i.e. all but the first (KL 0), and no step is skipped.
+    cfg = PPOConfig(policy=TINY, num_envs=64, unroll_length=8, num_minibatches=4, epochs=8, total_updates=5,
+                    learning_rate=0.05, target_kl=1e-4, lr_schedule="adaptive", lr_min=1e-12, lr_max=0.1)  # fmt: skip
+    ppo = make_ppo(ToyEnv(), cfg, K, D)
+    state, m = ppo.update(ppo.init(jax.random.PRNGKey(0)))
+    n = cfg.epochs * cfg.num_minibatches
+    rates = [cfg.learning_rate] + [cfg.learning_rate / 1.5**i for i in range(1, n)]
+    np.testing.assert_allclose(float(m["learning_rate"]), np.mean(rates), rtol=1e-5)
+    np.testing.assert_allclose(float(current_learning_rate(cfg, state.opt_state)), rates[-1], rtol=1e-5)
+    assert float(m["applied"]) == 1.0 and float(m["early_stopped"]) == 0.0
+    # the rate is in the checkpoint: a resumed run goes on from it
+    checkpoints.save(tmp_path, 1, state, cfg)
+    _, restored = checkpoints.restore_latest(tmp_path, ppo.init(jax.random.PRNGKey(1)))
+    assert float(current_learning_rate(cfg, restored.opt_state)) == float(current_learning_rate(cfg, state.opt_state))
 
 
 def test_resume_from_checkpoint_gives_the_same_next_update(ppo, tmp_path):

@@ -1,0 +1,108 @@
+"""How far one PPO optimiser step moves the paper's actor: the approximate KL (the quantity PPO's early
+stop and the adaptive rate read, `losses.approx_kl`) between the policy that sampled a minibatch and the
+policy after Adam steps on the clipped surrogate, against the learning rate.
+
+Synthetic data (not the task's): standard-normal observations in the task's layout and standard-normal
+advantages, the paper's networks (configs' ppo.policy) and PPO's optimiser (gradient clip 0.5, Adam). The
+actor is fresh (`init`) or behaviour-cloned for `--bc-epochs` on clipped-normal expert actions (`bc`:
+many exactly at the +-1 bounds, like the heuristic's). Each of `--steps` steps takes the next minibatch
+of `--batch` samples; the KL after n steps is measured on a held-out minibatch of the same policy's
+samples, so it is what the next minibatch step of a PPO update would see.
+
+Metrics: ppo_step_kl (after 1 step and after --steps), actor_entropy (the actor's, nats, Brax's
+NormalTanh estimate), with `method` init | bc, `lr`, `steps`, `batch` the minibatch.
+
+  python benchmarks/ppo_step_kl.py --out benchmarks/results/ppo_step_kl.jsonl
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from functools import partial
+
+sys.path.insert(0, os.path.dirname(__file__))
+
+from _common import emit, synthetic_demos  # noqa: E402
+
+
+def kl_by_step(nets, clip, steps, params, data, lr):
+    """[steps] KL on the held-out minibatch (data's last) after each Adam step (PPO's optimiser at rate `lr`)
+    on minibatch i's clipped surrogate. data: (policy obs, raw actions, their log-probs, advantages), each
+    [steps + 1, B, ...]."""
+    import jax
+    import optax
+
+    from tactful_jax.agents import losses
+    from tactful_jax.agents.ppo import PPOConfig, make_optimizer
+
+    obs, raw, old, adv = data
+    log_prob = lambda p, i: nets.dist.log_prob(nets.actor_logits(p, obs[i]), raw[i])  # noqa: E731
+    surrogate = lambda p, i: losses.ppo_policy_loss(log_prob(p, i), old[i], adv[i], clip)  # noqa: E731
+    opt = make_optimizer(PPOConfig(learning_rate=1.0, total_updates=1_000_000))  # rate ~1, scaled by lr below
+
+    def step(c, i):
+        p, s = c
+        u, s = opt.update(jax.grad(surrogate)(p, i), s, p)
+        p = optax.apply_updates(p, jax.tree.map(lambda x: lr * x, u))
+        return (p, s), losses.approx_kl(log_prob(p, steps), old[steps])
+
+    return jax.lax.scan(step, (params, opt.init(params)), jax.numpy.arange(steps))[1]
+
+
+def main() -> None:
+    import jax
+    import jax.numpy as jnp
+    from brax.training.acme import running_statistics
+
+    from tactful_jax.agents.bc import BCConfig, train_bc
+    from tactful_jax.agents.ppo import init_normalizer
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--config", default="experiment_paper", help="whose networks (ppo.policy)")
+    ap.add_argument("--lrs", type=float, nargs="+", default=[1e-3, 3e-4, 1e-4, 3e-5])
+    ap.add_argument("--steps", type=int, default=8)
+    ap.add_argument("--batch", type=int, default=256)
+    ap.add_argument("--bc-samples", type=int, default=4000)
+    ap.add_argument("--bc-epochs", type=int, default=3)
+    ap.add_argument("--methods", nargs="+", default=["init", "bc"], choices=["init", "bc"])
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+
+    exp, nets, demos = synthetic_demos(args.config, args.bc_samples, saturate=1.0)
+    n_policy = nets.policy_obs_size
+    # the pool the minibatches come from: (steps + 1 held out) x batch windows
+    pool = jnp.asarray(demos.windows()[: (args.steps + 1) * args.batch])
+    if len(pool) < (args.steps + 1) * args.batch:
+        raise ValueError(f"--bc-samples {args.bc_samples} < (steps + 1) x batch = {(args.steps + 1) * args.batch}")
+    for method in args.methods:
+        if method == "bc":
+            cfg = BCConfig(policy=exp.ppo.policy, epochs=args.bc_epochs)
+            bc = train_bc(nets, demos, jnp.asarray(demos.action), cfg)
+            params, normalizer = bc.params, bc.normalizer
+            fields = {"bc_val_loss": float(bc.val_loss[-1]), "bc_epochs": args.bc_epochs}
+        else:
+            params = nets.init(jax.random.PRNGKey(0))
+            normalizer = running_statistics.update(init_normalizer(pool.shape[-1]), pool)
+            fields = {}
+        obs = running_statistics.normalize(pool, normalizer)[..., :n_policy]
+        logits = nets.actor_logits(params, obs)
+        raw = nets.dist.sample_no_postprocessing(logits, jax.random.PRNGKey(1))
+        old = nets.dist.log_prob(logits, raw)
+        adv = jax.random.normal(jax.random.PRNGKey(2), old.shape)
+        entropy = float(jnp.mean(nets.dist.entropy(logits, jax.random.PRNGKey(3))))
+        emit("ppo_step_kl", "actor_entropy", entropy, "nats", args.out, method=method, batch=len(pool),
+             config=args.config, synthetic=True, **fields)  # fmt: skip
+        split = lambda x: x.reshape(args.steps + 1, args.batch, *x.shape[1:])  # noqa: E731
+        run = jax.jit(partial(kl_by_step, nets, exp.ppo.clip, args.steps))
+        data = tuple(split(x) for x in (obs, raw, old, adv))
+        for lr in args.lrs:
+            kls = [float(x) for x in run(params, data, jnp.float32(lr))]
+            for n in sorted({1, args.steps}):
+                emit("ppo_step_kl", "ppo_step_kl", kls[n - 1], "nats", args.out, method=method, lr=lr, steps=n,
+                     batch=args.batch, config=args.config, synthetic=True, kl_by_step=kls, **fields)  # fmt: skip
+
+
+if __name__ == "__main__":
+    main()
