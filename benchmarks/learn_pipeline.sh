@@ -11,7 +11,9 @@
 #
 # LEARN_CONFIG (experiment_paper), LEARN_SET (JSON overrides of the first call; a resumed training
 # keeps its own), LEARN_EVAL_ENVS (0: the config's eval_envs), LEARN_EVAL_BC (set: evaluate the BC
-# actor alone too, method bc), LEARN_CACHE (the JAX compilation cache, /tmp/jax_cache), PY (python3).
+# actor alone too, method bc), LEARN_PPO_STOP (set: PPO ends at its newest checkpoint, the training time
+# and the evaluation follow: what a session whose device time ends first can still measure), LEARN_CACHE
+# (the JAX compilation cache, /tmp/jax_cache), PY (python3).
 # gpu_run.sh learn calls it on the device.
 set -uo pipefail
 [ $# -eq 2 ] || { echo "usage: $0 RUN_DIR SECONDS" >&2; exit 2; }
@@ -22,6 +24,9 @@ minutes() { awk -v s="$1" 'BEGIN { printf "%.4f", s / 60 }'; }
 need() { [ "$(left)" -gt 0 ] || { echo "[learn] out of time before $1: call again"; exit 3; }; }  # timeout 0 = none
 TJ=("$PY" -m tactful_jax.cli.main); K=(--cache-dir "${LEARN_CACHE:-/tmp/jax_cache}")
 C=(--config "${LEARN_CONFIG:-experiment_paper}" --set "${LEARN_SET:-}")
+if [ -n "${LEARN_PPO_STOP:-}" ] && [ ! -f "$R/ppo/experiment.json" ]; then  # before anything runs
+  echo "[learn] LEARN_PPO_STOP: no PPO run in $R/ppo to stop" >&2; exit 1
+fi
 mkdir -p "$R"
 if [ ! -f "$R/bc_metrics.jsonl" ]; then
   if [ ! -f "$R/demos.json" ]; then
@@ -29,6 +34,9 @@ if [ ! -f "$R/bc_metrics.jsonl" ]; then
   fi
   need pretrain-bc; echo "[learn] pretrain-bc ($(left) s left)"
   timeout "$(left)" "${TJ[@]}" pretrain-bc "${C[@]}" --out "$R" --demos "$R/demos.npz" "${K[@]}" || exit 1
+fi
+if [ -n "${LEARN_PPO_STOP:-}" ] && [ ! -f "$R/ppo/done" ]; then
+  echo "[learn] PPO ends at its newest checkpoint (LEARN_PPO_STOP)"; touch "$R/ppo/done"
 fi
 if [ ! -f "$R/ppo/done" ]; then
   limit=$(($(left) - MARGIN))
