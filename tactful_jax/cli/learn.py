@@ -223,8 +223,9 @@ def cmd_train(args) -> int:
             for k, v in rec.items():
                 if writer is not None and isinstance(v, float) and np.isfinite(v):
                     writer.add_scalar(k, v, u)
+            n_steps = exp.ppo.epochs * exp.ppo.num_minibatches  # minibatch steps an update; taken: not KL-stopped
             msg = (f"[{u}/{exp.ppo.total_updates}] reward/step {rec['reward_per_step']:.4f} kl {rec['approx_kl']:.4f} "
-                   f"lr {rec['learning_rate']:.2e}")  # fmt: skip
+                   f"lr {rec['learning_rate']:.2e} steps {round(rec['applied'] * n_steps)}/{n_steps}")  # fmt: skip
             print(f"\r{msg} {rec['env_steps_per_s']:.0f} env steps/s", end="", file=sys.stderr)
             stopped = stop.reason() if u < exp.ppo.total_updates else None
             if u % exp.checkpoint_every == 0 or u == exp.ppo.total_updates or stopped:
