@@ -162,6 +162,12 @@ def _mesh(args):
     return sharding.data_mesh(devices[:n]) if n > 1 else None
 
 
+CURVES = ("reward_per_step", "episode_success", "episode_chamfer_m", "episode_failure_safety",
+          "episodes_ended", "approx_kl", "applied", "learning_rate", "entropy", "value_loss", "policy_loss",
+          "env_steps_per_s")  # fmt: skip
+"""What `training_curves.png` shows (those a run's last update logged)."""
+
+
 def cmd_train(args) -> int:
     import jax
     import numpy as np
@@ -208,6 +214,7 @@ def cmd_train(args) -> int:
     # train_s: the wall time of this run's training commands so far (the earlier ones' from the log)
     logged = plots.read_jsonl(out / "metrics.jsonl") if (out / "metrics.jsonl").is_file() else []
     before_s, device = max((r.get("train_s", 0.0) for r in logged), default=0.0), device_name()
+    t_loop = time.monotonic()
     with stop, (out / "metrics.jsonl").open("a") as log:
         while int(state.update) < exp.ppo.total_updates:
             state, metrics = ppo.update(state)
@@ -215,6 +222,9 @@ def cmd_train(args) -> int:
             rec = {"update": u, "env_steps": float(state.env_steps), **{k: float(v) for k, v in metrics.items()}}
             if u == start + 1:  # the first update includes compilation: time from its end
                 t0 = time.perf_counter()
+                # this command's fixed costs: env, networks, BC restore, init / resume; the first update (its
+                # compile, or the persistent cache's load, and one update)
+                rec["startup_s"], rec["first_update_s"] = t_loop - t_cmd, time.monotonic() - t_loop
             rate = (u - start - 1) * exp.ppo.num_envs * exp.ppo.unroll_length / max(time.perf_counter() - t0, 1e-9)
             rec["env_steps_per_s"] = rate if u > start + 1 else float("nan")
             rec["train_s"], rec["device"] = before_s + time.monotonic() - t_cmd, device
@@ -237,7 +247,8 @@ def cmd_train(args) -> int:
     if writer is not None:
         writer.close()
     print(file=sys.stderr)
-    curves = plots.training_curves(plots.read_jsonl(out / "metrics.jsonl"), out / "training_curves.png")
+    rows = plots.read_jsonl(out / "metrics.jsonl")
+    curves = plots.training_curves(rows, out / "training_curves.png", keys=tuple(k for k in CURVES if k in rows[-1]))
     print(json.dumps({"run": str(out), "updates": int(state.update), "env_steps": float(state.env_steps),
                       "curves": str(curves), "stopped": stopped}))  # fmt: skip
     return STOPPED if stopped else 0

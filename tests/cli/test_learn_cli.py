@@ -62,6 +62,12 @@ def test_demos_bc_ppo_resume_eval(tmp_path, capsys):
     # train_s goes on from the stopped command's (its compile too) and the device is named
     t = [r["train_s"] for r in lines]
     assert 0 < t[0] < t[1] < t[2] and all(r["device"] == "cpu:cpu" and r["episodes_ended"] >= 0 for r in lines)
+    # each command's first update says what came before it and what it took (compile included); a command's time
+    # is more than those two, and the resumed command's (update 2) adds to the first's
+    assert [("startup_s" in r, "first_update_s" in r) for r in lines] == [(True, True), (True, True), (False, False)]
+    assert all(r["startup_s"] > 0 and r["first_update_s"] > 0 for r in lines[:2])
+    assert lines[0]["startup_s"] + lines[0]["first_update_s"] <= t[0]
+    assert t[0] + lines[1]["startup_s"] + lines[1]["first_update_s"] <= t[1]
     assert minutes_to_target(lines, target=1.0, window=1)["minutes_total"] == pytest.approx(t[2] / 60)
     assert _image_size(f"{run}/training_curves.png")[0] > 300
     for who, method in ((run, "ours"), (f"{out}/bc", "bc"), ("heuristic", "heuristic")):
