@@ -7,7 +7,8 @@ advantages, the paper's networks (configs' ppo.policy) and PPO's optimiser (grad
 actor is fresh (`init`) or behaviour-cloned for `--bc-epochs` on clipped-normal expert actions (`bc`:
 many exactly at the +-1 bounds, like the heuristic's). Each of `--steps` steps takes the next minibatch
 of `--batch` samples; the KL after n steps is measured on a held-out minibatch of the same policy's
-samples, so it is what the next minibatch step of a PPO update would see.
+samples, so it is what the next minibatch step of a PPO update would see. `--demos DIR/demos.npz`
+(collect-demos): the task's observations and the heuristic's actions instead (advantages synthetic).
 
 Metrics: ppo_step_kl (after 1 step and after --steps), actor_entropy (the actor's, nats, Brax's
 NormalTanh estimate), with `method` init | bc, `lr`, `steps`, `batch` the minibatch.
@@ -58,6 +59,9 @@ def main() -> None:
 
     from tactful_jax.agents.bc import BCConfig, train_bc
     from tactful_jax.agents.ppo import init_normalizer
+    from tactful_jax.agents.rollout import Demos
+    from tactful_jax.envs.bin_search import OBS_SIZE
+    from tactful_jax.networks import make_policy_networks
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--config", default="experiment_paper", help="whose networks (ppo.policy)")
@@ -67,15 +71,22 @@ def main() -> None:
     ap.add_argument("--bc-samples", type=int, default=4000)
     ap.add_argument("--bc-epochs", type=int, default=3)
     ap.add_argument("--methods", nargs="+", default=["init", "bc"], choices=["init", "bc"])
+    ap.add_argument("--demos", default="", help="a demos.npz (collect-demos) instead of synthetic data")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
 
     exp, nets, demos = synthetic_demos(args.config, args.bc_samples, saturate=1.0)
+    source = {"synthetic": True}
+    if args.demos:  # the task's own observations and the heuristic's actions; advantages stay synthetic
+        demos = Demos.load(args.demos)
+        sizes = (demos.action.shape[1], demos.extra.shape[1])
+        nets = make_policy_networks(exp.ppo.policy, demos.history, OBS_SIZE, *sizes)
+        source = {"synthetic": False, "demos": args.demos, "demo_samples": len(demos.t)}
     n_policy = nets.policy_obs_size
     # the pool the minibatches come from: (steps + 1 held out) x batch windows
     pool = jnp.asarray(demos.windows()[: (args.steps + 1) * args.batch])
     if len(pool) < (args.steps + 1) * args.batch:
-        raise ValueError(f"--bc-samples {args.bc_samples} < (steps + 1) x batch = {(args.steps + 1) * args.batch}")
+        raise ValueError(f"{len(demos.t)} samples < (steps + 1) x batch = {(args.steps + 1) * args.batch}")
     for method in args.methods:
         if method == "bc":
             cfg = BCConfig(policy=exp.ppo.policy, epochs=args.bc_epochs)
@@ -93,7 +104,7 @@ def main() -> None:
         adv = jax.random.normal(jax.random.PRNGKey(2), old.shape)
         entropy = float(jnp.mean(nets.dist.entropy(logits, jax.random.PRNGKey(3))))
         emit("ppo_step_kl", "actor_entropy", entropy, "nats", args.out, method=method, batch=len(pool),
-             config=args.config, synthetic=True, **fields)  # fmt: skip
+             config=args.config, **source, **fields)  # fmt: skip
         split = lambda x: x.reshape(args.steps + 1, args.batch, *x.shape[1:])  # noqa: E731
         run = jax.jit(partial(kl_by_step, nets, exp.ppo.clip, args.steps))
         data = tuple(split(x) for x in (obs, raw, old, adv))
@@ -101,7 +112,7 @@ def main() -> None:
             kls = [float(x) for x in run(params, data, jnp.float32(lr))]
             for n in sorted({1, args.steps}):
                 emit("ppo_step_kl", "ppo_step_kl", kls[n - 1], "nats", args.out, method=method, lr=lr, steps=n,
-                     batch=args.batch, config=args.config, synthetic=True, kl_by_step=kls, **fields)  # fmt: skip
+                     batch=args.batch, config=args.config, kl_by_step=kls, **source, **fields)  # fmt: skip
 
 
 if __name__ == "__main__":
