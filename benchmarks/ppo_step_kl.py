@@ -75,9 +75,10 @@ def main() -> None:
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
 
-    exp, nets, demos = synthetic_demos(args.config, args.bc_samples, saturate=1.0)
+    # with --demos the task's own observations and the heuristic's actions (advantages stay synthetic)
+    exp, nets, demos = synthetic_demos(args.config, 0 if args.demos else args.bc_samples, saturate=1.0)
     source = {"synthetic": True}
-    if args.demos:  # the task's own observations and the heuristic's actions; advantages stay synthetic
+    if args.demos:
         demos = Demos.load(args.demos)
         sizes = (demos.action.shape[1], demos.extra.shape[1])
         nets = make_policy_networks(exp.ppo.policy, demos.history, OBS_SIZE, *sizes)

@@ -214,6 +214,7 @@ def cmd_train(args) -> int:
     # train_s: the wall time of this run's training commands so far (the earlier ones' from the log)
     logged = plots.read_jsonl(out / "metrics.jsonl") if (out / "metrics.jsonl").is_file() else []
     before_s, device = max((r.get("train_s", 0.0) for r in logged), default=0.0), device_name()
+    n_steps = exp.ppo.epochs * exp.ppo.num_minibatches  # minibatch steps an update; taken: not KL-stopped
     t_loop = time.monotonic()
     with stop, (out / "metrics.jsonl").open("a") as log:
         while int(state.update) < exp.ppo.total_updates:
@@ -233,7 +234,6 @@ def cmd_train(args) -> int:
             for k, v in rec.items():
                 if writer is not None and isinstance(v, float) and np.isfinite(v):
                     writer.add_scalar(k, v, u)
-            n_steps = exp.ppo.epochs * exp.ppo.num_minibatches  # minibatch steps an update; taken: not KL-stopped
             msg = (f"[{u}/{exp.ppo.total_updates}] reward/step {rec['reward_per_step']:.4f} kl {rec['approx_kl']:.4f} "
                    f"lr {rec['learning_rate']:.2e} steps {round(rec['applied'] * n_steps)}/{n_steps}")  # fmt: skip
             print(f"\r{msg} {rec['env_steps_per_s']:.0f} env steps/s", end="", file=sys.stderr)
