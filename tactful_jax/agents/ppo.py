@@ -2,8 +2,15 @@
 
 `make_ppo(env, config)` returns a `PPO` with `init(key) -> PPOState` and `update(state) ->
 (state, metrics)`: one jitted function that rolls the batched env for `unroll_length` steps,
-updates the observation normaliser, computes GAE with the critic (which sees the privileged
-observation), and runs `epochs` x `num_minibatches` clipped-surrogate steps with a linearly
+computes GAE with the critic (which sees the privileged observation), runs `epochs` x
+`num_minibatches` clipped-surrogate steps, then updates the observation normaliser with the
+rollout's observations. The losses see the observations normalised as the policy saw them when
+it acted (rsl_rl stores them so), so the ratio's denominator is the rollout's own log-probability
+and the first ratio is exactly 1. (Normalising them afresh under the updated normaliser moves the
+policy by the normaliser's change: the rollout's samples can land in the far tails of the policy
+being trained, where a tiny step makes a huge ratio. `normalizer_kl` logs how far the normaliser's
+update moves the rollout's policy on its own samples.) `obs_abs_max`: the largest normalised policy
+observation the rollout's policy saw. The steps take a linearly
 decaying learning rate (to 0 at update `total_updates`, a runtime input of the program: a run
 resumed with a larger `total_updates` runs the same compiled update). KL early stop: before
 each minibatch step the approximate KL between the rollout policy and the current one is
@@ -339,19 +346,15 @@ def make_ppo(
     def update(state: PPOState, total_updates: jax.Array):
         k_roll, k_epochs, k_next = jax.random.split(state.key, 3)
         env_state, tr = rollout(state.params, state.normalizer, state.env_state, k_roll)
+        # the losses under the rollout's normaliser: the old log-probs are the rollout's own (ratio 1 at first)
         normalizer = state.normalizer
-        if config.normalize_observations:
-            normalizer = running_statistics.update(normalizer, tr.obs.reshape(-1, tr.obs.shape[-1]))
         minibatch_step = make_minibatch_step(normalizer, make_optimizer(config, total_updates), total_updates)
-        # Old log-probs and values under the updated normaliser, so the first ratio is exactly 1.
-        logits = networks.actor_logits(state.params, policy_obs(normalizer, tr.obs))
-        old_log_prob = networks.dist.log_prob(logits, tr.raw_action)
         values = networks.value(state.params, normalise(normalizer, tr.obs))
         bootstrap = networks.value(state.params, normalise(normalizer, env_state.obs["privileged_state"]))
         targets, adv = losses.gae(tr.reward, values, bootstrap, tr.termination, tr.truncation,
                                   config.discount, config.gae_lambda)  # fmt: skip
         flat = lambda x: x.reshape(-1, *x.shape[2:])  # noqa: E731
-        data = (flat(tr.obs), flat(tr.raw_action), flat(old_log_prob), flat(adv), flat(targets))
+        data = (flat(tr.obs), flat(tr.raw_action), flat(tr.log_prob), flat(adv), flat(targets))
         n = data[0].shape[0]
 
         def epoch(carry, k):
@@ -368,6 +371,11 @@ def make_ppo(
         )
         done = tr.termination + tr.truncation
         metrics = {k: jnp.mean(v) for k, v in info.items()}
+        metrics["obs_abs_max"] = jnp.max(jnp.abs(policy_obs(state.normalizer, tr.obs)))
+        if config.normalize_observations:  # the next rollout's normaliser, and how far it moves the rollout policy
+            normalizer = running_statistics.update(normalizer, tr.obs.reshape(-1, tr.obs.shape[-1]))
+            logits = networks.actor_logits(state.params, policy_obs(normalizer, tr.obs))
+            metrics["normalizer_kl"] = losses.approx_kl(networks.dist.log_prob(logits, tr.raw_action), tr.log_prob)
         metrics["early_stopped"] = stopped.astype(jnp.float32)
         metrics["reward_per_step"] = jnp.mean(tr.reward)
         metrics["episodes_done"] = jnp.sum(done)

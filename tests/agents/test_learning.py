@@ -264,6 +264,33 @@ def test_a_longer_run_is_the_same_program_with_its_own_learning_rate(ppo, tmp_pa
     assert max(float(jnp.max(jnp.abs(x - y))) for x, y in leaves) > 0
 
 
+def test_the_losses_see_the_observations_as_the_rollout_policy_did():
+    """A BC warm start from narrow demonstrations (goals shown a tenth of the env's size) whose
+    normaliser is theirs: the env's observations land far out (`obs_abs_max`) and the BC actor acts
+    on them. The losses see them as it did, so the KL from the rollout policy after a few steps (8,
+    at a large rate) stays small, although the normaliser's update (after the steps) moves that
+    policy a long way on its own samples (`normalizer_kl`). Normalising the rollout afresh under the
+    updated normaliser puts its samples in the far tails of the policy being trained."""
+    env = ToyEnv()
+    states = jax.vmap(env.reset)(jax.random.split(jax.random.PRNGKey(0), 512))
+    goal = states.pipeline_state.goal
+    obs = jax.vmap(env.step)(states, goal).obs["privileged_state"]  # both history slots filled
+    narrow = jnp.ones(obs.shape[-1]).at[jnp.array([0, 1, D, D + 1, K * D + K])].set(0.1)
+    nets = make_policy_networks(TINY, K, D, A, 1)
+    bc = train_bc(nets, obs * narrow, goal, BCConfig(policy=TINY, epochs=30, batch_size=64, learning_rate=3e-3))
+    cfg = PPOConfig(policy=TINY, num_envs=64, unroll_length=8, num_minibatches=4, epochs=2, total_updates=5,
+                    learning_rate=1e-2, target_kl=1e6)  # fmt: skip
+    ppo = make_ppo(ToyEnv(), cfg, K, D, init_params={"actor": bc.params["actor"]}, init_normalizer_state=bc.normalizer)
+    state, m = ppo.update(ppo.init(jax.random.PRNGKey(0)))
+    # the reset's empty history slot and its mask, constant in the demonstrations: at the normaliser's 1e-6 std floor
+    assert float(m["obs_abs_max"]) > 1e5, float(m["obs_abs_max"])
+    assert float(m["normalizer_kl"]) > 0.1, float(m["normalizer_kl"])
+    assert float(m["approx_kl"]) < 0.25, float(m["approx_kl"])  # 0.09 here; 0.57 under the updated normaliser
+    # the next rollout's normaliser: the BC one updated with this rollout's observations
+    count = lambda n: int(np.asarray(n.count))  # noqa: E731
+    assert count(state.normalizer) == count(bc.normalizer) + cfg.num_envs * cfg.unroll_length
+
+
 def test_warm_start_from_bc_keeps_the_actor_and_normaliser():
     obs, actions = _expert_data(256)
     nets = make_policy_networks(TINY, K, D, A, 1)
