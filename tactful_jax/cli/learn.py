@@ -163,8 +163,8 @@ def _mesh(args):
 
 
 CURVES = ("reward_per_step", "episode_success", "episode_chamfer_m", "episode_failure_safety",
-          "episodes_ended", "approx_kl", "applied", "learning_rate", "entropy", "value_loss", "policy_loss",
-          "env_steps_per_s")  # fmt: skip
+          "episodes_ended", "approx_kl", "normalizer_kl", "obs_abs_max", "applied", "learning_rate", "entropy",
+          "value_loss", "policy_loss", "env_steps_per_s")  # fmt: skip
 """What `training_curves.png` shows (those a run's last update logged)."""
 
 
