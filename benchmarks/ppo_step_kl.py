@@ -58,7 +58,7 @@ def main() -> None:
     from brax.training.acme import running_statistics
 
     from tactful_jax.agents.bc import BCConfig, train_bc
-    from tactful_jax.agents.ppo import init_normalizer
+    from tactful_jax.agents.ppo import init_normalizer, normalize_observations
     from tactful_jax.agents.rollout import Demos
     from tactful_jax.envs.bin_search import OBS_SIZE
     from tactful_jax.networks import make_policy_networks
@@ -98,7 +98,7 @@ def main() -> None:
             params = nets.init(jax.random.PRNGKey(0))
             normalizer = running_statistics.update(init_normalizer(pool.shape[-1]), pool)
             fields = {}
-        obs = running_statistics.normalize(pool, normalizer)[..., :n_policy]
+        obs = normalize_observations(pool, normalizer, exp.ppo.policy.obs_clip)[..., :n_policy]
         logits = nets.actor_logits(params, obs)
         raw = nets.dist.sample_no_postprocessing(logits, jax.random.PRNGKey(1))
         old = nets.dist.log_prob(logits, raw)

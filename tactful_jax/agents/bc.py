@@ -17,7 +17,7 @@ from brax.training.acme import running_statistics
 from flax import struct
 
 from tactful_jax.agents import losses
-from tactful_jax.agents.ppo import init_normalizer
+from tactful_jax.agents.ppo import init_normalizer, normalize_observations
 from tactful_jax.agents.rollout import Demos
 from tactful_jax.networks import PolicyConfig, PolicyNetworks
 
@@ -91,7 +91,7 @@ def train_bc(networks: PolicyNetworks, obs: jax.Array | Demos, actions: jax.Arra
     n_train = train_idx.shape[0]
     batch = min(config.batch_size, n_train)
     steps_per_epoch = max(n_train // batch, 1)
-    n_policy = networks.policy_obs_size
+    n_policy, clip = networks.policy_obs_size, config.policy.obs_clip
     params = networks.init(k_init)
     opt = optax.adamw(
         optax.cosine_decay_schedule(config.learning_rate, config.epochs * steps_per_epoch),
@@ -109,7 +109,7 @@ def train_bc(networks: PolicyNetworks, obs: jax.Array | Demos, actions: jax.Arra
     normalizer = normalizer_of(data, _chunks(train_idx, min(CHUNK, n_train)))
 
     def predict(actor, o):
-        return networks.mode({"actor": actor}, running_statistics.normalize(o, normalizer)[..., :n_policy])
+        return networks.mode({"actor": actor}, normalize_observations(o, normalizer, clip)[..., :n_policy])
 
     def loss(actor, o, a):
         return losses.bc_loss(predict(actor, o), a)

@@ -175,6 +175,13 @@ def init_normalizer(size: int) -> running_statistics.RunningStatisticsState:
     return running_statistics.init_state(specs.Array((size,), jnp.dtype("float32")))
 
 
+def normalize_observations(obs: jax.Array, normalizer: running_statistics.RunningStatisticsState,
+                           clip: float | None = None) -> jax.Array:  # fmt: skip
+    """Brax's running-statistics normalisation, each value then clipped to +-clip (None: not clipped;
+    `PolicyConfig.obs_clip`): what BC's and PPO's networks see."""
+    return running_statistics.normalize(obs, normalizer, max_abs_value=clip)
+
+
 def _masked_mean(values: jax.Array, weight: jax.Array) -> jax.Array:
     """Mean of `values` where `weight` is 1; NaN where it is nowhere."""
     n = jnp.sum(weight)
@@ -270,7 +277,7 @@ def make_ppo(
     def normalise(normalizer, obs):
         if not config.normalize_observations:
             return obs
-        return running_statistics.normalize(obs, normalizer)
+        return normalize_observations(obs, normalizer, config.policy.obs_clip)
 
     def policy_obs(normalizer, priv):
         return normalise(normalizer, priv)[..., :n_policy]

@@ -37,6 +37,11 @@ class PolicyConfig:
     init_std_param: float = -0.5
     """Initial pre-softplus action std (std = softplus(p) + min_std, as in Brax)."""
     min_std: float = 0.05
+    obs_clip: float | None = None
+    """Each normalised observation value clipped to +-obs_clip before the networks see it (BC's and PPO's
+    `agents.ppo.normalize_observations`; None: not clipped, Brax's default; Stable-Baselines3 clips at 10).
+    A value far outside the normaliser's statistics (a taxel the demonstrations rarely touched: hundreds
+    to millions of standard deviations) then reads as a bounded one."""
 
     def __post_init__(self):
         if self.width < 1 or self.layers < 0 or self.heads < 1 or self.mlp_ratio < 1:
@@ -45,6 +50,8 @@ class PolicyConfig:
             raise ValueError(f"width ({self.width}) must be divisible by heads ({self.heads})")
         if self.min_std <= 0:
             raise ValueError(f"min_std must be > 0, got {self.min_std}")
+        if self.obs_clip is not None and not self.obs_clip > 0:
+            raise ValueError(f"obs_clip must be > 0 or None, got {self.obs_clip}")
 
 
 def split_observation(flat: jax.Array, history: int, obs_size: int):

@@ -289,6 +289,36 @@ def test_the_losses_see_the_observations_as_the_rollout_policy_did():
     # the next rollout's normaliser: the BC one updated with this rollout's observations
     count = lambda n: int(np.asarray(n.count))  # noqa: E731
     assert count(state.normalizer) == count(bc.normalizer) + cfg.num_envs * cfg.unroll_length
+    # obs_clip: the networks (rollout and losses) see each normalised value within +-5
+    clipped = dataclasses.replace(cfg, policy=dataclasses.replace(TINY, obs_clip=5.0))
+    warm = {"init_params": {"actor": bc.params["actor"]}, "init_normalizer_state": bc.normalizer}
+    ppo = make_ppo(ToyEnv(), clipped, K, D, **warm)
+    _, mc = ppo.update(ppo.init(jax.random.PRNGKey(0)))
+    assert float(mc["obs_abs_max"]) == 5.0
+
+
+def test_observations_are_normalised_then_clipped_for_bc_and_ppo():
+    from brax.training.acme import running_statistics
+
+    from tactful_jax.agents.ppo import init_normalizer, normalize_observations
+
+    x = jax.random.normal(jax.random.PRNGKey(0), (64, 5)) * jnp.array([1.0, 0.1, 3.0, 1e-3, 1.0]) + 2.0
+    norm = running_statistics.update(init_normalizer(5), x[:32])
+    mean, std = np.asarray(x[:32], np.float64).mean(0), np.asarray(x[:32], np.float64).std(0)
+    want = (np.asarray(x) - mean) / std
+    np.testing.assert_allclose(np.asarray(normalize_observations(x, norm)), want, rtol=1e-3, atol=1e-3)
+    np.testing.assert_allclose(np.asarray(normalize_observations(x, norm, 1.5)), np.clip(want, -1.5, 1.5), rtol=1e-3,
+                               atol=1e-3)  # fmt: skip
+    with pytest.raises(ValueError, match="obs_clip must be > 0"):
+        PolicyConfig(obs_clip=0.0)
+    # BC fits its actor on the clipped values: a clip that bites changes what it learns
+    obs, actions = _expert_data(256)
+    nets = make_policy_networks(TINY, K, D, A, 1)
+    fit = lambda policy: train_bc(nets, obs, actions, BCConfig(policy=policy, epochs=2, batch_size=64))  # noqa: E731
+    a, b = fit(TINY), fit(dataclasses.replace(TINY, obs_clip=0.3))
+    assert float(b.val_loss[-1]) != float(a.val_loss[-1])
+    c = fit(dataclasses.replace(TINY, obs_clip=1e4))  # never reached: the same fit as no clip
+    np.testing.assert_allclose(float(c.val_loss[-1]), float(a.val_loss[-1]), rtol=1e-6)
 
 
 def test_warm_start_from_bc_keeps_the_actor_and_normaliser():
