@@ -16,7 +16,8 @@ resumed with a larger `total_updates` runs the same compiled update). KL early s
 each minibatch step the approximate KL between the rollout policy and the current one is
 measured on that minibatch; once above `target_kl`, that and all later steps of the update are
 skipped (masked, so the function stays one graph). `lr_schedule="adaptive"` instead: the rate
-follows that KL (rsl_rl's rule, `adapt_learning_rate`) and no step is skipped. Each update logs
+follows that KL (rsl_rl's rule, `adapt_learning_rate`) from each update's second step on (at
+its first the policy is still the rollout's, its KL 0 up to rounding) and no step is skipped. Each update logs
 `learning_rate` (the mean over its minibatch steps).
 
 `PPOState` holds everything needed for an exact resume (params, optimiser, normaliser, env
@@ -329,14 +330,16 @@ def make_ppo(
 
     def make_minibatch_step(normalizer, optimizer, total_updates):
         def minibatch_step(carry, xs):
-            params, opt_state, stopped = carry
+            params, opt_state, stopped, first = carry
             batch, key = xs
             obs, raw, old_log_prob = batch[0], batch[1], batch[2]
             logits = networks.actor_logits(params, policy_obs(normalizer, obs))
             kl = losses.approx_kl(networks.dist.log_prob(logits, raw), old_log_prob)
             if config.lr_schedule == "adaptive":  # the rate follows the KL; every step is taken
                 clip_state, adam = opt_state
-                lr = adapt_learning_rate(adam.hyperparams["learning_rate"], kl, config)
+                # not at the update's first step: the policy is still the rollout's, its KL 0 up to rounding
+                lr = adam.hyperparams["learning_rate"]
+                lr = jnp.where(first, lr, adapt_learning_rate(lr, kl, config))
                 opt_state = (clip_state, adam._replace(hyperparams={**adam.hyperparams, "learning_rate": lr}))
             else:
                 stopped = stopped | (kl > config.target_kl)
@@ -346,7 +349,7 @@ def make_ppo(
             new_params = optax.apply_updates(params, updates)
             keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(stopped, b, a), new, old)  # noqa: E731
             info = {**info, "approx_kl": kl, "applied": 1.0 - stopped.astype(jnp.float32), "learning_rate": lr}
-            return (keep(new_params, params), keep(new_opt, opt_state), stopped), info
+            return (keep(new_params, params), keep(new_opt, opt_state), stopped, jnp.zeros((), bool)), info
 
         return minibatch_step
 
@@ -373,8 +376,10 @@ def make_ppo(
             )
             return carry, info
 
-        (params, opt_state, stopped), info = jax.lax.scan(
-            epoch, (state.params, state.opt_state, jnp.zeros((), bool)), jax.random.split(k_epochs, config.epochs)
+        (params, opt_state, stopped, _), info = jax.lax.scan(
+            epoch,
+            (state.params, state.opt_state, jnp.zeros((), bool), jnp.ones((), bool)),
+            jax.random.split(k_epochs, config.epochs),
         )
         done = tr.termination + tr.truncation
         metrics = {k: jnp.mean(v) for k, v in info.items()}

@@ -45,8 +45,10 @@ def test_sharded_ppo_matches_one_device():
     assert out["4"]["obs_shards"] == 4 and out["1"]["obs_shards"] == 1  # the scenes really are split
     ref = out["None"]
     for n in ("1", "4"):
+        # atol: a tenth of one Adam step at lr 1e-3. Attention's key biases have a gradient of exactly 0 in exact
+        # arithmetic (softmax ignores a shift common to all keys): Adam moves them by rounding, ~1e-5 in 24 steps.
         for a, b in zip(ref["params"], out[n]["params"], strict=True):
-            np.testing.assert_allclose(b, a, rtol=2e-4, atol=2e-5)
+            np.testing.assert_allclose(b, a, rtol=2e-4, atol=1e-4)
         for k, v in ref["metrics"].items():
             np.testing.assert_allclose(out[n]["metrics"][k], v, rtol=2e-3, atol=1e-5, err_msg=k)
     assert ref["metrics"]["applied"] > 0  # the updates did change the parameters
