@@ -70,6 +70,10 @@ class PPOConfig:
     lr_max: float = 1e-2
     max_grad_norm: float = 0.5
     normalize_observations: bool = True
+    update_normalizer: bool = True
+    """False: the normaliser PPO starts from is kept (a warm start's, e.g. BC's: the statistics of the
+    demonstrations its actor was fit under, so no update moves that actor by the normaliser's change,
+    logged as `normalizer_kl`; a fresh run's is the identity, mean 0 and std 1)."""
     episode_length: int | None = None
     """Steps before the training wrapper truncates an episode (None: the env's own horizon)."""
     seed: int = 0
@@ -384,7 +388,7 @@ def make_ppo(
         done = tr.termination + tr.truncation
         metrics = {k: jnp.mean(v) for k, v in info.items()}
         metrics["obs_abs_max"] = jnp.max(jnp.abs(policy_obs(state.normalizer, tr.obs)))
-        if config.normalize_observations:  # the next rollout's normaliser, and how far it moves the rollout policy
+        if config.normalize_observations and config.update_normalizer:  # the next rollout's, and how far it moves it
             normalizer = running_statistics.update(normalizer, tr.obs.reshape(-1, tr.obs.shape[-1]))
             logits = networks.actor_logits(state.params, policy_obs(normalizer, tr.obs))
             metrics["normalizer_kl"] = losses.approx_kl(networks.dist.log_prob(logits, tr.raw_action), tr.log_prob)

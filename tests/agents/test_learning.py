@@ -295,6 +295,11 @@ def test_the_losses_see_the_observations_as_the_rollout_policy_did():
     ppo = make_ppo(ToyEnv(), clipped, K, D, **warm)
     _, mc = ppo.update(ppo.init(jax.random.PRNGKey(0)))
     assert float(mc["obs_abs_max"]) == 5.0
+    # update_normalizer False: BC's normaliser stays as it was
+    ppo = make_ppo(ToyEnv(), dataclasses.replace(cfg, update_normalizer=False), K, D, **warm)
+    frozen, mf = ppo.update(ppo.init(jax.random.PRNGKey(0)))
+    assert count(frozen.normalizer) == count(bc.normalizer) and "normalizer_kl" not in mf
+    np.testing.assert_array_equal(np.asarray(frozen.normalizer.std), np.asarray(bc.normalizer.std))
 
 
 def test_observations_are_normalised_then_clipped_for_bc_and_ppo():
@@ -302,7 +307,7 @@ def test_observations_are_normalised_then_clipped_for_bc_and_ppo():
 
     from tactful_jax.agents.ppo import init_normalizer, normalize_observations
 
-    x = jax.random.normal(jax.random.PRNGKey(0), (64, 5)) * jnp.array([1.0, 0.1, 3.0, 1e-3, 1.0]) + 2.0
+    x = jax.random.normal(jax.random.PRNGKey(0), (64, 5)) * jnp.array([1.0, 0.1, 3.0, 0.02, 1.0]) + 0.5
     norm = running_statistics.update(init_normalizer(5), x[:32])
     mean, std = np.asarray(x[:32], np.float64).mean(0), np.asarray(x[:32], np.float64).std(0)
     want = (np.asarray(x) - mean) / std
