@@ -6,7 +6,7 @@ computes GAE with the critic (which sees the privileged observation), runs `epoc
 `num_minibatches` clipped-surrogate steps, then updates the observation normaliser with the
 rollout's observations. The losses see the observations normalised as the policy saw them when
 it acted (rsl_rl stores them so), so the ratio's denominator is the rollout's own log-probability
-and the first ratio is exactly 1. (Normalising them afresh under the updated normaliser moves the
+and the first ratio is 1 up to rounding. (Normalising them afresh under the updated normaliser moves the
 policy by the normaliser's change: the rollout's samples can land in the far tails of the policy
 being trained, where a tiny step makes a huge ratio. `normalizer_kl` logs how far the normaliser's
 update moves the rollout's policy on its own samples.) `obs_abs_max`: the largest normalised policy
@@ -360,7 +360,7 @@ def make_ppo(
     def update(state: PPOState, total_updates: jax.Array):
         k_roll, k_epochs, k_next = jax.random.split(state.key, 3)
         env_state, tr = rollout(state.params, state.normalizer, state.env_state, k_roll)
-        # the losses under the rollout's normaliser: the old log-probs are the rollout's own (ratio 1 at first)
+        # the losses under the rollout's normaliser; the old log-probs the rollout's own (first ratio 1 up to rounding)
         normalizer = state.normalizer
         minibatch_step = make_minibatch_step(normalizer, make_optimizer(config, total_updates), total_updates)
         values = networks.value(state.params, normalise(normalizer, tr.obs))
