@@ -73,7 +73,8 @@ class PPOConfig:
     update_normalizer: bool = True
     """False: the normaliser PPO starts from is kept (a warm start's, e.g. BC's: the statistics of the
     demonstrations its actor was fit under, so no update moves that actor by the normaliser's change,
-    logged as `normalizer_kl`; a fresh run's is the identity, mean 0 and std 1)."""
+    logged as `normalizer_kl`; a fresh run's is the identity, mean 0 and std 1, so `tactful train` refuses
+    False without --bc, and `tactful ablate` trains RL w/o BC with True)."""
     episode_length: int | None = None
     """Steps before the training wrapper truncates an episode (None: the env's own horizon)."""
     seed: int = 0

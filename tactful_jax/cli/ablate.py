@@ -3,7 +3,8 @@
 One experiment config (`--config`, `--set`) gives every variant; each differs from it only in what
 its table varies:
 
-- **main** (Table I): `heuristic`, `bc` (the BC actor alone), `rl_no_bc` (PPO from scratch),
+- **main** (Table I): `heuristic`, `bc` (the BC actor alone), `rl_no_bc` (PPO from scratch, which
+  learns its own normaliser: `NO_BC`),
   `ours` (PPO from the BC actor).
 - **rewards** (Table II): PPO from the BC actor with each pair of the three rewards; the row with
   all three is `ours`.
@@ -48,11 +49,16 @@ class Variant:
     """What the row shows in its table (the varied setting)."""
 
 
+NO_BC = {"ppo": {"update_normalizer": True}}
+"""RL w/o BC's overrides: its normaliser starts as the identity, so it always learns its statistics, also where
+the config keeps BC's for the variants trained from it (`ppo.update_normalizer` false)."""
+
+
 def variants(table: str) -> list[Variant]:
     ours = Variant("ours", "ppo", from_bc=True, label="Ours")
     if table == "main":
         return [Variant("heuristic", "heuristic", label="Heuristic"), Variant("bc", "bc", label="BC only"),
-                Variant("rl_no_bc", "ppo", label="RL w/o BC"), ours]  # fmt: skip
+                Variant("rl_no_bc", "ppo", overrides=NO_BC, label="RL w/o BC"), ours]  # fmt: skip
     if table == "rewards":
         pairs = [Variant("rewards_" + "_".join(p), "ppo", True, {"reward_pair": list(p)},
                          " + ".join(f"r_{t}" for t in p)) for p in PAIRS]  # fmt: skip

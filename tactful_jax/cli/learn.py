@@ -198,6 +198,10 @@ def cmd_train(args) -> int:
         if checkpoints.latest_step(out) is not None:
             raise ValueError(f"{out} already holds checkpoints: pass --resume, or another --out")
         exp = _experiment(args)
+        if exp.ppo.normalize_observations and not exp.ppo.update_normalizer and not args.bc:
+            raise ValueError("ppo.update_normalizer false keeps the normaliser PPO starts from, and without --bc "
+                             "that is the identity (mean 0, std 1): the observations would never be normalised. "
+                             "Pass --bc, or set ppo.update_normalizer true")  # fmt: skip
         _save_config(out, exp)
     env = _env(exp)
     nets = _networks(env, exp)

@@ -32,6 +32,14 @@ def _image_size(path):
     return im.shape[1], im.shape[0]
 
 
+def test_a_fresh_training_that_would_keep_the_identity_normaliser_is_refused(tmp_path, capsys):
+    """`ppo.update_normalizer` false keeps the starting normaliser: BC's with --bc, else the identity, which
+    would leave the observations unnormalised. Refused before anything is built or written."""
+    frozen = json.dumps(dict(json.loads(SMALL), ppo={**json.loads(SMALL)["ppo"], "update_normalizer": False}))
+    assert main(["train", "--set", frozen, "--out", str(tmp_path / "ppo")]) == 2
+    assert "ppo.update_normalizer false" in capsys.readouterr().err and not (tmp_path / "ppo").exists()
+
+
 @pytest.mark.slow
 def test_demos_bc_ppo_resume_eval(tmp_path, capsys):
     out = str(tmp_path / "exp")

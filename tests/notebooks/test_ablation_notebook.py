@@ -1,5 +1,6 @@
 """The ablation notebook runs (the small CPU version) and `tactful ablate`'s tables are right."""
 
+import argparse
 import csv
 import json
 import math
@@ -26,6 +27,18 @@ def test_variants_differ_only_in_what_their_table_varies():
     assert comp["no_completion"].overrides == {"shape_completion": False} and "ours" in comp
     with pytest.raises(ValueError, match="unknown table"):
         ablate.variants("nope")
+
+
+def test_rl_without_bc_learns_its_normaliser_where_the_others_keep_bcs():
+    """A config that keeps BC's normaliser (ppo.update_normalizer false) keeps it for the variants trained
+    from BC; RL w/o BC, whose normaliser starts as the identity, updates its own. Other settings stay."""
+    args = argparse.Namespace(set=json.dumps({"ppo": {"update_normalizer": False, "num_envs": 8}, "seed": 3}))
+    for table in ablate.TABLES:
+        for v in ablate.variants(table):
+            if v.kind != "ppo":
+                continue
+            got = json.loads(ablate._set(args, v.overrides))
+            assert got["ppo"] == {"update_normalizer": not v.from_bc, "num_envs": 8} and got["seed"] == 3, v.name
 
 
 def test_table_rows_weight_the_all_row_by_episodes():
