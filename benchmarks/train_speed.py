@@ -83,7 +83,8 @@ def main() -> None:
     steps_per_update = p.num_envs * p.unroll_length
     fields = dict(config=args.config, batch=p.num_envs, unroll_length=p.unroll_length, epochs=p.epochs,
                   num_minibatches=p.num_minibatches, policy=dict(width=p.policy.width, layers=p.policy.layers),
-                  perception=exp.perception, shape_completion=exp.shape_completion)  # fmt: skip
+                  perception=exp.perception, shape_completion=exp.shape_completion, lr_schedule=p.lr_schedule,
+                  update_normalizer=p.update_normalizer, obs_clip=p.policy.obs_clip)  # fmt: skip
 
     if not args.skip_ours:
         ppo = make_ppo(env, p, env.config.history, OBS_SIZE)
