@@ -12,10 +12,10 @@ python3 -m pip download -q --no-deps --only-binary=:all: --python-version 3.12 -
 # Not glfw or pyopengl (mujoco's requirements, 3.3 MB): mujoco imports its renderers inside
 # try/except ImportError, and a device call renders nothing (MUJOCO_GL=disable). Checked here:
 # mujoco, mjx and the task import and build with both imports made to fail. Every MB counts:
-# the tree (~44 MB) and the wheels travel together under the 64 MiB a call.
+# the tree (~45 MB) and the wheels travel together under the 64 MiB a call.
 # MJX's wheel is 7.3 MB, 6.5 MB of it its own test models (mujoco/mjx/test_data: meshes, textures), which
 # only its test utilities and testspeed read: dropped (0.7 MB left), room in the 64 MiB for the tree
-python3 - .whl/mujoco_mjx-3.17.0-py3-none-any.whl <<'PY'
+python3 - .whl/mujoco_mjx-*.whl <<'PY'  # the one version downloaded above
 import os, sys, zipfile
 wheel, drop = sys.argv[1], "mujoco/mjx/test_data/"
 with zipfile.ZipFile(wheel) as src, zipfile.ZipFile(wheel + ".part", "w", zipfile.ZIP_DEFLATED) as dst:
