@@ -8,9 +8,10 @@ From a demos.npz (collect-demos), each episode in turn is held out: BC (the conf
 Metrics: normalizer_kl (the approximate KL between the two policies on actions the first samples,
 `losses.approx_kl`), obs_abs_max (the largest normalised policy observation under BC's normaliser),
 log_ratio_abs_max, each with `held_out` (the episode), `obs_clip` (`PolicyConfig.obs_clip`; BC is
-fit under the same clip) and `batch` (the held-out samples).
+fit under the same clip), `obs_std_min` (`PolicyConfig.obs_std_min`, the normaliser's smallest standard
+deviation, BC's and the update's) and `batch` (the held-out samples). Every clip is run with every floor.
 
-  python benchmarks/normalizer_shift.py --demos DIR/demos.npz --clips none 10 5 \
+  python benchmarks/normalizer_shift.py --demos DIR/demos.npz --clips none 10 5 --std-mins 1e-6 0.1 \
       --out benchmarks/results/normalizer_shift.jsonl
 """
 
@@ -18,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import itertools
 import os
 import sys
 
@@ -30,12 +32,11 @@ def main() -> None:
     import jax
     import jax.numpy as jnp
     import numpy as np
-    from brax.training.acme import running_statistics
 
     from tactful_jax.agents import losses
     from tactful_jax.agents.bc import BCConfig, train_bc
     from tactful_jax.agents.experiment import ExperimentConfig
-    from tactful_jax.agents.ppo import normalize_observations
+    from tactful_jax.agents.ppo import add_to_normalizer, normalize_observations
     from tactful_jax.agents.rollout import Demos
     from tactful_jax.cli.config import load_config
     from tactful_jax.envs.bin_search import OBS_SIZE
@@ -45,6 +46,8 @@ def main() -> None:
     ap.add_argument("--demos", required=True, help="a demos.npz (collect-demos)")
     ap.add_argument("--config", default="experiment_paper", help="whose networks (ppo.policy)")
     ap.add_argument("--clips", nargs="+", default=["none", "10"], help="obs_clip values ('none': not clipped)")
+    ap.add_argument("--std-mins", nargs="+", type=float, default=None,
+                    help="obs_std_min values (default: the config's)")  # fmt: skip
     ap.add_argument("--bc-epochs", type=int, default=30)
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -56,8 +59,9 @@ def main() -> None:
     if len(episodes) < 2:
         raise ValueError(f"{args.demos} holds {len(episodes)} episode(s): holding one out needs at least 2")
     windows = demos.windows()
-    for clip in clips:
-        policy = dataclasses.replace(exp.ppo.policy, obs_clip=clip)
+    floors = args.std_mins or [exp.ppo.policy.obs_std_min]
+    for clip, floor in itertools.product(clips, floors):
+        policy = dataclasses.replace(exp.ppo.policy, obs_clip=clip, obs_std_min=floor)
         nets = make_policy_networks(policy, demos.history, OBS_SIZE, demos.action.shape[1], demos.extra.shape[1])
         for held in episodes:
             keep = np.where(demos.episode != held)[0]
@@ -65,16 +69,16 @@ def main() -> None:
                         history=demos.history)  # fmt: skip
             bc = train_bc(nets, sub, jnp.asarray(sub.action), BCConfig(policy=policy, epochs=args.bc_epochs))
             pool = jnp.asarray(windows[demos.episode == held])
-            updated = running_statistics.update(bc.normalizer, pool)
+            updated = add_to_normalizer(bc.normalizer, pool, policy)
             n = nets.policy_obs_size
             seen = normalize_observations(pool, bc.normalizer, clip)[..., :n]
             logits = nets.actor_logits(bc.params, seen)
             moved = nets.actor_logits(bc.params, normalize_observations(pool, updated, clip)[..., :n])
             raw = nets.dist.sample_no_postprocessing(logits, jax.random.PRNGKey(1))
             old, new = nets.dist.log_prob(logits, raw), nets.dist.log_prob(moved, raw)
-            fields = dict(held_out=int(held), obs_clip=clip, batch=len(pool), bc_epochs=args.bc_epochs,
-                          bc_val_loss=float(bc.val_loss[-1]), demos=args.demos, demo_samples=len(demos.t),
-                          config=args.config)  # fmt: skip
+            fields = dict(held_out=int(held), obs_clip=clip, obs_std_min=floor, batch=len(pool),
+                          bc_epochs=args.bc_epochs, bc_val_loss=float(bc.val_loss[-1]), demos=args.demos,
+                          demo_samples=len(demos.t), config=args.config)  # fmt: skip
             emit("normalizer_shift", "normalizer_kl", float(losses.approx_kl(new, old)), "nats", args.out, **fields)
             emit("normalizer_shift", "obs_abs_max", float(jnp.max(jnp.abs(seen))), "std", args.out, **fields)
             emit("normalizer_shift", "log_ratio_abs_max", float(jnp.max(jnp.abs(new - old))), "nats", args.out,

@@ -55,10 +55,9 @@ def kl_by_step(nets, clip, steps, params, data, lr):
 def main() -> None:
     import jax
     import jax.numpy as jnp
-    from brax.training.acme import running_statistics
 
     from tactful_jax.agents.bc import BCConfig, train_bc
-    from tactful_jax.agents.ppo import init_normalizer, normalize_observations
+    from tactful_jax.agents.ppo import add_to_normalizer, init_normalizer, normalize_observations
     from tactful_jax.agents.rollout import Demos
     from tactful_jax.envs.bin_search import OBS_SIZE
     from tactful_jax.networks import make_policy_networks
@@ -96,7 +95,7 @@ def main() -> None:
             fields = {"bc_val_loss": float(bc.val_loss[-1]), "bc_epochs": args.bc_epochs}
         else:
             params = nets.init(jax.random.PRNGKey(0))
-            normalizer = running_statistics.update(init_normalizer(pool.shape[-1]), pool)
+            normalizer = add_to_normalizer(init_normalizer(pool.shape[-1]), pool, exp.ppo.policy)
             fields = {}
         obs = normalize_observations(pool, normalizer, exp.ppo.policy.obs_clip)[..., :n_policy]
         logits = nets.actor_logits(params, obs)

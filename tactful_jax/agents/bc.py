@@ -17,7 +17,7 @@ from brax.training.acme import running_statistics
 from flax import struct
 
 from tactful_jax.agents import losses
-from tactful_jax.agents.ppo import init_normalizer, normalize_observations
+from tactful_jax.agents.ppo import add_to_normalizer, init_normalizer, normalize_observations
 from tactful_jax.agents.rollout import Demos
 from tactful_jax.networks import PolicyConfig, PolicyNetworks
 
@@ -102,7 +102,7 @@ def train_bc(networks: PolicyNetworks, obs: jax.Array | Demos, actions: jax.Arra
     @jax.jit
     def normalizer_of(data, chunks):
         def add(state, c):
-            return running_statistics.update(state, rows(data, c[0]), weights=c[1]), None
+            return add_to_normalizer(state, rows(data, c[0]), config.policy, weights=c[1]), None
 
         return jax.lax.scan(add, init_normalizer(shape[1]), chunks)[0]
 

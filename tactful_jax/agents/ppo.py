@@ -181,6 +181,17 @@ def init_normalizer(size: int) -> running_statistics.RunningStatisticsState:
     return running_statistics.init_state(specs.Array((size,), jnp.dtype("float32")))
 
 
+def add_to_normalizer(
+    normalizer: running_statistics.RunningStatisticsState,
+    batch: jax.Array,
+    policy: PolicyConfig,
+    weights: jax.Array | None = None,
+) -> running_statistics.RunningStatisticsState:
+    """Brax's running statistics with `batch` [N, D] (rows weighted by `weights` [N], if given) added,
+    each standard deviation at least `PolicyConfig.obs_std_min`: BC's and PPO's normaliser update."""
+    return running_statistics.update(normalizer, batch, weights=weights, std_min_value=policy.obs_std_min)
+
+
 def normalize_observations(obs: jax.Array, normalizer: running_statistics.RunningStatisticsState,
                            clip: float | None = None) -> jax.Array:  # fmt: skip
     """Brax's running-statistics normalisation, each value then clipped to +-clip (None: not clipped;
@@ -390,7 +401,7 @@ def make_ppo(
         metrics = {k: jnp.mean(v) for k, v in info.items()}
         metrics["obs_abs_max"] = jnp.max(jnp.abs(policy_obs(state.normalizer, tr.obs)))
         if config.normalize_observations and config.update_normalizer:  # the next rollout's, and how far it moves it
-            normalizer = running_statistics.update(normalizer, tr.obs.reshape(-1, tr.obs.shape[-1]))
+            normalizer = add_to_normalizer(normalizer, tr.obs.reshape(-1, tr.obs.shape[-1]), config.policy)
             logits = networks.actor_logits(state.params, policy_obs(normalizer, tr.obs))
             metrics["normalizer_kl"] = losses.approx_kl(networks.dist.log_prob(logits, tr.raw_action), tr.log_prob)
         metrics["early_stopped"] = stopped.astype(jnp.float32)

@@ -42,6 +42,13 @@ class PolicyConfig:
     `agents.ppo.normalize_observations`; None: not clipped, Brax's default; Stable-Baselines3 clips at 10).
     A value far outside the normaliser's statistics (a taxel the demonstrations rarely touched: hundreds
     to millions of standard deviations) then reads as a bounded one."""
+    obs_std_min: float = 1e-6
+    """The normaliser's smallest standard deviation (Brax's `std_min_value`, 1e-6 by default): a feature
+    its data barely varied is divided by at least this. Every feature of o_t is O(1) by construction
+    (positions in [-1, 1], sines and cosines, joint angles over 2 pi, hand joints over their range,
+    taxel counts over full scale, Fourier features in [-1, 1]), so a floor such as 0.1 keeps a taxel the
+    demonstrations rarely touched from reading as thousands of standard deviations when it fires, and
+    keeps the normaliser's update from rescaling it (what moves a BC'd actor: PPO's `normalizer_kl`)."""
 
     def __post_init__(self):
         if self.width < 1 or self.layers < 0 or self.heads < 1 or self.mlp_ratio < 1:
@@ -52,6 +59,8 @@ class PolicyConfig:
             raise ValueError(f"min_std must be > 0, got {self.min_std}")
         if self.obs_clip is not None and not self.obs_clip > 0:
             raise ValueError(f"obs_clip must be > 0 or None, got {self.obs_clip}")
+        if not self.obs_std_min > 0:
+            raise ValueError(f"obs_std_min must be > 0, got {self.obs_std_min}")
 
 
 def split_observation(flat: jax.Array, history: int, obs_size: int):

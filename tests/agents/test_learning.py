@@ -289,12 +289,15 @@ def test_the_losses_see_the_observations_as_the_rollout_policy_did():
     # the next rollout's normaliser: the BC one updated with this rollout's observations
     count = lambda n: int(np.asarray(n.count))  # noqa: E731
     assert count(state.normalizer) == count(bc.normalizer) + cfg.num_envs * cfg.unroll_length
-    # obs_clip: the networks (rollout and losses) see each normalised value within +-5
-    clipped = dataclasses.replace(cfg, policy=dataclasses.replace(TINY, obs_clip=5.0))
+    # obs_clip: the networks (rollout and losses) see each normalised value within +-5; obs_std_min:
+    # the update's standard deviations at least 0.5 (the history mask, 1 but where an episode reset,
+    # has a running std far below it: ignoring the floor leaves it there)
+    clipped = dataclasses.replace(cfg, policy=dataclasses.replace(TINY, obs_clip=5.0, obs_std_min=0.5))
     warm = {"init_params": {"actor": bc.params["actor"]}, "init_normalizer_state": bc.normalizer}
     ppo = make_ppo(ToyEnv(), clipped, K, D, **warm)
-    _, mc = ppo.update(ppo.init(jax.random.PRNGKey(0)))
+    sc, mc = ppo.update(ppo.init(jax.random.PRNGKey(0)))
     assert float(mc["obs_abs_max"]) == 5.0
+    assert float(np.min(np.asarray(sc.normalizer.std))) == 0.5
     # update_normalizer False: BC's normaliser stays as it was
     ppo = make_ppo(ToyEnv(), dataclasses.replace(cfg, update_normalizer=False), K, D, **warm)
     frozen, mf = ppo.update(ppo.init(jax.random.PRNGKey(0)))
@@ -303,19 +306,24 @@ def test_the_losses_see_the_observations_as_the_rollout_policy_did():
 
 
 def test_observations_are_normalised_then_clipped_for_bc_and_ppo():
-    from brax.training.acme import running_statistics
-
-    from tactful_jax.agents.ppo import init_normalizer, normalize_observations
+    from tactful_jax.agents.ppo import add_to_normalizer, init_normalizer, normalize_observations
 
     x = jax.random.normal(jax.random.PRNGKey(0), (64, 5)) * jnp.array([1.0, 0.1, 3.0, 0.02, 1.0]) + 0.5
-    norm = running_statistics.update(init_normalizer(5), x[:32])
+    norm = add_to_normalizer(init_normalizer(5), x[:32], PolicyConfig())
     mean, std = np.asarray(x[:32], np.float64).mean(0), np.asarray(x[:32], np.float64).std(0)
     want = (np.asarray(x) - mean) / std
     np.testing.assert_allclose(np.asarray(normalize_observations(x, norm)), want, rtol=1e-3, atol=1e-3)
     np.testing.assert_allclose(np.asarray(normalize_observations(x, norm, 1.5)), np.clip(want, -1.5, 1.5), rtol=1e-3,
                                atol=1e-3)  # fmt: skip
+    # obs_std_min: the 0.02-wide feature is divided by the floor 0.05, the others by their own std
+    floored = add_to_normalizer(init_normalizer(5), x[:32], PolicyConfig(obs_std_min=0.05))
+    assert std[3] < 0.05 < std.min(where=np.arange(5) != 3, initial=np.inf)
+    want = (np.asarray(x) - mean) / np.maximum(std, 0.05)
+    np.testing.assert_allclose(np.asarray(normalize_observations(x, floored)), want, rtol=1e-3, atol=1e-3)
     with pytest.raises(ValueError, match="obs_clip must be > 0"):
         PolicyConfig(obs_clip=0.0)
+    with pytest.raises(ValueError, match="obs_std_min must be > 0"):
+        PolicyConfig(obs_std_min=0.0)
     # BC fits its actor on the clipped values: a clip that bites changes what it learns
     obs, actions = _expert_data(256)
     nets = make_policy_networks(TINY, K, D, A, 1)
@@ -324,6 +332,12 @@ def test_observations_are_normalised_then_clipped_for_bc_and_ppo():
     assert float(b.val_loss[-1]) != float(a.val_loss[-1])
     c = fit(dataclasses.replace(TINY, obs_clip=1e4))  # never reached: the same fit as no clip
     np.testing.assert_allclose(float(c.val_loss[-1]), float(a.val_loss[-1]), rtol=1e-6)
+    # BC's normaliser under obs_std_min: the same statistics, each std at least the floor (the reset's
+    # empty history slot and its mask are constant here, at Brax's 1e-6 without it)
+    f = fit(dataclasses.replace(TINY, obs_std_min=0.5))
+    assert float(np.min(np.asarray(a.normalizer.std))) < 1e-5
+    np.testing.assert_array_equal(np.asarray(f.normalizer.mean), np.asarray(a.normalizer.mean))
+    np.testing.assert_allclose(np.asarray(f.normalizer.std), np.maximum(np.asarray(a.normalizer.std), 0.5), rtol=1e-6)
 
 
 def test_warm_start_from_bc_keeps_the_actor_and_normaliser():
