@@ -11,7 +11,9 @@ samples, so it is what the next minibatch step of a PPO update would see. `--dem
 (collect-demos): the task's observations and the heuristic's actions instead (advantages synthetic).
 
 Metrics: ppo_step_kl (after 1 step and after --steps), actor_entropy (the actor's, nats, Brax's
-NormalTanh estimate), with `method` init | bc, `lr`, `steps`, `batch` the minibatch.
+NormalTanh estimate), actor_loc_abs_mean / _max (|the Gaussian's mean| before tanh over the samples), with
+`method` init | bc, `lr`, `steps`, `batch` the minibatch; BC's rows name `bc_target_max`
+(`BCConfig.target_max`, `--bc-target-max`: the expert actions fit clipped to it).
 
   python benchmarks/ppo_step_kl.py --out benchmarks/results/ppo_step_kl.jsonl
 """
@@ -69,6 +71,8 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--bc-samples", type=int, default=4000)
     ap.add_argument("--bc-epochs", type=int, default=3)
+    ap.add_argument("--bc-target-max", type=float, default=None,
+                    help="BCConfig.target_max (default: the config's bc.target_max)")  # fmt: skip
     ap.add_argument("--methods", nargs="+", default=["init", "bc"], choices=["init", "bc"])
     ap.add_argument("--demos", default="", help="a demos.npz (collect-demos) instead of synthetic data")
     ap.add_argument("--out", default=None)
@@ -89,10 +93,11 @@ def main() -> None:
         raise ValueError(f"{len(demos.t)} samples < (steps + 1) x batch = {(args.steps + 1) * args.batch}")
     for method in args.methods:
         if method == "bc":
-            cfg = BCConfig(policy=exp.ppo.policy, epochs=args.bc_epochs)
+            target_max = exp.bc.target_max if args.bc_target_max is None else args.bc_target_max
+            cfg = BCConfig(policy=exp.ppo.policy, epochs=args.bc_epochs, target_max=target_max)
             bc = train_bc(nets, demos, jnp.asarray(demos.action), cfg)
             params, normalizer = bc.params, bc.normalizer
-            fields = {"bc_val_loss": float(bc.val_loss[-1]), "bc_epochs": args.bc_epochs}
+            fields = {"bc_val_loss": float(bc.val_loss[-1]), "bc_epochs": args.bc_epochs, "bc_target_max": target_max}
         else:
             params = nets.init(jax.random.PRNGKey(0))
             normalizer = add_to_normalizer(init_normalizer(pool.shape[-1]), pool, exp.ppo.policy)
@@ -105,6 +110,10 @@ def main() -> None:
         entropy = float(jnp.mean(nets.dist.entropy(logits, jax.random.PRNGKey(3))))
         emit("ppo_step_kl", "actor_entropy", entropy, "nats", args.out, method=method, batch=len(pool),
              config=args.config, **source, **fields)  # fmt: skip
+        loc = jnp.abs(logits[..., : logits.shape[-1] // 2])  # the Gaussian's mean, before tanh
+        for name, v in (("actor_loc_abs_mean", jnp.mean(loc)), ("actor_loc_abs_max", jnp.max(loc))):
+            emit("ppo_step_kl", name, float(v), "pre-tanh", args.out, method=method, batch=len(pool),
+                 config=args.config, **source, **fields)  # fmt: skip
         split = lambda x: x.reshape(args.steps + 1, args.batch, *x.shape[1:])  # noqa: E731
         run = jax.jit(partial(kl_by_step, nets, exp.ppo.clip, args.steps))
         data = tuple(split(x) for x in (obs, raw, old, adv))

@@ -31,10 +31,19 @@ class BCConfig:
     weight_decay: float = 1e-4
     validation_fraction: float = 0.1
     seed: int = 0
+    target_max: float = 1.0
+    """The expert actions are fit clipped to +-target_max (both losses are against the clipped ones; 1: as
+    given). The actor's mean action is tanh of its network's output, which reaches +-1 only at infinity:
+    a command at the bound (the heuristic's are, in a third of their entries) drives that output without
+    limit, and a BC'd actor whose outputs sit far out in tanh's flat tails is moved a long way in PPO's
+    Gaussian (pre-tanh) log-probabilities by a small relative change of its weights. Below 1 the
+    output the fit wants is finite, atanh(target_max) (2.1 at 0.97)."""
 
     def __post_init__(self):
         if self.epochs < 1 or self.batch_size < 1 or not 0.0 <= self.validation_fraction < 1.0:
             raise ValueError("epochs and batch_size must be >= 1, validation_fraction in [0, 1)")
+        if not 0.0 < self.target_max <= 1.0:
+            raise ValueError(f"target_max must lie in (0, 1], got {self.target_max}")
 
 
 @struct.dataclass
@@ -82,6 +91,7 @@ def train_bc(networks: PolicyNetworks, obs: jax.Array | Demos, actions: jax.Arra
     actions = jnp.asarray(actions)
     if jnp.max(jnp.abs(actions)) > 1.0:
         raise ValueError("expert actions must lie in [-1, 1] (the env's action range)")
+    actions = jnp.clip(actions, -config.target_max, config.target_max)
     key = jax.random.PRNGKey(config.seed)
     k_split, k_init, k_train = jax.random.split(key, 3)
     n = shape[0]

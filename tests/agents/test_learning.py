@@ -96,6 +96,32 @@ def test_bc_fits_a_scripted_policy():
         train_bc(nets, obs, actions * 5, BCConfig(policy=TINY))
 
 
+def test_bc_fits_the_expert_actions_clipped_to_target_max():
+    """Bang-bang experts (every command at +-1, the goal's sign): the fit's mean actions reach out
+    toward the bounds (the network's pre-tanh outputs grow without limit); with target_max 0.5 they
+    settle at +-0.5 (pre-tanh atanh(0.5) = 0.55), and both losses are against the clipped commands."""
+    from tactful_jax.agents.ppo import normalize_observations
+
+    obs, goal = _expert_data(512)
+    bang = jnp.where(goal >= 0, 1.0, -1.0)
+    nets = make_policy_networks(TINY, K, D, A, 1)
+    cfg = BCConfig(policy=TINY, epochs=40, batch_size=64, learning_rate=3e-3)
+    fits = {m: train_bc(nets, obs, bang, dataclasses.replace(cfg, target_max=m)) for m in (1.0, 0.5)}
+    for m, res in fits.items():
+        seen = normalize_observations(obs, res.normalizer)[..., : nets.policy_obs_size]
+        logits, pred = nets.actor_logits(res.params, seen), np.asarray(nets.mode(res.params, seen))
+        loc = np.abs(np.asarray(logits[..., :A]))
+        if m == 1.0:
+            assert np.mean(np.abs(pred)) > 0.85 and np.median(loc) > 1.5, (np.mean(np.abs(pred)), np.median(loc))
+        else:
+            np.testing.assert_allclose(np.median(np.abs(pred)), 0.5, atol=0.05)
+            np.testing.assert_allclose(np.median(loc), np.arctanh(0.5), atol=0.1)
+            assert float(res.val_loss[-1]) < 0.05  # against +-0.5; against +-1 it could not go below ~A * 0.25
+    for bad in (0.0, 1.5):
+        with pytest.raises(ValueError, match="target_max must lie in"):
+            BCConfig(target_max=bad)
+
+
 def _demos(lengths, k, n_extra, seed=0):
     """Episodes of random observations in time order, as `record=True` stores them."""
     rng = np.random.default_rng(seed)
