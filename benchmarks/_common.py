@@ -53,8 +53,10 @@ def peak_memory_gb() -> float | None:
     return None if peak is None else peak / 2**30
 
 
-def synthetic_demos(config: str, samples: int, episode_steps: int = 2000, seed: int = 0, saturate: float = 0.0):
-    """(experiment, the paper task's policy networks under `config`'s ppo.policy, `Demos` of standard-normal
+def synthetic_demos(config: str, samples: int, episode_steps: int = 2000, seed: int = 0, saturate: float = 0.0,
+                    overrides: str = ""):  # fmt: skip
+    """(experiment (`config` with the JSON `overrides`, as `--set`), the paper task's policy networks under its
+    ppo.policy, `Demos` of standard-normal
     observations in its layout, k = 10). Expert actions uniform in [-1, 1], or with `saturate` > 0
     clip(N(0, saturate), -1, 1) (the heuristic's clipped commands: many exactly at the bounds)."""
     import argparse
@@ -66,7 +68,7 @@ def synthetic_demos(config: str, samples: int, episode_steps: int = 2000, seed: 
     from tactful_jax.envs.bin_search import OBS_SIZE
     from tactful_jax.networks import make_policy_networks
 
-    exp = learn._experiment(argparse.Namespace(config=config, set=""))
+    exp = learn._experiment(argparse.Namespace(config=config, set=overrides))
     k, n_extra, n_actions = 10, 7, 12
     rng = np.random.default_rng(seed)
     episode = np.arange(samples) // episode_steps

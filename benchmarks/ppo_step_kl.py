@@ -12,8 +12,9 @@ samples, so it is what the next minibatch step of a PPO update would see. `--dem
 
 Metrics: ppo_step_kl (after 1 step and after --steps), actor_entropy (the actor's, nats, Brax's
 NormalTanh estimate), actor_loc_abs_mean / _max (|the Gaussian's mean| before tanh over the samples), with
-`method` init | bc, `lr`, `steps`, `batch` the minibatch; BC's rows name `bc_target_max`
-(`BCConfig.target_max`, `--bc-target-max`: the expert actions fit clipped to it).
+`method` init | bc, `lr`, `steps`, `batch` the minibatch, `obs_std_min` and `obs_clip` (the config's
+ppo.policy); BC's rows name `bc_target_max` (`BCConfig.target_max`: the expert actions fit clipped to it).
+`--set` overrides the config as `tactful train --set` does, e.g. '{"bc": {"target_max": 0.97}}'.
 
   python benchmarks/ppo_step_kl.py --out benchmarks/results/ppo_step_kl.jsonl
 """
@@ -21,6 +22,7 @@ NormalTanh estimate), actor_loc_abs_mean / _max (|the Gaussian's mean| before ta
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import os
 import sys
 from functools import partial
@@ -58,7 +60,7 @@ def main() -> None:
     import jax
     import jax.numpy as jnp
 
-    from tactful_jax.agents.bc import BCConfig, train_bc
+    from tactful_jax.agents.bc import train_bc
     from tactful_jax.agents.ppo import add_to_normalizer, init_normalizer, normalize_observations
     from tactful_jax.agents.rollout import Demos
     from tactful_jax.envs.bin_search import OBS_SIZE
@@ -71,21 +73,22 @@ def main() -> None:
     ap.add_argument("--batch", type=int, default=256)
     ap.add_argument("--bc-samples", type=int, default=4000)
     ap.add_argument("--bc-epochs", type=int, default=3)
-    ap.add_argument("--bc-target-max", type=float, default=None,
-                    help="BCConfig.target_max (default: the config's bc.target_max)")  # fmt: skip
+    ap.add_argument("--set", default="", help="JSON overrides of the config, as `tactful train --set`")
     ap.add_argument("--methods", nargs="+", default=["init", "bc"], choices=["init", "bc"])
     ap.add_argument("--demos", default="", help="a demos.npz (collect-demos) instead of synthetic data")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
 
     # with --demos the task's own observations and the heuristic's actions (advantages stay synthetic)
-    exp, nets, demos = synthetic_demos(args.config, 0 if args.demos else args.bc_samples, saturate=1.0)
+    exp, nets, demos = synthetic_demos(args.config, 0 if args.demos else args.bc_samples, saturate=1.0,
+                                       overrides=args.set)  # fmt: skip
     source = {"synthetic": True}
     if args.demos:
         demos = Demos.load(args.demos)
         sizes = (demos.action.shape[1], demos.extra.shape[1])
         nets = make_policy_networks(exp.ppo.policy, demos.history, OBS_SIZE, *sizes)
         source = {"synthetic": False, "demos": args.demos, "demo_samples": len(demos.t)}
+    source.update(obs_std_min=exp.ppo.policy.obs_std_min, obs_clip=exp.ppo.policy.obs_clip, set=args.set)
     n_policy = nets.policy_obs_size
     # the pool the minibatches come from: (steps + 1 held out) x batch windows
     pool = jnp.asarray(demos.windows()[: (args.steps + 1) * args.batch])
@@ -93,11 +96,11 @@ def main() -> None:
         raise ValueError(f"{len(demos.t)} samples < (steps + 1) x batch = {(args.steps + 1) * args.batch}")
     for method in args.methods:
         if method == "bc":
-            target_max = exp.bc.target_max if args.bc_target_max is None else args.bc_target_max
-            cfg = BCConfig(policy=exp.ppo.policy, epochs=args.bc_epochs, target_max=target_max)
+            cfg = dataclasses.replace(exp.bc, policy=exp.ppo.policy, epochs=args.bc_epochs)  # as pretrain-bc
             bc = train_bc(nets, demos, jnp.asarray(demos.action), cfg)
             params, normalizer = bc.params, bc.normalizer
-            fields = {"bc_val_loss": float(bc.val_loss[-1]), "bc_epochs": args.bc_epochs, "bc_target_max": target_max}
+            fields = {"bc_val_loss": float(bc.val_loss[-1]), "bc_epochs": args.bc_epochs,
+                      "bc_target_max": cfg.target_max}  # fmt: skip
         else:
             params = nets.init(jax.random.PRNGKey(0))
             normalizer = add_to_normalizer(init_normalizer(pool.shape[-1]), pool, exp.ppo.policy)
