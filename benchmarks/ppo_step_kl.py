@@ -11,9 +11,10 @@ samples, so it is what the next minibatch step of a PPO update would see. `--dem
 (collect-demos): the task's observations and the heuristic's actions instead (advantages synthetic).
 
 Metrics: ppo_step_kl (after 1 step and after --steps), actor_entropy (the actor's, nats, Brax's
-NormalTanh estimate), actor_loc_abs_mean / _max (|the Gaussian's mean| before tanh over the samples), with
-`method` init | bc, `lr`, `steps`, `batch` the minibatch, `obs_std_min` and `obs_clip` (the config's
-ppo.policy); BC's rows name `bc_target_max` (`BCConfig.target_max`: the expert actions fit clipped to it).
+NormalTanh estimate), actor_loc_abs_mean / _max (|the Gaussian's mean| before tanh over the samples),
+actor_std_mean / _min (its standard deviation), with `method` init | bc, `lr`, `steps`, `batch` the
+minibatch, `obs_std_min` and `obs_clip` (the config's ppo.policy); BC's rows name `bc_target_max`
+(`BCConfig.target_max`: the expert actions fit clipped to it).
 `--set` overrides the config as `tactful train --set` does, e.g. '{"bc": {"target_max": 0.97}}'.
 
   python benchmarks/ppo_step_kl.py --out benchmarks/results/ppo_step_kl.jsonl
@@ -114,7 +115,9 @@ def main() -> None:
         emit("ppo_step_kl", "actor_entropy", entropy, "nats", args.out, method=method, batch=len(pool),
              config=args.config, **source, **fields)  # fmt: skip
         loc = jnp.abs(logits[..., : logits.shape[-1] // 2])  # the Gaussian's mean, before tanh
-        for name, v in (("actor_loc_abs_mean", jnp.mean(loc)), ("actor_loc_abs_max", jnp.max(loc))):
+        std = jax.nn.softplus(logits[..., logits.shape[-1] // 2 :]) + exp.ppo.policy.min_std  # its std (Brax's)
+        for name, v in (("actor_loc_abs_mean", jnp.mean(loc)), ("actor_loc_abs_max", jnp.max(loc)),
+                        ("actor_std_mean", jnp.mean(std)), ("actor_std_min", jnp.min(std))):  # fmt: skip
             emit("ppo_step_kl", name, float(v), "pre-tanh", args.out, method=method, batch=len(pool),
                  config=args.config, **source, **fields)  # fmt: skip
         split = lambda x: x.reshape(args.steps + 1, args.batch, *x.shape[1:])  # noqa: E731
