@@ -11,7 +11,8 @@
 #
 # LEARN_CONFIG (experiment_paper), LEARN_SET (JSON overrides of the first call; a resumed training
 # keeps its own), LEARN_EVAL_ENVS (0: the config's eval_envs), LEARN_EVAL_BC (set: evaluate the BC
-# actor alone too, method bc), LEARN_PPO_STOP (set: PPO ends at its newest checkpoint, the training time
+# actor alone too, method bc), LEARN_BC_ONLY (set: no PPO; demonstrations, BC and the BC actor's evaluation
+# alone: a BC setting measured in one call), LEARN_PPO_STOP (set: PPO ends at its newest checkpoint, the training time
 # and the evaluation follow: what a session whose device time ends first can still measure), LEARN_CACHE
 # (the JAX compilation cache, /tmp/jax_cache), PY (python3).
 # gpu_run.sh learn calls it on the device.
@@ -35,10 +36,12 @@ if [ ! -f "$R/bc_metrics.jsonl" ]; then
   need pretrain-bc; echo "[learn] pretrain-bc ($(left) s left)"
   timeout "$(left)" "${TJ[@]}" pretrain-bc "${C[@]}" --out "$R" --demos "$R/demos.npz" "${K[@]}" || exit 1
 fi
+METHODS="ours ${LEARN_EVAL_BC:+bc}"
+[ -z "${LEARN_BC_ONLY:-}" ] || METHODS=bc  # a later call without it trains PPO from this BC
 if [ -n "${LEARN_PPO_STOP:-}" ] && [ ! -f "$R/ppo/done" ]; then
   echo "[learn] PPO ends at its newest checkpoint (LEARN_PPO_STOP)"; touch "$R/ppo/done"
 fi
-if [ ! -f "$R/ppo/done" ]; then
+if [ -z "${LEARN_BC_ONLY:-}" ] && [ ! -f "$R/ppo/done" ]; then
   limit=$(($(left) - MARGIN))
   [ "$limit" -gt 0 ] || { echo "[learn] no time left for PPO this call: call again"; exit 3; }
   if [ -f "$R/ppo/experiment.json" ]; then
@@ -54,12 +57,12 @@ if [ ! -f "$R/ppo/done" ]; then
   touch "$R/ppo/done"
 fi
 # its training time (to the paper's 77 % on its own episodes, if reached) into $R/train_time.jsonl
-if [ ! -f "$R/train_time.jsonl" ]; then
+if [ -z "${LEARN_BC_ONLY:-}" ] && [ ! -f "$R/train_time.jsonl" ]; then
   rm -f "$R/train_time.jsonl.part"
   "$PY" benchmarks/train_time.py --run "$R/ppo" --method ours --out "$R/train_time.jsonl.part" || exit 1
   mv "$R/train_time.jsonl.part" "$R/train_time.jsonl"
 fi
-for m in ours ${LEARN_EVAL_BC:+bc}; do  # Table I's rows (benchmarks/task_quality.py) into $R/task_quality.jsonl
+for m in $METHODS; do  # Table I's rows (benchmarks/task_quality.py) into $R/task_quality.jsonl
   run=$R/ppo; [ $m = bc ] && run=$R/bc
   [ -f "$R/eval_$m/eval_$m.json" ] && continue
   need "eval $m"; echo "[learn] eval $m ($(left) s left)"

@@ -71,6 +71,23 @@ def test_a_run_trains_resumes_and_is_evaluated_once_trained(tmp_path):
     assert p.returncode == 0 and calls == []
 
 
+def test_learn_bc_only_evaluates_the_bc_actor_and_a_later_call_trains_ppo_from_it(tmp_path):
+    run = tmp_path / "run"
+    p, calls = _call(tmp_path, run, LEARN_BC_ONLY="1")
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert _stages(calls) == ["collect-demos", "pretrain-bc", "task_quality.py"]
+    rows = [json.loads(line) for line in (run / "task_quality.jsonl").read_text().splitlines()]
+    assert rows == [{"method": "bc", "run": str(run / "bc")}]
+    assert not (run / "ppo").exists() and not (run / "train_time.jsonl").exists()
+    p, calls = _call(tmp_path, run, LEARN_BC_ONLY="1")  # done: nothing runs again
+    assert p.returncode == 0 and calls == []
+    p, calls = _call(tmp_path, run, LEARN_EVAL_BC="1")  # PPO from that BC; its evaluation is kept
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert _stages(calls) == ["train", "train_time.py", "task_quality.py"]
+    assert calls[0][calls[0].index("--bc") + 1] == str(run / "bc")
+    assert json.loads((run / "task_quality.jsonl").read_text().splitlines()[-1])["method"] == "ours"
+
+
 def test_learn_ppo_stop_evaluates_the_newest_checkpoint(tmp_path):
     run = tmp_path / "run"
     p, calls = _call(tmp_path, run, LEARN_PPO_STOP="1")  # nothing to stop yet: a clear error, nothing run
