@@ -35,9 +35,9 @@ class BCConfig:
     """The expert actions are fit clipped to +-target_max (both losses are against the clipped ones; 1: as
     given). The actor's mean action is tanh of its network's output, which reaches +-1 only at infinity:
     a command at the bound (the heuristic's are, in a third of their entries) drives that output without
-    limit, and a BC'd actor whose outputs sit far out in tanh's flat tails is moved a long way in PPO's
-    Gaussian (pre-tanh) log-probabilities by a small relative change of its weights. Below 1 the
-    output the fit wants is finite, atanh(target_max) (2.1 at 0.97)."""
+    limit. Below 1 the output the fit wants is finite, atanh(target_max) (2.1 at 0.97). Measured (README,
+    CPU, 09d19dd): the heuristic's BC'd actor does not saturate (pre-tanh means 0.8 on average at 1), and
+    0.97 left its KL after one PPO step at lr 1e-4 as it was (0.023 against 0.021). No config sets it."""
 
     def __post_init__(self):
         if self.epochs < 1 or self.batch_size < 1 or not 0.0 <= self.validation_fraction < 1.0:

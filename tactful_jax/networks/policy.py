@@ -46,9 +46,11 @@ class PolicyConfig:
     """The normaliser's smallest standard deviation (Brax's `std_min_value`, 1e-6 by default): a feature
     its data barely varied is divided by at least this. Every feature of o_t is O(1) by construction
     (positions in [-1, 1], sines and cosines, joint angles over 2 pi, hand joints over their range,
-    taxel counts over full scale, Fourier features in [-1, 1]), so a floor such as 0.1 keeps a taxel the
-    demonstrations rarely touched from reading as thousands of standard deviations when it fires, and
-    keeps the normaliser's update from rescaling it (what moves a BC'd actor: PPO's `normalizer_kl`)."""
+    taxel counts over full scale, Fourier features in [-1, 1]), so a floor such as 0.05 keeps a taxel the
+    demonstrations rarely touched from reading as thousands of standard deviations when it fires.
+    Measured (README, 09d19dd): at 0.05 BC's validation loss fell by a third (H200, 64 scenes: 0.29 against
+    0.43-0.46), yet its actor still failed every scene. On CPU demonstrations one PPO step at lr 1e-4 moved
+    it by KL 1.6 where the default's moved by 0.02, and `normalizer_kl` did not fall. No config raises it."""
 
     def __post_init__(self):
         if self.width < 1 or self.layers < 0 or self.heads < 1 or self.mlp_ratio < 1:
