@@ -114,8 +114,8 @@ def main() -> None:
         entropy = float(jnp.mean(nets.dist.entropy(logits, jax.random.PRNGKey(3))))
         emit("ppo_step_kl", "actor_entropy", entropy, "nats", args.out, method=method, batch=len(pool),
              config=args.config, **source, **fields)  # fmt: skip
-        loc = jnp.abs(logits[..., : logits.shape[-1] // 2])  # the Gaussian's mean, before tanh
-        std = jax.nn.softplus(logits[..., logits.shape[-1] // 2 :]) + exp.ppo.policy.min_std  # its std (Brax's)
+        gauss = nets.dist.create_dist(logits)  # the Gaussian before tanh (Brax's loc, scale)
+        loc, std = jnp.abs(gauss.loc), gauss.scale
         for name, v in (("actor_loc_abs_mean", jnp.mean(loc)), ("actor_loc_abs_max", jnp.max(loc)),
                         ("actor_std_mean", jnp.mean(std)), ("actor_std_min", jnp.min(std))):  # fmt: skip
             emit("ppo_step_kl", name, float(v), "pre-tanh", args.out, method=method, batch=len(pool),

@@ -50,7 +50,8 @@ class PolicyConfig:
     demonstrations rarely touched from reading as thousands of standard deviations when it fires.
     Measured (README, 09d19dd): at 0.05 BC's validation loss fell by a third (H200, 64 scenes: 0.29 against
     0.43-0.46), yet its actor still failed every scene. On CPU demonstrations one PPO step at lr 1e-4 moved
-    it by KL 1.6 where the default's moved by 0.02, and `normalizer_kl` did not fall. No config raises it."""
+    it by KL 1.6 where the default's moved by 0.02, and `normalizer_kl` fell only from 1.55 to 0.95-1.36.
+    No config raises it."""
 
     def __post_init__(self):
         if self.width < 1 or self.layers < 0 or self.heads < 1 or self.mlp_ratio < 1:

@@ -116,7 +116,7 @@ def test_bc_fits_the_expert_actions_clipped_to_target_max():
         else:
             np.testing.assert_allclose(np.median(np.abs(pred)), 0.5, atol=0.05)
             np.testing.assert_allclose(np.median(loc), np.arctanh(0.5), atol=0.1)
-            assert float(res.val_loss[-1]) < 0.05  # against +-0.5; against +-1 it could not go below ~A * 0.25
+            assert float(res.val_loss[-1]) < 0.05  # against +-0.5 (against the unclipped +-1 it would be ~A * 0.25)
     for bad in (0.0, 1.5):
         with pytest.raises(ValueError, match="target_max must lie in"):
             BCConfig(target_max=bad)
