@@ -11,6 +11,7 @@ import dataclasses
 from tactful_jax.agents.bc import BCConfig
 from tactful_jax.agents.heuristic import HeuristicTuning
 from tactful_jax.agents.ppo import PPOConfig
+from tactful_jax.envs.rewards import RewardTuning
 from tactful_jax.networks import PolicyConfig
 
 
@@ -24,6 +25,8 @@ class ExperimentConfig:
     """Score the reconstruction reward on the completed cloud (Table III's 'with completion')."""
     reward_pair: tuple[str, ...] = ("contact", "explore", "recon")
     """Reward terms kept (Table II ablates pairs); the others get weight 0."""
+    reward: RewardTuning = RewardTuning()
+    """The reward's schedule, normalisers and failure penalty (defaults: the paper's, no penalty)."""
     ppo: PPOConfig = PPOConfig()
     bc: BCConfig = BCConfig()
     heuristic: HeuristicTuning = HeuristicTuning()

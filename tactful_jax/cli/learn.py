@@ -31,16 +31,10 @@ def _experiment(args):
 def _env(exp, task_overrides: dict | None = None):
     from tactful_jax.agents import make_env
     from tactful_jax.cli.config import load_config
-    from tactful_jax.envs.rewards import RewardWeights
 
     overrides = {"shape_completion": exp.shape_completion and exp.perception is not None, **(task_overrides or {})}
     task = load_config(exp.task, overrides)
-    weights = RewardWeights(
-        n_max=float(task.taxels.max_points),
-        use_contact=float("contact" in exp.reward_pair),
-        use_explore=float("explore" in exp.reward_pair),
-        use_recon=float("recon" in exp.reward_pair),
-    )
+    weights = exp.reward.weights(task.taxels.max_points, exp.reward_pair)
     return make_env(task, perception=exp.perception, reward_weights=weights)
 
 

@@ -9,7 +9,7 @@ from tactful_jax.envs.bin_search import (
     TaskState,
     randomize_model,
 )
-from tactful_jax.envs.rewards import RewardTerms, RewardWeights, reward_schedule, tactile_reward
+from tactful_jax.envs.rewards import RewardTerms, RewardTuning, RewardWeights, reward_schedule, tactile_reward
 
 __all__ = [
     "ACTION_SIZE",
@@ -17,6 +17,7 @@ __all__ = [
     "OBS_SIZES",
     "BinSearchEnv",
     "RewardTerms",
+    "RewardTuning",
     "RewardWeights",
     "TaskConfig",
     "TaskState",

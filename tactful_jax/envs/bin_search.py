@@ -393,11 +393,12 @@ class BinSearchEnv(Env):
         confident_wrong = self._confidently_wrong(ts.target, chamfer, own)
         success_count = jnp.where(target_chamfer < cfg.success_chamfer_m, ts.success_count + 1, 0)
         wrong_count = jnp.where(confident_wrong, ts.wrong_count + 1, 0)
-        reward_terms = tactile_reward(self.weights, ts.step, cfg.horizon, new_points, new_voxels, target_chamfer)
         causes = self._safety_violation(ts, link_force)
         safety = jnp.any(jnp.stack([causes[k] for k in SAFETY_RULES]))
         success = success_count >= cfg.success_steps
         failure = (wrong_count >= cfg.success_steps) | safety
+        reward_terms = tactile_reward(self.weights, ts.step, cfg.horizon, new_points, new_voxels, target_chamfer,
+                                      failed=failure)  # fmt: skip
         timeout = ts.step >= cfg.horizon
         done = success | failure | timeout | unstable
         ts = ts.replace(

@@ -3,13 +3,17 @@
 r_t = alpha(t) r_contact + beta(t) r_explore - lambda(t) r_recon with
   r_contact = new points / N_max, r_explore = new voxels / V_max, r_recon = Chamfer / Chamfer_max,
   alpha(t) = a_min + (a_max - a_min) t / T, beta(t) = b_max - (b_max - b_min) t / T,
-  lambda(t) = l_min + (l_max - l_min) t / T.
+  lambda(t) = l_min + (l_max - l_min) t / T,
+minus `failure_penalty` on the step an episode ends in failure (a safety stop or a misidentification:
+not in the paper, whose value is 0; see `RewardWeights.failure_penalty`).
 
 `RewardWeights` is a pytree of arrays: ablations and sweeps `vmap` over it without recompiling.
 Switching a term off is a 0/1 weight (`use_contact` etc.), not a Python branch.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -33,9 +37,46 @@ class RewardWeights:
     centre per step at most one voxel is new, so the task sets it from its grid (see envs)."""
     chamfer_max_m: jax.Array | float = 0.1
     """Chamfer normaliser (m); Chamfer above it saturates r_recon at 1 (no reconstruction yet)."""
+    failure_penalty: jax.Array | float = 0.0
+    """Subtracted on the step an episode ends in failure (a safety stop or a misidentification). The
+    paper names none (0). Without one a stop is free: from a state whose return-to-go is negative
+    (the recon term costs up to lambda(t) every step until the target is reconstructed), ending the
+    episode by leaving the workspace is worth more than going on. Sitting still without a
+    reconstruction returns -lambda(t) gamma / (1 - gamma) at most: 19.8 at t = 0, 59.4 at T for
+    gamma 0.99, the bound on the penalty that makes every stop worse than idling."""
     use_contact: jax.Array | float = 1.0
     use_explore: jax.Array | float = 1.0
     use_recon: jax.Array | float = 1.0
+
+
+@dataclasses.dataclass(frozen=True)
+class RewardTuning:
+    """The reward's knobs in an experiment config (`ExperimentConfig.reward`): the schedule, the
+    explore and Chamfer normalisers and the failure penalty. N_max comes from the task (points a step
+    can add) and the terms kept from `ExperimentConfig.reward_pair`. Defaults are `RewardWeights`'."""
+
+    alpha_min: float = RewardWeights.alpha_min
+    alpha_max: float = RewardWeights.alpha_max
+    beta_min: float = RewardWeights.beta_min
+    beta_max: float = RewardWeights.beta_max
+    lambda_min: float = RewardWeights.lambda_min
+    lambda_max: float = RewardWeights.lambda_max
+    v_max: float = RewardWeights.v_max
+    chamfer_max_m: float = RewardWeights.chamfer_max_m
+    failure_penalty: float = RewardWeights.failure_penalty
+
+    def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            positive = f.name in ("v_max", "chamfer_max_m")
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v > 0 if positive else v >= 0):
+                bound = "> 0" if positive else ">= 0"
+                raise ValueError(f"bad reward config: {f.name} must be a number {bound}, got {v!r}")
+
+    def weights(self, n_max: float, terms=("contact", "explore", "recon")) -> RewardWeights:
+        """`RewardWeights` with N_max `n_max` and only `terms` switched on."""
+        on = {f"use_{t}": float(t in terms) for t in ("contact", "explore", "recon")}
+        return RewardWeights(n_max=float(n_max), **{k: float(v) for k, v in dataclasses.asdict(self).items()}, **on)
 
 
 @struct.dataclass
@@ -46,6 +87,7 @@ class RewardTerms:
     contact: jax.Array  # r_contact (unweighted)
     explore: jax.Array  # r_explore (unweighted)
     recon: jax.Array  # r_recon (unweighted, >= 0; subtracted)
+    failure: jax.Array  # the failure penalty subtracted this step (0 unless the episode failed here)
     alpha: jax.Array
     beta: jax.Array
     lam: jax.Array
@@ -67,6 +109,7 @@ def tactile_reward(
     new_points: jax.Array,
     new_voxels: jax.Array,
     chamfer_m: jax.Array,
+    failed: jax.Array | bool = False,
 ) -> RewardTerms:
     """One step's reward.
 
@@ -78,12 +121,18 @@ def tactile_reward(
       new_voxels: voxels entered for the first time this step.
       chamfer_m: Chamfer-L2 of the current reconstruction to the target (m); `inf` (no
         reconstruction yet) saturates r_recon at 1.
+      failed: the episode ends in failure at this step (`failure_penalty` is subtracted).
     """
     alpha, beta, lam = reward_schedule(weights, t, horizon)
     contact = jnp.asarray(new_points, jnp.float32) / weights.n_max
     explore = jnp.asarray(new_voxels, jnp.float32) / weights.v_max
     recon = jnp.minimum(jnp.asarray(chamfer_m, jnp.float32), weights.chamfer_max_m) / weights.chamfer_max_m
+    failure = jnp.where(jnp.asarray(failed), jnp.asarray(weights.failure_penalty, jnp.float32), 0.0)
     total = (
-        weights.use_contact * alpha * contact + weights.use_explore * beta * explore - weights.use_recon * lam * recon
+        weights.use_contact * alpha * contact
+        + weights.use_explore * beta * explore
+        - weights.use_recon * lam * recon
+        - failure
     )
-    return RewardTerms(total=total, contact=contact, explore=explore, recon=recon, alpha=alpha, beta=beta, lam=lam)
+    return RewardTerms(total=total, contact=contact, explore=explore, recon=recon, failure=failure, alpha=alpha,
+                       beta=beta, lam=lam)  # fmt: skip

@@ -8,17 +8,18 @@ from brax.envs.wrappers import training as brax_training
 
 from tactful_jax import sim
 from tactful_jax.cli.config import load_config
-from tactful_jax.envs import OBS_SIZE, OBS_SIZES, BinSearchEnv, TaskConfig, randomize_model
+from tactful_jax.envs import OBS_SIZE, OBS_SIZES, BinSearchEnv, RewardTuning, TaskConfig, randomize_model
 from tactful_jax.sim.scene import EE_OFFSET_M, FINGER_REACH_M
 
 B = 2
+PENALTY = 2.5  # the module's env subtracts it when an episode fails
 
 
 @pytest.fixture(scope="module")
 def env():
     # Smoke config with a looser success rule so that a short scripted press can succeed.
     cfg = load_config("smoke", {"target": "cube", "success_chamfer_m": 0.06, "success_steps": 3})
-    return BinSearchEnv(cfg)
+    return BinSearchEnv(cfg, reward_weights=RewardTuning(failure_penalty=PENALTY).weights(cfg.taxels.max_points))
 
 
 @pytest.fixture(scope="module")
@@ -189,9 +190,17 @@ def test_leaving_the_workspace_is_a_safety_failure(env, fns):
     s = reset(jax.random.split(jax.random.PRNGKey(3), B))
     up = jnp.zeros((B, 12)).at[:, 2].set(1.0)
     failed = np.zeros(B, bool)
+    T = env.config.horizon
     for _ in range(30):
+        active = ~failed
         s = step(s, up)
         stop = (np.asarray(s.metrics["failure_safety"]) > 0) & (np.asarray(s.done) > 0)
+        # the paper's schedule by hand, and the penalty on the stop's step alone
+        m = {k: np.asarray(s.metrics[k]) for k in ("steps", "r_contact", "r_explore", "r_recon")}
+        frac = m["steps"] / T
+        alpha, beta, lam = 0.1 + 0.4 * frac, 0.7 - 0.6 * frac, 0.2 + 0.4 * frac
+        terms = alpha * m["r_contact"] + beta * m["r_explore"] - lam * m["r_recon"]
+        np.testing.assert_allclose(np.asarray(s.reward)[active], (terms - PENALTY * stop)[active], atol=1e-5)
         # the metrics name the rule it broke: the tool left the box, nothing pressed, no arm in a wall
         assert (np.asarray(s.metrics["safety_workspace"])[stop] == 1).all()
         assert (np.asarray(s.metrics["safety_force"])[stop] == 0).all()

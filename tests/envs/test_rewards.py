@@ -1,8 +1,9 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
-from tactful_jax.envs import RewardWeights, reward_schedule, tactile_reward
+from tactful_jax.envs import RewardTuning, RewardWeights, reward_schedule, tactile_reward
 
 
 def test_schedule_matches_paper_at_0_half_and_end():
@@ -43,3 +44,28 @@ def test_ablations_vmap_over_weights_without_recompiling():
     ]
     np.testing.assert_allclose(out, expected, rtol=1e-6)
     assert len(traces) == 1
+
+
+def test_failure_penalty_is_subtracted_on_the_failing_step_only():
+    w = RewardTuning(failure_penalty=3.0, v_max=2.0).weights(100, ("contact", "recon"))
+    assert (w.n_max, w.v_max, w.failure_penalty) == (100.0, 2.0, 3.0)
+    assert (w.use_contact, w.use_explore, w.use_recon) == (1.0, 0.0, 1.0)
+    go_on = tactile_reward(w, 1000, 2000, new_points=10, new_voxels=1, chamfer_m=0.05)
+    stop = tactile_reward(w, 1000, 2000, new_points=10, new_voxels=1, chamfer_m=0.05, failed=True)
+    # alpha 0.3 * 10 / 100 - lambda 0.4 * 0.05 / 0.1 (explore off)
+    np.testing.assert_allclose(go_on.total, 0.03 - 0.2, rtol=1e-6)
+    np.testing.assert_allclose([stop.total, stop.failure, go_on.failure], [0.03 - 0.2 - 3.0, 3.0, 0.0], rtol=1e-6)
+    # batched, as the env's vmap sees it
+    failed = jnp.array([False, True, False])
+    batch = jax.vmap(lambda f: tactile_reward(w, 1000, 2000, 10, 1, 0.05, failed=f).total)(failed)
+    np.testing.assert_allclose(batch, [go_on.total, stop.total, go_on.total], rtol=1e-6)
+    # no penalty by default (the paper names none)
+    assert tactile_reward(RewardWeights(), 0, 2000, 0, 0, jnp.inf, failed=True).total == pytest.approx(-0.2)
+
+
+@pytest.mark.parametrize("bad", [{"v_max": 0.0}, {"chamfer_max_m": -0.1}, {"failure_penalty": -1.0},
+                                 {"alpha_min": "0.1"}, {"beta_max": True}])  # fmt: skip
+def test_bad_reward_config_is_refused_naming_the_field(bad):
+    (name,) = bad
+    with pytest.raises(ValueError, match=f"bad reward config: {name}"):
+        RewardTuning(**bad)
