@@ -55,7 +55,7 @@ import numpy as np
 from brax.envs.base import Env, State
 from flax import struct
 
-from tactful_jax.envs.rewards import RewardWeights, tactile_reward
+from tactful_jax.envs.rewards import RewardTuning, RewardWeights, tactile_reward
 from tactful_jax.geometry import (
     PointBuffer,
     VoxelGrid,
@@ -294,7 +294,7 @@ class BinSearchEnv(Env):
         if chunk == "auto":
             chunk = 256 if jax.default_backend() == "cpu" else 512
         self._nearest = functools.partial(nearest_distance, chunk=chunk)
-        self.weights = reward_weights or RewardWeights(n_max=float(config.taxels.max_points), v_max=1.0)
+        self.weights = reward_weights or RewardTuning().weights(config.taxels.max_points)
         rf = np.random.default_rng(0)
         self._rff_w = (rf.normal(size=(3, OBS_SIZES["c"] // 2)) * 8.0).astype(np.float32)
         self._rff_b = rf.uniform(0, 2 * np.pi, OBS_SIZES["c"] // 2).astype(np.float32)

@@ -52,8 +52,8 @@ class RewardWeights:
 @dataclasses.dataclass(frozen=True)
 class RewardTuning:
     """The reward's knobs in an experiment config (`ExperimentConfig.reward`): the schedule, the
-    explore and Chamfer normalisers and the failure penalty. N_max comes from the task (points a step
-    can add) and the terms kept from `ExperimentConfig.reward_pair`. Defaults are `RewardWeights`'."""
+    normalisers and the failure penalty. The terms kept come from `ExperimentConfig.reward_pair`.
+    Defaults are `RewardWeights`', but N_max, which is the task's points a step unless set."""
 
     alpha_min: float = RewardWeights.alpha_min
     alpha_max: float = RewardWeights.alpha_max
@@ -61,6 +61,8 @@ class RewardTuning:
     beta_max: float = RewardWeights.beta_max
     lambda_min: float = RewardWeights.lambda_min
     lambda_max: float = RewardWeights.lambda_max
+    n_max: float | None = None
+    """Contact normaliser N_max (None: the task's `taxels.max_points`, the most new points a step can add)."""
     v_max: float = RewardWeights.v_max
     chamfer_max_m: float = RewardWeights.chamfer_max_m
     failure_penalty: float = RewardWeights.failure_penalty
@@ -68,15 +70,18 @@ class RewardTuning:
     def __post_init__(self):
         for f in dataclasses.fields(self):
             v = getattr(self, f.name)
-            positive = f.name in ("v_max", "chamfer_max_m")
+            if f.name == "n_max" and v is None:
+                continue
+            positive = f.name in ("n_max", "v_max", "chamfer_max_m")
             if isinstance(v, bool) or not isinstance(v, (int, float)) or not (v > 0 if positive else v >= 0):
                 bound = "> 0" if positive else ">= 0"
                 raise ValueError(f"bad reward config: {f.name} must be a number {bound}, got {v!r}")
 
-    def weights(self, n_max: float, terms=("contact", "explore", "recon")) -> RewardWeights:
-        """`RewardWeights` with N_max `n_max` and only `terms` switched on."""
+    def weights(self, task_n_max: float, terms=("contact", "explore", "recon")) -> RewardWeights:
+        """`RewardWeights` with only `terms` switched on; N_max `task_n_max` unless this config sets it."""
         on = {f"use_{t}": float(t in terms) for t in ("contact", "explore", "recon")}
-        return RewardWeights(n_max=float(n_max), **{k: float(v) for k, v in dataclasses.asdict(self).items()}, **on)
+        fields = dataclasses.asdict(self) | {"n_max": task_n_max if self.n_max is None else self.n_max}
+        return RewardWeights(**{k: float(v) for k, v in fields.items()}, **on)
 
 
 @struct.dataclass

@@ -63,9 +63,27 @@ def test_failure_penalty_is_subtracted_on_the_failing_step_only():
     assert tactile_reward(RewardWeights(), 0, 2000, 0, 0, jnp.inf, failed=True).total == pytest.approx(-0.2)
 
 
-@pytest.mark.parametrize("bad", [{"v_max": 0.0}, {"chamfer_max_m": -0.1}, {"failure_penalty": -1.0},
+@pytest.mark.parametrize("bad", [{"v_max": 0.0}, {"chamfer_max_m": -0.1}, {"failure_penalty": -1.0}, {"n_max": 0},
                                  {"alpha_min": "0.1"}, {"beta_max": True}])  # fmt: skip
 def test_bad_reward_config_is_refused_naming_the_field(bad):
     (name,) = bad
     with pytest.raises(ValueError, match=f"bad reward config: {name}"):
         RewardTuning(**bad)
+
+
+def test_the_experiments_reward_config_reaches_the_env():
+    import argparse
+
+    from tactful_jax.cli import learn
+
+    ns = argparse.Namespace(config="experiment_smoke", set='{"reward": {"failure_penalty": 7, "v_max": 0.5}, '
+                            '"reward_pair": ["contact", "recon"]}')  # fmt: skip
+    exp = learn._experiment(ns)
+    w = learn._env(exp).weights
+    assert (w.failure_penalty, w.v_max, w.n_max) == (7.0, 0.5, 64.0)  # N_max: the smoke task's points a step
+    assert (w.use_contact, w.use_explore, w.use_recon) == (1.0, 0.0, 1.0)
+    assert (w.alpha_min, w.beta_max, w.lambda_max) == (0.1, 0.7, 0.6)
+    exp = learn._experiment(argparse.Namespace(config="experiment_smoke", set='{"reward": {"n_max": 4}}'))
+    assert RewardTuning(n_max=4.0).weights(64).n_max == 4.0 and exp.reward.weights(64).n_max == 4.0
+    with pytest.raises(ValueError, match="unknown config key reward"):
+        learn._experiment(argparse.Namespace(config="experiment_smoke", set='{"reward": {"penalty": 1}}'))

@@ -1,0 +1,125 @@
+"""Is a safety stop worth more than going on? The reward's terms along a policy's episodes and, at
+each step, the discounted return-to-go G_t of going on as the policy does against what a stop there
+returns (-P: the failure penalty, `RewardTuning.failure_penalty`; the paper's is 0).
+
+Where G_t < -P a stop beats the policy's own continuation, and PPO, which improves on the policy it
+starts from, is pushed to stop there: to leave the workspace (the cheapest stop) once the episode's
+return-to-go turns negative (the recon term costs up to lambda(t) a step until the target is
+reconstructed). One rollout gives every P: the env's own penalty is taken out of its rewards and P
+put in on the steps an episode failed (a safety stop or a misidentification).
+
+  python benchmarks/stop_incentive.py --config experiment_paper --envs 4 --steps 800 --out s.jsonl
+  python benchmarks/stop_incentive.py --run runs/exp/bc --envs 4 --steps 800     # a BC actor, a PPO run
+
+Rows: the weighted terms' mean a step (`contact_term` alpha r_contact, `explore_term` beta r_explore,
+`recon_term` -lambda r_recon), `new_voxel_rate` (steps entering a new voxel), `return_to_go_mean`
+and, for each P, `stop_beats_continuing` (the fraction of steps with G_t < -P). A step counts if its
+episode ended within the rollout (G_t is exact) or if it lies `--tail` steps or more before the
+rollout's end (G_t truncated there: gamma^300 = 0.05 at 0.99).
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(__file__))
+
+from _common import emit  # noqa: E402
+
+
+def returns_to_go(rewards: np.ndarray, active: np.ndarray, gamma: float) -> np.ndarray:
+    """[B, T] discounted sums of each episode's own rewards from t on (0 where not active)."""
+    g = np.zeros(rewards.shape, np.float64)
+    acc = np.zeros(rewards.shape[0], np.float64)
+    for t in range(rewards.shape[1] - 1, -1, -1):
+        acc = np.where(active[:, t], rewards[:, t] + gamma * acc, 0.0)
+        g[:, t] = acc
+    return g
+
+
+def stop_incentive(rewards, failed, active, ended, gamma: float, penalties, env_penalty: float, tail: int) -> dict:
+    """{P: fraction of the counted steps with G_t < -P} and the counted mask [B, T]. `rewards`, `failed`,
+    `active` [B, T] (a step taken; it failed the episode), `ended` [B] (the episode ended in the rollout);
+    `env_penalty`: the failure penalty already in `rewards`."""
+    rewards, failed, active = (np.asarray(x) for x in (rewards, failed, active))
+    if not (rewards.shape == failed.shape == active.shape and rewards.ndim == 2):
+        raise ValueError(f"rewards, failed and active must be [B, T] alike, got {rewards.shape}, {failed.shape}, "
+                         f"{active.shape}")  # fmt: skip
+    base = rewards + env_penalty * failed
+    steps = rewards.shape[1]
+    counted = active & (np.asarray(ended)[:, None] | (np.arange(steps) < steps - tail)[None])
+    out = {}
+    for p in penalties:
+        g = returns_to_go(base - p * failed, active, gamma)
+        out[p] = float((g[counted] < -p).mean()) if counted.any() else float("nan")
+    return out, counted
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--run", default="heuristic", help="'heuristic' (with --config/--set), a BC folder or a PPO run")
+    ap.add_argument("--config", default="experiment_smoke")
+    ap.add_argument("--set", default="", help="JSON overrides of the experiment config")
+    ap.add_argument("--envs", type=int, default=4)
+    ap.add_argument("--steps", type=int, default=0, help="steps a scene (0: the config's eval_steps)")
+    ap.add_argument("--seed", type=int, default=123)
+    ap.add_argument("--gamma", type=float, default=0.0, help="discount (0: the experiment's ppo.discount)")
+    ap.add_argument("--penalties", type=float, nargs="+", default=[0.0, 5.0, 10.0, 20.0, 60.0])
+    ap.add_argument("--tail", type=int, default=300, help="steps before the rollout's end not counted")
+    ap.add_argument("--out", default=None)
+    args = ap.parse_args()
+    if args.envs < 1 or args.steps < 0 or args.tail < 0 or min(args.penalties) < 0 or not 0 <= args.gamma < 1:
+        raise SystemExit("--envs >= 1, --steps >= 0, --tail >= 0, --penalties >= 0 and 0 <= --gamma < 1")
+    import jax
+
+    from tactful_jax.agents.rollout import run_episodes
+    from tactful_jax.cli.learn import load_policy
+    from tactful_jax.envs.rewards import reward_schedule
+
+    ns = argparse.Namespace(config=args.config, set=args.set, objects=None, cache_dir="")
+    exp, env, policy, pstate, method = load_policy(args.run, ns)
+    steps = args.steps or exp.eval_steps
+    if args.tail >= steps:
+        raise SystemExit(f"--tail {args.tail} leaves no step of {steps} counted")
+    gamma = args.gamma or exp.ppo.discount
+    names = ("reward", "r_contact", "r_explore", "r_recon", "steps", "failure_safety", "failure_misidentified")
+    rec = {n: [] for n in (*names, "active")}
+    was_done = np.zeros(args.envs, bool)
+
+    def on_step(t, state, _ps, _action, done):
+        nonlocal was_done
+        m = jax.device_get({n: state.metrics[n] for n in names})
+        for n in names:
+            rec[n].append(np.asarray(m[n], np.float64))
+        rec["active"].append(~was_done)
+        was_done = np.asarray(done).copy()
+
+    run_episodes(env, policy, pstate, args.envs, steps, jax.random.PRNGKey(args.seed), on_step=on_step)
+    r = {n: np.stack(v, axis=1) for n, v in rec.items()}  # [B, T]
+    active = r["active"].astype(bool)
+    failed = (r["failure_safety"] > 0) | (r["failure_misidentified"] > 0)
+    fractions, counted = stop_incentive(r["reward"], failed & active, active, was_done, gamma, args.penalties,
+                                        float(env.weights.failure_penalty), args.tail)  # fmt: skip
+    alpha, beta, lam = (np.asarray(x) for x in reward_schedule(env.weights, r["steps"], env.config.horizon))
+    terms = {"contact_term": alpha * r["r_contact"] * env.weights.use_contact,
+             "explore_term": beta * r["r_explore"] * env.weights.use_explore,
+             "recon_term": -lam * r["r_recon"] * env.weights.use_recon}  # fmt: skip
+    g0 = returns_to_go(r["reward"], active, gamma)
+    fields = dict(batch=args.envs, steps=steps, seed=args.seed, method=method, run=args.run, config=args.config,
+                  set=args.set or None, gamma=gamma, tail=args.tail, counted_steps=int(counted.sum()),
+                  episodes_ended=int(was_done.sum()), safety_stops=int((r["failure_safety"] * active).sum()),
+                  env_failure_penalty=float(env.weights.failure_penalty))  # fmt: skip
+    for name, v in terms.items():
+        emit("stop_incentive", name, float(v[active].mean()), "reward/step", args.out, **fields)
+    emit("stop_incentive", "new_voxel_rate", float((r["r_explore"][active] > 0).mean()), "fraction", args.out, **fields)
+    emit("stop_incentive", "return_to_go_mean", float(g0[counted].mean()), "reward", args.out, **fields)
+    for p, frac in fractions.items():
+        emit("stop_incentive", "stop_beats_continuing", frac, "fraction", args.out, failure_penalty=p, **fields)
+
+
+if __name__ == "__main__":
+    main()

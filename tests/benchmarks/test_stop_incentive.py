@@ -1,0 +1,62 @@
+"""benchmarks/stop_incentive.py: returns-to-go against direct sums, the stop comparison by hand."""
+
+import os
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "..", "benchmarks"))
+
+import stop_incentive  # noqa: E402
+
+
+def test_returns_to_go_are_each_episodes_own_discounted_sums():
+    rng = np.random.default_rng(0)
+    rewards = rng.normal(size=(3, 12))
+    active = np.ones((3, 12), bool)
+    active[1, 7:] = False  # scene 1's episode ended at its step 6
+    active[2, 1:] = False
+    rewards[~active] = 99.0  # a finished scene's records must not count
+    gamma = 0.9
+    g = stop_incentive.returns_to_go(rewards, active, gamma)
+    for b in range(3):
+        n = int(active[b].sum())
+        for t in range(12):
+            want = sum(gamma ** (k - t) * rewards[b, k] for k in range(t, n)) if t < n else 0.0
+            np.testing.assert_allclose(g[b, t], want, rtol=1e-12, atol=1e-12)
+
+
+def test_a_stop_beats_going_on_where_the_return_to_go_is_below_minus_the_penalty():
+    # scene 0: -1 a step for 4 steps, then a safety stop (already penalised 2 by the env) at step 4;
+    # scene 1: +1 a step, never ends within the 6 steps (only steps before the tail count)
+    rewards = np.array([[-1.0, -1.0, -1.0, -1.0, -1.0 - 2.0, 0.0], [1.0] * 6])
+    active = np.array([[True] * 5 + [False], [True] * 6])
+    failed = np.zeros((2, 6), bool)
+    failed[0, 4] = True
+    ended = np.array([True, False])
+    out, counted = stop_incentive.stop_incentive(rewards, failed, active, ended, gamma=1.0, penalties=[0.0, 3.5, 10.0],
+                                                 env_penalty=2.0, tail=2)  # fmt: skip
+    # scene 0 counts all 5 steps (ended: exact), scene 1 its first 4
+    assert counted.sum() == 9 and counted[0, :5].all() and not counted[1, 4:].any()
+    # scene 0 ends in a stop whatever P: G_t = -(5 - t) - P < -P at every step (a stop now saves the
+    # -1 steps before its own); scene 1's G_t = 6 - t > 0 > -P
+    assert out[0.0] == pytest.approx(5 / 9)
+    assert out[10.0] == pytest.approx(5 / 9)
+    # its last step paying 4 (before the env's penalty of 2): G_t = -(4 - t) + 4 - P = t - P, a stop never better
+    rewards2 = rewards.copy()
+    rewards2[0, 4] = 4.0 - 2.0
+    out2, _ = stop_incentive.stop_incentive(rewards2, failed, active, ended, gamma=1.0, penalties=[0.0, 3.5],
+                                            env_penalty=2.0, tail=2)  # fmt: skip
+    assert out2[0.0] == 0.0 and out2[3.5] == 0.0
+    # a time-out at -1 a step (no failure): G_t = -(6 - t), below -P where 6 - t > P: P decides
+    out3, _ = stop_incentive.stop_incentive(-np.ones((1, 6)), np.zeros((1, 6), bool), np.ones((1, 6), bool),
+                                            np.array([True]), gamma=1.0, penalties=[0.0, 3.5, 6.0], env_penalty=0.0,
+                                            tail=0)  # fmt: skip
+    assert out3 == {0.0: 1.0, 3.5: pytest.approx(3 / 6), 6.0: 0.0}
+
+
+def test_mismatched_shapes_are_refused():
+    with pytest.raises(ValueError, match=r"\[B, T\] alike"):
+        stop_incentive.stop_incentive(np.zeros((2, 3)), np.zeros((2, 4), bool), np.ones((2, 3), bool),
+                                      np.ones(2, bool), 0.9, [0.0], 0.0, 0)  # fmt: skip
