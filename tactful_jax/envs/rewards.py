@@ -34,7 +34,8 @@ class RewardWeights:
     """Contact normaliser N_max: most new points one step can give (one per taxel)."""
     v_max: jax.Array | float = 1.0
     """Explore normaliser V_max. The paper's text says 'voxels in the grid'; with one end-effector
-    centre per step at most one voxel is new, so the task sets it from its grid (see envs)."""
+    centre per step at most one voxel is new, so 1 here: a step entering a new voxel earns beta(t)
+    (0.7 at t = 0), a step with 30 new points alpha(t) 30 / N_max (0.023 at t = 0 with N_max 128)."""
     chamfer_max_m: jax.Array | float = 0.1
     """Chamfer normaliser (m); Chamfer above it saturates r_recon at 1 (no reconstruction yet)."""
     failure_penalty: jax.Array | float = 0.0
