@@ -229,6 +229,22 @@ def episode_metrics(env_metrics: dict, done: jax.Array, target_names: tuple[str,
     return out
 
 
+ROLLOUT = ("r_contact", "r_explore", "r_recon", "points", "voxels_visited", "link_force_max_n")
+"""The env metrics (where it has them) an update averages over every step of its rollout, logged as
+`rollout_<name>`: what the policy does while it acts, before (and whether or not) an episode ends."""
+
+
+def rollout_metrics(env_metrics: dict) -> dict:
+    """An update's `rollout_*` metrics: the means of ROLLOUT over all its steps and scenes, and
+    `rollout_contact_frac`, the fraction of steps that added a new tactile point (r_contact > 0, unweighted:
+    the reward pair may leave the contact term out). Its episode metrics count only the episodes that end
+    inside the update, none in a long episode's first updates (a 1000-step horizon over 16-step unrolls)."""
+    out = {f"rollout_{name}": jnp.mean(env_metrics[name]) for name in ROLLOUT if name in env_metrics}
+    if "r_contact" in env_metrics:
+        out["rollout_contact_frac"] = jnp.mean((env_metrics["r_contact"] > 0).astype(jnp.float32))
+    return out
+
+
 def minutes_to_target(records: list[dict], target: float, window: int = 100) -> dict:
     """When a training's own episodes first reached `target` success, from its `metrics.jsonl`
     records (`tactful train`: `episode_success`, `episodes_ended`, `train_s` each update; a resumed
@@ -408,6 +424,7 @@ def make_ppo(
         metrics["reward_per_step"] = jnp.mean(tr.reward)
         metrics["episodes_done"] = jnp.sum(done)
         metrics.update(episode_metrics(tr.metrics, done, target_names))
+        metrics.update(rollout_metrics(tr.metrics))
         new = PPOState(params, opt_state, normalizer, env_state, k_next, state.update + 1,
                        state.env_steps + config.num_envs * config.unroll_length)  # fmt: skip
         return new, metrics

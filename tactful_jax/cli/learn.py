@@ -157,7 +157,8 @@ def _mesh(args):
 
 
 CURVES = ("reward_per_step", "episode_success", "episode_chamfer_m", "episode_failure_safety",
-          "episodes_ended", "approx_kl", "normalizer_kl", "obs_abs_max", "applied", "learning_rate", "entropy",
+          "episodes_ended", "rollout_contact_frac", "rollout_points",
+          "approx_kl", "normalizer_kl", "obs_abs_max", "applied", "learning_rate", "entropy",
           "value_loss", "policy_loss", "env_steps_per_s")  # fmt: skip
 """What `training_curves.png` shows (those a run's last update logged)."""
 
@@ -234,6 +235,8 @@ def cmd_train(args) -> int:
                     writer.add_scalar(k, v, u)
             msg = (f"[{u}/{exp.ppo.total_updates}] reward/step {rec['reward_per_step']:.4f} kl {rec['approx_kl']:.4f} "
                    f"lr {rec['learning_rate']:.2e} steps {round(rec['applied'] * n_steps)}/{n_steps}")  # fmt: skip
+            if "rollout_contact_frac" in rec:  # is the policy touching anything (no episode need have ended)
+                msg += f" touching {rec['rollout_contact_frac']:.1%} of steps, {rec['rollout_points']:.0f} points"
             print(f"\r{msg} {rec['env_steps_per_s']:.0f} env steps/s", end="", file=sys.stderr)
             stopped = stop.reason() if u < exp.ppo.total_updates else None
             if u % exp.checkpoint_every == 0 or u == exp.ppo.total_updates or stopped:

@@ -441,3 +441,23 @@ def test_episode_metrics_say_how_the_ended_episodes_ended():
     assert got.keys() == want.keys()
     for k, v in want.items():
         assert got[k] == pytest.approx(v, rel=1e-6), k
+
+
+def test_rollout_metrics_average_every_step_whether_or_not_an_episode_ended():
+    """Over all [steps, envs] of an update: the means of the env's per-step terms and the fraction of
+    steps that added a tactile point; names the env lacks are left out, not made up."""
+    import jax.numpy as jnp
+
+    from tactful_jax.agents.ppo import rollout_metrics
+
+    m = {"r_contact": jnp.array([[0.0, 0.25, 0.0], [0.5, 0.0, 0.0]]),
+         "points": jnp.array([[0.0, 32.0, 0.0], [96.0, 32.0, 0.0]]),
+         "link_force_max_n": jnp.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.0]]),
+         "success": jnp.ones((2, 3))}  # fmt: skip
+    got = {k: float(v) for k, v in rollout_metrics(m).items()}
+    want = {"rollout_r_contact": 0.75 / 6, "rollout_points": 160 / 6, "rollout_link_force_max_n": 21 / 6,
+            "rollout_contact_frac": 2 / 6}  # fmt: skip
+    assert got.keys() == want.keys()
+    for k, v in want.items():
+        assert got[k] == pytest.approx(v, rel=1e-6), k
+    assert rollout_metrics({"success": jnp.ones(3)}) == {}

@@ -67,6 +67,9 @@ def test_demos_bc_ppo_resume_eval(tmp_path, capsys):
     assert [r["update"] for r in lines] == [1, 2, 3]
     assert checkpoints.latest_step(run) == 3
     assert all(math.isfinite(r["policy_loss"]) and math.isfinite(r["reward_per_step"]) for r in lines)
+    # the rollout's own means, from the bin-search env's per-step metrics (every step, no episode need end)
+    assert all(0 <= r["rollout_contact_frac"] <= 1 and r["rollout_points"] >= 0 for r in lines)
+    assert all(math.isfinite(r[f"rollout_{k}"]) for k in ("r_explore", "r_recon", "voxels_visited") for r in lines)
     # train_s goes on from the stopped command's (its compile too) and the device is named
     t = [r["train_s"] for r in lines]
     assert 0 < t[0] < t[1] < t[2] and all(r["device"] == "cpu:cpu" and r["episodes_ended"] >= 0 for r in lines)
