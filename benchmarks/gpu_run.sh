@@ -110,7 +110,12 @@ for what in "$@"; do
     # evaluations kept by an earlier run of the same task (the same 256 scenes, seed, steps: the
     # part's tag says so, and a part whose tag differs is evaluated again), put into the run's
     # distill_eval_parts/ so that only the student is evaluated (~190 s each on an H200)
+    # DISTILL_RUN_FROM=benchmarks/results/<raw_distill_...>: a run folder committed in the tree goes on
+    # (copied to the run's folder on a fresh machine) instead of a carried tar: nothing carried twice
     distill) X=${DISTILL_CONFIG:+_${DISTILL_CONFIG#distill_}}; R=/tmp/distill_run$X; T=runs/distill_gpu$X.tar
+        if [ ! -d $R ] && [ -n "${DISTILL_RUN_FROM:-}" ]; then
+          [ -f "$DISTILL_RUN_FROM/experiment.json" ] || { echo "DISTILL_RUN_FROM: $DISTILL_RUN_FROM holds no run (experiment.json)" >&2; exit 2; }
+          mkdir -p $R && cp -r "$DISTILL_RUN_FROM"/. $R/ || exit 1; fi
         [ -d $R ] || [ ! -f $T ] || { mkdir -p $R && tar -C $R -xf $T; }
         for p in ${DISTILL_TEACHER_PARTS:-}; do
           [[ "$p" == *_teacher.json && -f "$p" ]] || { echo "DISTILL_TEACHER_PARTS: $p is not a teacher's part" >&2; exit 2; }

@@ -28,3 +28,45 @@ def test_every_job_the_script_runs_passes_the_check(tmp_path):
     assert {"ident", "heuristic", "distill", "fitspeed"} <= set(labels)
     r = _run(tmp_path, *labels)
     assert r.returncode == 1 and "unknown job" not in r.stderr, r.stderr
+
+
+def _stand_ins(tmp_path):
+    """`python3`, `nvidia-smi` that log their arguments and succeed: the script's own control flow runs."""
+    bin_dir, log = tmp_path / "bin", tmp_path / "calls.log"
+    bin_dir.mkdir()
+    for name in ("python3", "nvidia-smi"):
+        (bin_dir / name).write_text(f'#!/bin/sh\necho "{name} $*" >> "{log}"\n')
+        (bin_dir / name).chmod(0o755)
+    return {"PATH": f"{bin_dir}:{os.environ['PATH']}"}, log
+
+
+def test_distill_goes_on_from_a_run_folder_in_the_tree(tmp_path):
+    """DISTILL_RUN_FROM: a committed run folder becomes the (fresh) machine's run folder, which the
+    distillation then reads; a folder without a run's experiment.json is refused before anything runs."""
+    import shutil
+    import uuid
+
+    path, log = _stand_ins(tmp_path)
+    config = f"distill_pytest_{uuid.uuid4().hex[:8]}"
+    run = Path(f"/tmp/distill_run_{config.removeprefix('distill_')}")  # the script's run folder for this config
+    kept = tmp_path / "results" / "raw_distill_x"
+    (kept / "rounds").mkdir(parents=True)
+    (kept / "experiment.json").write_text("{}")
+    (kept / "rounds" / "0.fit").write_text("fit")
+    (tmp_path / "out").mkdir()
+    env = {**os.environ, **path, "OUT": str(tmp_path / "out"), "DISTILL_CONFIG": config}
+    try:
+        r = subprocess.run(["bash", str(SCRIPT), "distill"], cwd=tmp_path, capture_output=True, text=True,
+                           env={**env, "DISTILL_RUN_FROM": str(kept)})  # fmt: skip
+        assert r.returncode == 0, r.stderr
+        assert (run / "experiment.json").read_text() == "{}" and (run / "rounds" / "0.fit").read_text() == "fit"
+        quality = [c for c in log.read_text().splitlines() if "distill_quality.py" in c]
+        assert len(quality) == 1 and f"--run {run} " in quality[0] and f"--distill-config {config} " in quality[0]
+        shutil.rmtree(run)
+        (kept / "experiment.json").unlink()
+        r = subprocess.run(["bash", str(SCRIPT), "distill"], cwd=tmp_path, capture_output=True, text=True,
+                           env={**env, "DISTILL_RUN_FROM": str(kept)})  # fmt: skip
+        assert r.returncode == 2 and "holds no run (experiment.json)" in r.stderr, r.stderr
+        assert not run.exists() and len([c for c in log.read_text().splitlines() if "distill_quality" in c]) == 1
+    finally:
+        shutil.rmtree(run, ignore_errors=True)
