@@ -51,6 +51,7 @@ import numpy as np
 import optax
 
 from tactful_jax import checkpoints, sim
+from tactful_jax.agents.guard import HARDWARE_OBS, GuardConfig, guard_constants
 from tactful_jax.agents.rollout import broadcast_batch, chunk_sizes, chunked, episode_results, hold_finished, summarise
 from tactful_jax.config_utils import build_config
 from tactful_jax.deploy import student as np_student
@@ -58,46 +59,6 @@ from tactful_jax.envs.bin_search import BinSearchEnv
 from tactful_jax.sim import hand as hand_lib
 from tactful_jax.sim import taxels as tx
 from tactful_jax.sim.scene import BinSpec
-
-HARDWARE_OBS = np_student.PROPRIO_SIZE + np_student.NUM_TAXELS
-"""The first 1083 values of o_t (p, j, h, f) are what the hardware gives."""
-
-
-@dataclasses.dataclass(frozen=True)
-class GuardConfig:
-    """The contact reflexes applied to the student's action (`deploy.student.guard_action`), from
-    its newest frame; the defaults are the heuristic teacher's own (`heuristic.make_heuristic`).
-    A student of the first GPU runs drove its fingers into a bin wall at 0.3 of the largest step
-    down while its teacher's label already said retreat (benchmarks/results/safety_stops.jsonl,
-    `--student`): a link went from 0 to 25 N in one step and past the 40 N limit in the next."""
-
-    enabled: bool = False
-    low_speed: float = 0.25
-    """Translation limit below the walls' top (fraction of the largest step; upwards free)."""
-    touch_speed: float = 0.2
-    """Translation limit while any taxel reads above `contact_threshold` (fraction of full scale)."""
-    contact_threshold: float = 0.02
-    backoff_threshold: float = 0.3
-    """A taxel above this fraction of full scale, below the walls' top: retreat straight up."""
-    link_backoff: float = 1.5
-    """One link's taxels summing above this (fractions of full scale), below the walls' top: retreat."""
-    wall_clearance_m: float = 0.05
-    """Below the walls' top, no x, y step takes the end-effector centre closer than this to the bin's
-    inner walls (the teacher's targets keep its open hand's half width, `open_wall_clearance_m`;
-    0: the walls themselves). The same students hit the walls with the fingertips in one step from
-    0 N at 0.25 of the largest step down: the speed limits and the retreat come too late for that.
-    The one teacher move it changes: from below the walls' top towards a target outside the bin
-    (travel over the walls), the teacher rises and moves out together; the guard rises first."""
-
-    def __post_init__(self):
-        for k in ("low_speed", "touch_speed"):
-            if not 0 < getattr(self, k) <= 1:
-                raise ValueError(f"bad guard config: {k} must be in (0, 1], got {getattr(self, k)}")
-        for k in ("contact_threshold", "backoff_threshold", "link_backoff"):
-            if not getattr(self, k) > 0:
-                raise ValueError(f"bad guard config: {k} must be > 0, got {getattr(self, k)}")
-        if not self.wall_clearance_m >= 0:
-            raise ValueError(f"bad guard config: wall_clearance_m must be >= 0, got {self.wall_clearance_m}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -254,24 +215,6 @@ def make_student(env: BinSearchEnv, config: StudentConfig = StudentConfig()) -> 
     b = rng.uniform(0, 2 * np.pi, config.cloud_features).astype(np.float32)
     guard = guard_constants(env, config.guard) if config.guard.enabled else None
     return Student(config, w, b, env.workspace_lower, env.workspace_upper, env.config.point_capacity, guard)
-
-
-def guard_constants(env: BinSearchEnv, config: GuardConfig) -> dict:
-    """The guard's JSON constants for `env`: `config`'s limits, the EE height of the walls' top
-    (where the open hand's fingertips reach it), the bin's inner walls in x, y, the workspace box
-    (the frame's p maps it to [-1, 1]), the largest step and the links of the taxels (the
-    heuristic's: `make_heuristic`)."""
-    from tactful_jax.agents.heuristic import make_heuristic
-
-    h = make_heuristic(env)
-    g = {k: float(v) for k, v in dataclasses.asdict(config).items() if k != "enabled"}
-    g |= {"wall_top_m": float(h.wall_height_m + h.tip_offset_m), "bin_lower_m": list(h.bin_lower_m),
-          "bin_upper_m": list(h.bin_upper_m), "workspace_lower": list(h.workspace_lower),
-          "workspace_upper": list(h.workspace_upper), "max_translation_m": float(h.max_translation_m),
-          "taxel_link": [int(i) for i in np.asarray(h.kinematics.taxel_link)],
-          "links": len(h.kinematics.parent)}  # fmt: skip
-    np_student.check_guard(g)
-    return g
 
 
 def with_guard(env: BinSearchEnv, student: Student, guard: GuardConfig = GuardConfig(enabled=True)) -> Student:

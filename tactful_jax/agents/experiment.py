@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 
 from tactful_jax.agents.bc import BCConfig
+from tactful_jax.agents.guard import GuardConfig
 from tactful_jax.agents.heuristic import HeuristicTuning
 from tactful_jax.agents.ppo import PPOConfig
 from tactful_jax.envs.rewards import RewardTuning
@@ -27,6 +28,10 @@ class ExperimentConfig:
     """Reward terms kept (Table II ablates pairs); the others get weight 0."""
     reward: RewardTuning = RewardTuning()
     """The reward's schedule, normalisers and failure penalty (defaults: the paper's, no penalty)."""
+    guard: GuardConfig = GuardConfig()
+    """The contact reflexes every policy of the experiment acts through (`agents.guard.GuardedEnv`:
+    demonstrations, BC's and PPO's rollouts, every evaluation), a safety shield; off by default (the
+    paper's policy acts unshielded). The heuristic's own reflexes, so its actions pass nearly unchanged."""
     ppo: PPOConfig = PPOConfig()
     bc: BCConfig = BCConfig()
     heuristic: HeuristicTuning = HeuristicTuning()

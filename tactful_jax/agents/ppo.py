@@ -229,7 +229,7 @@ def episode_metrics(env_metrics: dict, done: jax.Array, target_names: tuple[str,
     return out
 
 
-ROLLOUT = ("r_contact", "r_explore", "r_recon", "points", "voxels_visited", "link_force_max_n")
+ROLLOUT = ("r_contact", "r_explore", "r_recon", "points", "voxels_visited", "link_force_max_n", "guard_changed")
 """The env metrics (where it has them) an update averages over every step of its rollout, logged as
 `rollout_<name>`: what the policy does while it acts, before (and whether or not) an episode ends."""
 

@@ -35,7 +35,12 @@ def _env(exp, task_overrides: dict | None = None):
     overrides = {"shape_completion": exp.shape_completion and exp.perception is not None, **(task_overrides or {})}
     task = load_config(exp.task, overrides)
     weights = exp.reward.weights(task.taxels.max_points, exp.reward_pair)
-    return make_env(task, perception=exp.perception, reward_weights=weights)
+    env = make_env(task, perception=exp.perception, reward_weights=weights)
+    if exp.guard.enabled:  # every policy of the experiment acts through the reflexes
+        from tactful_jax.agents.guard import GuardedEnv
+
+        env = GuardedEnv(env, exp.guard)
+    return env
 
 
 def _save_config(out: Path, exp) -> None:

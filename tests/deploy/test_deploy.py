@@ -177,6 +177,57 @@ def test_the_guard_holds_the_teachers_contact_reflexes(env, student):
     assert moved >= 8  # the teacher moved in most of them (not a trivially fixed zero action)
 
 
+def test_a_guarded_env_steps_with_the_guarded_action_of_its_newest_observation(env):
+    """`GuardedEnv` (ExperimentConfig.guard): the env it wraps steps with the guard's action for the
+    newest observation's p and f (not an older one's), `guard_changed` says whether it changed; its reset
+    and step give the same metrics (a rollout's scan carries them); an experiment with the guard on
+    builds its env so, one without does not."""
+    from types import SimpleNamespace
+
+    from brax.envs.base import State
+
+    from tactful_jax.agents.experiment import ExperimentConfig
+    from tactful_jax.agents.guard import GuardedEnv
+    from tactful_jax.cli.learn import _env
+
+    guarded = GuardedEnv(env, ds.GuardConfig(enabled=True))
+    g = guarded.guard
+    top, size = g["wall_top_m"], ds.HARDWARE_OBS
+    low, high = _guard_frame(g, size, top - 0.05), _guard_frame(g, size, top + 0.05)
+    hist = np.zeros((3, size + 5), np.float32)
+    a = np.array([0.9, -0.6, -0.8, 0.3, -0.2, 0.7, 1.0, -1.0, 0.5, 0.5, 0.5, 0.5], np.float32)
+    seen = []
+
+    class Recorder:  # stands in for the env it wraps: records the action it steps with
+        def step(self, state, action):
+            seen.append(np.asarray(action))
+            return state
+
+    guarded.env = Recorder()
+    for newest, older, want, changed in ((low, high, [0.25, -0.25, -0.25], 1.0), (high, low, [0.9, -0.6, -0.8], 0.0)):
+        hist[:] = 0
+        hist[-1, :size], hist[:-1, :size] = newest, older
+        state = State(pipeline_state=SimpleNamespace(history=jnp.asarray(hist)), obs=None, reward=jnp.zeros(()),
+                      done=jnp.zeros(()), metrics={})  # fmt: skip
+        nxt = guarded.step(state, jnp.asarray(a))
+        np.testing.assert_allclose(seen[-1][:3], want, atol=1e-6)
+        np.testing.assert_array_equal(seen[-1][3:], a[3:])
+        assert float(nxt.metrics["guard_changed"]) == changed
+    guarded.env = env
+
+    key = jax.random.PRNGKey(0)
+    s0 = jax.eval_shape(guarded.reset, key)
+    s1 = jax.eval_shape(guarded.step, s0, jax.ShapeDtypeStruct((env.action_size,), jnp.float32))
+    assert s0.metrics.keys() == s1.metrics.keys() == jax.eval_shape(env.reset, key).metrics.keys() | {"guard_changed"}
+    with pytest.raises(ValueError, match="not enabled"):
+        GuardedEnv(env, ds.GuardConfig())
+
+    smoke = {"task": "smoke", "perception": None}
+    on = _env(build_config(ExperimentConfig, {**smoke, "guard": {"enabled": True, "touch_speed": 0.1}}))
+    assert isinstance(on, GuardedEnv) and on.guard["touch_speed"] == 0.1 and on.config.horizon == env.config.horizon
+    assert isinstance(_env(build_config(ExperimentConfig, smoke)), BinSearchEnv)
+
+
 def test_bad_guards_are_refused(env, student, tmp_path):
     with pytest.raises(ValueError, match="low_speed must be in"):
         ds.GuardConfig(low_speed=0.0)
