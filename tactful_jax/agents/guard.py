@@ -26,8 +26,9 @@ HARDWARE_OBS = np_student.PROPRIO_SIZE + np_student.NUM_TAXELS
 
 @dataclasses.dataclass(frozen=True)
 class GuardConfig:
-    """The contact reflexes applied to the student's action (`deploy.student.guard_action`), from
-    its newest frame; the defaults are the heuristic teacher's own (`heuristic.make_heuristic`).
+    """The contact reflexes applied to a student's action (`deploy.student.guard_action`), or to every
+    policy's in an experiment (`GuardedEnv`), from the newest frame; the defaults are the heuristic
+    teacher's own (`heuristic.make_heuristic`).
     A student of the first GPU runs drove its fingers into a bin wall at 0.3 of the largest step
     down while its teacher's label already said retreat (benchmarks/results/safety_stops.jsonl,
     `--student`): a link went from 0 to 25 N in one step and past the 40 N limit in the next."""
