@@ -44,12 +44,15 @@ def main() -> None:
     ap.add_argument("--run-label", default="", help="where the evaluated run was trained (free text, kept in rows)")
     ap.add_argument("--guard", action="store_true",
                     help="(--evaluate) the student with the contact reflexes (distill.GuardConfig)")  # fmt: skip
+    ap.add_argument(
+        "--guard-set", default="", help="(--evaluate) the guard with these GuardConfig fields (JSON; implies --guard)"
+    )
     args = ap.parse_args()
     if args.evaluate:
         return evaluate_run(args)
-    if args.guard:
-        raise SystemExit('--guard applies to --evaluate (a new run takes --distill-set \'{"student": {"guard": '
-                         '{"enabled": true}}}\')')  # fmt: skip
+    if args.guard or args.guard_set:
+        raise SystemExit('--guard and --guard-set apply to --evaluate (a new run takes --distill-set \'{"student": '
+                         '{"guard": {"enabled": true}}}\')')  # fmt: skip
     from tactful_jax.cli.config import load_config
     from tactful_jax.cli.main import main as tactful
 
@@ -106,17 +109,19 @@ def evaluate_run(args) -> None:
 
     from tactful_jax import checkpoints
     from tactful_jax.agents import distill as ds
+    from tactful_jax.agents.guard import guard_from_json
     from tactful_jax.cli.deploy import heuristic_taught_rollout
 
     run = Path(args.evaluate)
+    guard = guard_from_json(args.guard_set) if args.guard_set else args.guard
     exp, env, rollout, student, params, tstate, _ = heuristic_taught_rollout(run, args.eval_envs, args.randomised,
-                                                                              args.guard)  # fmt: skip
+                                                                              guard)  # fmt: skip
     steps = args.eval_steps or env.config.horizon
     rounds = checkpoints.latest_step(run / "checkpoint")  # the student's step is the rounds it had
     fields = dict(teacher="heuristic", task=exp.task, run_label=args.run_label, rounds=rounds,
                   student=dict(frames=student.config.frames, recurrent=student.config.recurrent),
                   sensor_randomisation=args.randomised, steps=steps, seed=args.seed,
-                  guard=student.guard is not None)  # fmt: skip
+                  guard=student.guard is not None, guard_set=json.loads(args.guard_set or "null"))  # fmt: skip
     success = {}
     for who in args.methods:
         t0 = time.perf_counter()

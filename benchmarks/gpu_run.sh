@@ -131,7 +131,8 @@ for what in "$@"; do
     # tree holding its checkpoint/ and experiment.json, e.g. benchmarks/results/raw_distill_h200_b37b641)
     # evaluated again, by default with the contact reflexes it was not trained with
     # (DISTILL_EVAL_ARGS="--guard"; add --randomised for the sensor randomisation, "--methods student
-    # teacher" for its teacher on the same scenes too). On a fresh H200 (5629ecc) 340 s did not hold
+    # teacher" for its teacher on the same scenes too; DISTILL_EVAL_ARGS='--guard-set {"link_backoff":1.0}' for
+    # the guard with those GuardConfig fields, JSON without spaces). On a fresh H200 (5629ecc) 340 s did not hold
     # the guarded student's compile and its 256 x 2000 steps (no rows; the evaluation alone ran 190 s
     # warm at b37b641): give a fresh machine's first one DISTILL_EVAL_S >= 560, one call each
     distill_eval) X=${DISTILL_CONFIG:+_${DISTILL_CONFIG#distill_}}; R=${DISTILL_EVAL_RUN:-/tmp/distill_run$X}

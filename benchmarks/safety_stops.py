@@ -20,13 +20,15 @@ heuristic runs beside the student on its states; phase and timer are the teacher
 
   python benchmarks/safety_stops.py --student runs/distill --envs 12 --steps 1200 --seed 7 --out s.jsonl
 
-`--guard`: the same student with the contact reflexes (`distill.GuardConfig`) it was not trained with.
+`--guard`: the same student with the contact reflexes (`distill.GuardConfig`) it was not trained with
+(or the default ones instead of its own); `--guard-set '{"link_backoff": 1.0}'`: with those fields changed.
 """
 
 from __future__ import annotations
 
 import argparse
 import collections
+import json
 import os
 import sys
 
@@ -139,6 +141,7 @@ def main() -> None:
     ap.add_argument("--student", default="", help="a tactful distill run folder: trace its student's evaluation")
     ap.add_argument("--randomised", action="store_true", help="(--student) with the sensor randomisation")
     ap.add_argument("--guard", action="store_true", help="(--student) with the contact reflexes (distill.GuardConfig)")
+    ap.add_argument("--guard-set", default="", help="(--student) the guard with these GuardConfig fields (JSON)")
     ap.add_argument("--envs", type=int, default=0)
     ap.add_argument("--steps", type=int, default=0)
     ap.add_argument("--seed", type=int, default=123)
@@ -147,8 +150,9 @@ def main() -> None:
     args = ap.parse_args()
     if args.window < 1:
         raise SystemExit("--window must be >= 1")
-    if (args.randomised or args.guard) and not args.student:
-        raise SystemExit("--randomised and --guard apply to --student (the heuristic's evaluation has neither)")
+    if (args.randomised or args.guard or args.guard_set) and not args.student:
+        raise SystemExit("--randomised, --guard and --guard-set apply to --student (the heuristic's evaluation has "
+                         "none)")  # fmt: skip
     import jax
 
     rows = []
@@ -157,15 +161,18 @@ def main() -> None:
 
         from tactful_jax import checkpoints
         from tactful_jax.agents import distill as ds
+        from tactful_jax.agents.guard import guard_from_json
         from tactful_jax.cli.deploy import heuristic_taught_rollout
 
         run = Path(args.student)
+        guard = guard_from_json(args.guard_set) if args.guard_set else args.guard
         _, env, rollout, student, params, tstate, dcfg = heuristic_taught_rollout(run, args.envs, args.randomised,
-                                                                                  args.guard)  # fmt: skip
+                                                                                  guard)  # fmt: skip
         envs = args.envs or dcfg.eval_envs
         steps = args.steps or env.config.horizon
         fields = dict(student=str(run), rounds=checkpoints.latest_step(run / "checkpoint"),
-                      sensor_randomisation=args.randomised, guard=student.guard is not None)  # fmt: skip
+                      sensor_randomisation=args.randomised, guard=student.guard is not None,
+                      guard_set=json.loads(args.guard_set or "null"))  # fmt: skip
     else:
         from tactful_jax.agents.rollout import run_episodes
         from tactful_jax.cli.learn import HEURISTIC, load_policy

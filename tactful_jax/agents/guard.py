@@ -12,6 +12,7 @@ step, `rollout_guard_changed` in training) says how often they changed an action
 from __future__ import annotations
 
 import dataclasses
+import json
 
 import jax
 import jax.numpy as jnp
@@ -62,6 +63,23 @@ class GuardConfig:
             raise ValueError(f"bad guard config: wall_clearance_m must be >= 0, got {self.wall_clearance_m}")
 
 
+def guard_from_json(text: str) -> GuardConfig:
+    """An enabled `GuardConfig` with the JSON object `text`'s fields over the defaults (the CLIs'
+    `--guard-set '{"link_backoff": 1.0}'`); an unknown field, a bad value or `"enabled": false` is refused."""
+    from tactful_jax.config_utils import build_config
+
+    try:
+        overrides = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"bad guard overrides {text!r}: not JSON ({e})") from None
+    if not isinstance(overrides, dict):
+        raise ValueError(f"bad guard overrides {text!r}: a JSON object of GuardConfig fields, e.g. "
+                         '\'{"link_backoff": 1.0}\'')  # fmt: skip
+    if overrides.get("enabled", True) is not True:
+        raise ValueError(f"bad guard overrides {text!r}: they configure the guard, which stays enabled")
+    return build_config(GuardConfig, {**overrides, "enabled": True}, "guard.")
+
+
 def guard_constants(env, config: GuardConfig) -> dict:
     """The guard's JSON constants for `env`: `config`'s limits, the EE height of the walls' top
     (where the open hand's fingertips reach it), the bin's inner walls in x, y, the workspace box
@@ -108,4 +126,4 @@ class GuardedEnv(Wrapper):
         return nxt.replace(metrics={**nxt.metrics, "guard_changed": changed.astype(jnp.float32)})
 
 
-__all__ = ["HARDWARE_OBS", "GuardConfig", "GuardedEnv", "guard_constants"]
+__all__ = ["HARDWARE_OBS", "GuardConfig", "GuardedEnv", "guard_constants", "guard_from_json"]

@@ -149,11 +149,12 @@ def _restore(run: Path):
     return exp, env, student, state["params"], checkpoints.read_manifest(run / "checkpoint")
 
 
-def heuristic_taught_rollout(run: Path, envs: int = 0, randomised: bool = False, guard: bool = False):
+def heuristic_taught_rollout(run: Path, envs: int = 0, randomised: bool = False, guard=False):
     """(experiment, env, rollout, student, params, teacher state, distill config) to evaluate again
     a finished heuristic-taught distill run's newest student beside its teacher on `envs` scenes
-    (0: the run's eval_envs), with or without the sensor randomisation, with `guard` the contact
-    reflexes added (`distill.with_guard`). Another teacher is refused."""
+    (0: the run's eval_envs), with or without the sensor randomisation, with `guard` (True: the
+    default `GuardConfig`, or a `GuardConfig`) the contact reflexes instead of its own
+    (`distill.with_guard`). Another teacher is refused."""
     from tactful_jax import checkpoints
     from tactful_jax.agents import distill as ds
     from tactful_jax.cli.learn import _env, _heuristic_policy
@@ -163,7 +164,9 @@ def heuristic_taught_rollout(run: Path, envs: int = 0, randomised: bool = False,
     if manifest.get("teacher") != "heuristic":
         raise ValueError(f"{run} was taught by {manifest.get('teacher')!r}: only heuristic-taught runs are "
                          "evaluated again")  # fmt: skip
-    student = ds.with_guard(run_env, student) if guard else student
+    if guard:
+        config = guard if isinstance(guard, ds.GuardConfig) else ds.GuardConfig(enabled=True)
+        student = ds.with_guard(run_env, student, config)
     dcfg = build_config(ds.DistillConfig, checkpoints.read_config(run / "checkpoint"))
     teacher, tstate = _heuristic_policy(_env(exp), exp)  # its config does not depend on the sensor's randomisation
     env, rollout = eval_rollout(exp, student, teacher, dcfg, envs or dcfg.eval_envs, randomised)

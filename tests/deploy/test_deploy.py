@@ -13,6 +13,7 @@ import pytest
 
 from tactful_jax.agents import distill as ds
 from tactful_jax.agents import heuristic, rollout
+from tactful_jax.agents.guard import GuardConfig, guard_from_json
 from tactful_jax.checkpoints import CheckpointError
 from tactful_jax.cli.config import load_config
 from tactful_jax.config_utils import build_config
@@ -175,6 +176,17 @@ def test_the_guard_holds_the_teachers_contact_reflexes(env, student):
             np.testing.assert_allclose(nps.guard_action(g, t, f), t, atol=1e-6, err_msg=f"phase {phase}, z {z}")
             moved += np.abs(t[:3]).max() > 0.1
     assert moved >= 8  # the teacher moved in most of them (not a trivially fixed zero action)
+
+
+def test_guard_overrides_change_only_their_fields_and_bad_ones_are_refused():
+    got = guard_from_json('{"link_backoff": 1.0, "touch_speed": 0.1}')
+    assert got == GuardConfig(enabled=True, link_backoff=1.0, touch_speed=0.1)
+    assert guard_from_json("{}") == GuardConfig(enabled=True)
+    for bad, why in (('{"link_backof": 1.0}', "unknown config key guard.'link_backof'"),
+                     ('{"low_speed": 0}', "low_speed must be in"), ('{"enabled": false}', "stays enabled"),
+                     ('[1.0]', "a JSON object"), ("link_backoff=1", "not JSON")):  # fmt: skip
+        with pytest.raises(ValueError, match=why):
+            guard_from_json(bad)
 
 
 def test_a_guarded_env_steps_with_the_guarded_action_of_its_newest_observation(env):
@@ -1064,6 +1076,12 @@ def test_onnx_runtime_equals_the_numpy_student_and_the_cli_exports_it(env, tmp_p
     (run / "checkpoint" / "manifest.json").write_text(json.dumps({"teacher": "heuristic"}))
     *_, again, _, _, dcfg = heuristic_taught_rollout(run, 2, guard=True)
     assert again.guard == guarded.guard and dcfg.student == RECURRENT
+    # --guard-set (distill_quality.py --evaluate, safety_stops.py --student): the guard with a field changed
+    *_, tuned, _, _, _ = heuristic_taught_rollout(run, 2, guard=guard_from_json('{"link_backoff": 1.0}'))
+    assert tuned.guard["link_backoff"] == 1.0 and guarded.guard["link_backoff"] == 1.5
+    assert {k: v for k, v in tuned.guard.items() if k != "link_backoff"} == {
+        k: v for k, v in guarded.guard.items() if k != "link_backoff"
+    }
 
 
 @pytest.mark.parametrize("bad", [{"rounds": 0}, {"eval_steps": 0}, {"beta": 1.5}, {"record_every": 0},
