@@ -53,6 +53,10 @@ class GuardConfig:
     (travel over the walls), the teacher rises and moves out together; the guard rises first."""
 
     def __post_init__(self):
+        for f in dataclasses.fields(self):
+            v = getattr(self, f.name)
+            if f.name != "enabled" and (isinstance(v, bool) or not isinstance(v, (int, float))):
+                raise ValueError(f"bad guard config: {f.name} must be a number, got {v!r}")
         for k in ("low_speed", "touch_speed"):
             if not 0 < getattr(self, k) <= 1:
                 raise ValueError(f"bad guard config: {k} must be in (0, 1], got {getattr(self, k)}")

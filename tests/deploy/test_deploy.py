@@ -184,7 +184,8 @@ def test_guard_overrides_change_only_their_fields_and_bad_ones_are_refused():
     assert guard_from_json("{}") == GuardConfig(enabled=True)
     for bad, why in (('{"link_backof": 1.0}', "unknown config key guard.'link_backof'"),
                      ('{"low_speed": 0}', "low_speed must be in"), ('{"enabled": false}', "stays enabled"),
-                     ('[1.0]', "a JSON object"), ("link_backoff=1", "not JSON")):  # fmt: skip
+                     ('[1.0]', "a JSON object"), ("link_backoff=1", "not JSON"),
+                     ('{"link_backoff": "1"}', "link_backoff must be a number")):  # fmt: skip
         with pytest.raises(ValueError, match=why):
             guard_from_json(bad)
 
