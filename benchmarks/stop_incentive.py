@@ -16,11 +16,20 @@ Rows: the weighted terms' mean a step (`contact_term` alpha r_contact, `explore_
 and, for each P, `stop_beats_continuing` (the fraction of steps with G_t < -P). A step counts if its
 episode ended within the rollout (G_t is exact) or if it lies `--tail` steps or more before the
 rollout's end (G_t truncated there: gamma^300 = 0.05 at 0.99).
+
+`--reward-sets` scores the same rollout under other rewards (JSON `RewardTuning` overrides of the
+experiment's, e.g. '{"v_max": 171000, "n_max": 1}'): the steps' new points, new voxels, Chamfer
+term and failures are the policy's whatever the reward, so a policy that does not read the reward
+(the heuristic; any fixed actor) gives every setting from one rollout (`reweighted_rewards`; the
+env's own setting, rebuilt the same way, must reproduce the env's rewards, or the script stops).
+Each set's rows carry it as `reward_set`; `chamfer_max_m` cannot change (r_recon is clipped at it).
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
+import json
 import os
 import sys
 
@@ -59,6 +68,40 @@ def stop_incentive(rewards, failed, active, ended, gamma: float, penalties, env_
     return out, counted
 
 
+def reweighted_rewards(r: dict, recorded, weights, horizon: int) -> np.ndarray:
+    """[B, T] rewards of recorded steps under `weights` (`RewardWeights`), before any failure
+    penalty. `r` holds the env's [B, T] metrics r_contact, r_explore, r_recon, steps and unstable,
+    recorded under `recorded` (the env's `RewardWeights`): r_contact x N_max is the step's new points,
+    r_explore x V_max its new voxels. An unstable step pays 0, as in the env."""
+    from tactful_jax.envs.rewards import reward_schedule
+
+    if float(weights.chamfer_max_m) != float(recorded.chamfer_max_m):
+        raise ValueError(f"chamfer_max_m cannot change ({float(recorded.chamfer_max_m)} recorded): r_recon is "
+                         "clipped at it")  # fmt: skip
+    alpha, beta, lam = (np.asarray(x, np.float64) for x in reward_schedule(weights, r["steps"], horizon))
+    new_points = r["r_contact"] * float(recorded.n_max)
+    new_voxels = r["r_explore"] * float(recorded.v_max)
+    total = (float(weights.use_contact) * alpha * new_points / float(weights.n_max)
+             + float(weights.use_explore) * beta * new_voxels / float(weights.v_max)
+             - float(weights.use_recon) * lam * r["r_recon"])  # fmt: skip
+    return np.where(r["unstable"] > 0, 0.0, total)
+
+
+def reward_set_weights(exp, env_weights, override: dict):
+    """The env's `RewardWeights` with the `RewardTuning` fields of `override` changed (its terms
+    kept); N_max None is the task's points a step. Unknown fields or bad values are refused."""
+    from tactful_jax.agents.experiment import RewardTuning
+
+    known = {f.name for f in dataclasses.fields(RewardTuning)}
+    if not isinstance(override, dict) or set(override) - known:
+        bad = sorted(set(override) - known) if isinstance(override, dict) else override
+        raise ValueError(f"--reward-sets: {bad!r} is not a set of RewardTuning fields ({sorted(known)})")
+    tuning = dataclasses.replace(exp.reward, **override)  # validates the values
+    n_max = env_weights.n_max if tuning.n_max is None else tuning.n_max
+    fields = {f: getattr(tuning, f) for f in known - {"n_max"}}
+    return env_weights.replace(n_max=float(n_max), **{k: float(v) for k, v in fields.items()})
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--run", default="heuristic", help="'heuristic' (with --config/--set), a BC folder or a PPO run")
@@ -70,6 +113,13 @@ def main() -> None:
     ap.add_argument("--gamma", type=float, default=0.0, help="discount (0: the experiment's ppo.discount)")
     ap.add_argument("--penalties", type=float, nargs="+", default=[0.0, 5.0, 10.0, 20.0, 60.0])
     ap.add_argument("--tail", type=int, default=300, help="steps before the rollout's end not counted")
+    ap.add_argument(
+        "--reward-sets",
+        nargs="*",
+        default=[],
+        metavar="JSON",
+        help="RewardTuning overrides to score the same rollout under (a policy that ignores the reward)",
+    )
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
     if args.envs < 1 or args.steps < 0 or args.tail < 0 or min(args.penalties) < 0 or not 0 <= args.gamma < 1:
@@ -78,15 +128,20 @@ def main() -> None:
 
     from tactful_jax.agents.rollout import run_episodes
     from tactful_jax.cli.learn import load_policy
-    from tactful_jax.envs.rewards import reward_schedule
 
     ns = argparse.Namespace(config=args.config, set=args.set, objects=None, cache_dir="")
     exp, env, policy, pstate, method = load_policy(args.run, ns)
+    try:
+        sets = [json.loads(s) for s in args.reward_sets]
+        set_weights = [reward_set_weights(exp, env.weights, o) for o in sets]
+    except (ValueError, TypeError) as e:
+        raise SystemExit(f"--reward-sets: {e}") from None
     steps = args.steps or exp.eval_steps
     if args.tail >= steps:
         raise SystemExit(f"--tail {args.tail} leaves no step of {steps} counted")
     gamma = args.gamma or exp.ppo.discount
-    names = ("reward", "r_contact", "r_explore", "r_recon", "steps", "failure_safety", "failure_misidentified")
+    names = ("reward", "r_contact", "r_explore", "r_recon", "steps", "unstable", "failure_safety",
+             "failure_misidentified")  # fmt: skip
     rec = {n: [] for n in (*names, "active")}
     was_done = np.zeros(args.envs, bool)
 
@@ -101,24 +156,43 @@ def main() -> None:
     run_episodes(env, policy, pstate, args.envs, steps, jax.random.PRNGKey(args.seed), on_step=on_step)
     r = {n: np.stack(v, axis=1) for n, v in rec.items()}  # [B, T]
     active = r["active"].astype(bool)
-    failed = (r["failure_safety"] > 0) | (r["failure_misidentified"] > 0)
-    fractions, counted = stop_incentive(r["reward"], failed & active, active, was_done, gamma, args.penalties,
-                                        float(env.weights.failure_penalty), args.tail)  # fmt: skip
-    alpha, beta, lam = (np.asarray(x) for x in reward_schedule(env.weights, r["steps"], env.config.horizon))
-    terms = {"contact_term": alpha * r["r_contact"] * env.weights.use_contact,
-             "explore_term": beta * r["r_explore"] * env.weights.use_explore,
-             "recon_term": -lam * r["r_recon"] * env.weights.use_recon}  # fmt: skip
-    g0 = returns_to_go(r["reward"], active, gamma)
+    # a failure is penalised unless its step was unstable (which pays 0, as in the env)
+    failed = ((r["failure_safety"] > 0) | (r["failure_misidentified"] > 0)) & ~(r["unstable"] > 0)
+    horizon = env.config.horizon
+    own = reweighted_rewards(r, env.weights, env.weights, horizon) - float(env.weights.failure_penalty) * failed
+    worst = float(np.abs(np.where(active, own - r["reward"], 0.0)).max())
+    if worst > 1e-4 * max(1.0, float(env.weights.failure_penalty)):
+        raise SystemExit(f"the env's rewards rebuilt from its terms differ by {worst:.3g}: reweighting is not exact")
     fields = dict(batch=args.envs, steps=steps, seed=args.seed, method=method, run=args.run, config=args.config,
-                  set=args.set or None, gamma=gamma, tail=args.tail, counted_steps=int(counted.sum()),
-                  episodes_ended=int(was_done.sum()), safety_stops=int((r["failure_safety"] * active).sum()),
-                  env_failure_penalty=float(env.weights.failure_penalty))  # fmt: skip
+                  set=args.set or None, gamma=gamma, tail=args.tail, episodes_ended=int(was_done.sum()),
+                  safety_stops=int((r["failure_safety"] * active).sum()))  # fmt: skip
+    emit("stop_incentive", "new_voxel_rate", float((r["r_explore"][active] > 0).mean()), "fraction", args.out, **fields)
+    emit("stop_incentive", "contact_step_rate", float((r["r_contact"][active] > 0).mean()), "fraction", args.out,
+         **fields)  # fmt: skip
+    for override, w in [(None, env.weights), *zip(sets, set_weights, strict=True)]:
+        base = r["reward"] + float(env.weights.failure_penalty) * failed if override is None else \
+            reweighted_rewards(r, env.weights, w, horizon)  # fmt: skip
+        emit_set(r, base, failed, active, was_done, env.weights, w, horizon, gamma, args,
+                 fields | dict(reward_set=override, env_failure_penalty=float(w.failure_penalty)))  # fmt: skip
+
+
+def emit_set(r, base, failed, active, ended, recorded, w, horizon, gamma, args, fields) -> None:
+    """The rows of one reward setting `w`: `base` [B, T] is its rewards before the failure penalty;
+    `recorded` the weights the metrics `r` were recorded under."""
+    from tactful_jax.envs.rewards import reward_schedule
+
+    fractions, counted = stop_incentive(base, failed & active, active, ended, gamma, args.penalties, 0.0, args.tail)
+    alpha, beta, lam = (np.asarray(x) for x in reward_schedule(w, r["steps"], horizon))
+    terms = {"contact_term": alpha * r["r_contact"] * float(recorded.n_max / w.n_max * w.use_contact),
+             "explore_term": beta * r["r_explore"] * float(recorded.v_max / w.v_max * w.use_explore),
+             "recon_term": -lam * r["r_recon"] * float(w.use_recon)}  # fmt: skip
+    g0 = returns_to_go(base - float(w.failure_penalty) * failed, active, gamma)
+    fields = fields | dict(counted_steps=int(counted.sum()))
     for name, v in terms.items():
         emit("stop_incentive", name, float(v[active].mean()), "reward/step", args.out, **fields)
-    emit("stop_incentive", "new_voxel_rate", float((r["r_explore"][active] > 0).mean()), "fraction", args.out, **fields)
     emit("stop_incentive", "return_to_go_mean", float(g0[counted].mean()), "reward", args.out, **fields)
     for p, frac in fractions.items():
-        emit("stop_incentive", "stop_beats_continuing", frac, "fraction", args.out, failure_penalty=p, **fields)
+        emit("stop_incentive", "stop_beats_continuing", frac, "fraction", args.out, **(fields | {"failure_penalty": p}))
 
 
 if __name__ == "__main__":
