@@ -77,6 +77,11 @@ class PPOConfig:
     False without --bc, and `tactful ablate` trains RL w/o BC with True)."""
     episode_length: int | None = None
     """Steps before the training wrapper truncates an episode (None: the env's own horizon)."""
+    critic_warmup_updates: int = 0
+    """The first this many updates of a run fit the critic alone: the actor's loss terms (policy and
+    entropy) are off, so its parameters stay as they started (a BC warm start's), and the adaptive
+    rate is held at its value (no actor KL to follow). A warm-started actor otherwise meets a fresh
+    critic's advantages. Counted by `PPOState.update`, so a resumed run goes on where it was."""
     seed: int = 0
 
     def __post_init__(self):
@@ -87,6 +92,9 @@ class PPOConfig:
             )
         if min(self.num_envs, self.unroll_length, self.num_minibatches, self.epochs, self.total_updates) < 1:
             raise ValueError("num_envs, unroll_length, num_minibatches, epochs and total_updates must be >= 1")
+        if isinstance(self.critic_warmup_updates, bool) or not isinstance(self.critic_warmup_updates, int) or \
+                self.critic_warmup_updates < 0:  # fmt: skip
+            raise ValueError(f"critic_warmup_updates must be an int >= 0, got {self.critic_warmup_updates!r}")
         if not (0 < self.discount <= 1 and 0 <= self.gae_lambda <= 1 and self.clip > 0 and self.target_kl > 0):
             raise ValueError("need 0 < discount <= 1, 0 <= gae_lambda <= 1, clip > 0, target_kl > 0")
         if self.lr_schedule not in LR_SCHEDULES:
@@ -348,7 +356,7 @@ def make_ppo(
 
         return jax.lax.scan(one, env_state, jax.random.split(key, config.unroll_length))
 
-    def loss_fn(params, normalizer, batch, key):
+    def loss_fn(params, normalizer, batch, key, actor_on):
         obs, raw, old_log_prob, adv, targets = batch
         logits = networks.actor_logits(params, policy_obs(normalizer, obs))
         log_prob = networks.dist.log_prob(logits, raw)
@@ -357,10 +365,10 @@ def make_ppo(
         pg = losses.ppo_policy_loss(log_prob, old_log_prob, adv, config.clip)
         vl = losses.value_loss(values, targets)
         entropy = jnp.mean(networks.dist.entropy(logits, key))
-        total = pg + config.value_cost * vl - config.entropy_cost * entropy
+        total = actor_on * (pg - config.entropy_cost * entropy) + config.value_cost * vl
         return total, {"policy_loss": pg, "value_loss": vl, "entropy": entropy}
 
-    def make_minibatch_step(normalizer, optimizer, total_updates):
+    def make_minibatch_step(normalizer, optimizer, total_updates, actor_on):
         def minibatch_step(carry, xs):
             params, opt_state, stopped, first = carry
             batch, key = xs
@@ -371,12 +379,12 @@ def make_ppo(
                 clip_state, adam = opt_state
                 # not at the update's first step: the policy is still the rollout's, its KL 0 up to rounding
                 lr = adam.hyperparams["learning_rate"]
-                lr = jnp.where(first, lr, adapt_learning_rate(lr, kl, config))
+                lr = jnp.where(first | (actor_on == 0), lr, adapt_learning_rate(lr, kl, config))
                 opt_state = (clip_state, adam._replace(hyperparams={**adam.hyperparams, "learning_rate": lr}))
             else:
                 stopped = stopped | (kl > config.target_kl)
             lr = current_learning_rate(config, opt_state, total_updates)
-            (_, info), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, normalizer, batch, key)
+            (_, info), grads = jax.value_and_grad(loss_fn, has_aux=True)(params, normalizer, batch, key, actor_on)
             updates, new_opt = optimizer.update(grads, opt_state, params)
             new_params = optax.apply_updates(params, updates)
             keep = lambda new, old: jax.tree.map(lambda a, b: jnp.where(stopped, b, a), new, old)  # noqa: E731
@@ -390,7 +398,8 @@ def make_ppo(
         env_state, tr = rollout(state.params, state.normalizer, state.env_state, k_roll)
         # the losses under the rollout's normaliser; the old log-probs the rollout's own (first ratio 1 up to rounding)
         normalizer = state.normalizer
-        minibatch_step = make_minibatch_step(normalizer, make_optimizer(config, total_updates), total_updates)
+        actor_on = (state.update >= config.critic_warmup_updates).astype(jnp.float32)  # 0: the critic's warm-up
+        minibatch_step = make_minibatch_step(normalizer, make_optimizer(config, total_updates), total_updates, actor_on)
         values = networks.value(state.params, normalise(normalizer, tr.obs))
         bootstrap = networks.value(state.params, normalise(normalizer, env_state.obs["privileged_state"]))
         targets, adv = losses.gae(tr.reward, values, bootstrap, tr.termination, tr.truncation,
@@ -421,6 +430,7 @@ def make_ppo(
             logits = networks.actor_logits(state.params, policy_obs(normalizer, tr.obs))
             metrics["normalizer_kl"] = losses.approx_kl(networks.dist.log_prob(logits, tr.raw_action), tr.log_prob)
         metrics["early_stopped"] = stopped.astype(jnp.float32)
+        metrics["actor_trained"] = actor_on
         metrics["reward_per_step"] = jnp.mean(tr.reward)
         metrics["episodes_done"] = jnp.sum(done)
         metrics.update(episode_metrics(tr.metrics, done, target_names))

@@ -231,6 +231,29 @@ def test_the_adaptive_learning_rate_follows_the_kl(tmp_path):
     assert float(current_learning_rate(cfg, restored.opt_state)) == float(current_learning_rate(cfg, state.opt_state))
 
 
+@pytest.mark.parametrize("schedule", ["linear", "adaptive"])
+def test_critic_warmup_updates_fit_the_critic_alone_then_the_actor_too(schedule):
+    cfg = dataclasses.replace(CFG, critic_warmup_updates=2, lr_schedule=schedule, entropy_cost=0.01, lr_min=1e-5)
+    ppo = make_ppo(ToyEnv(), cfg, K, D)
+    start = ppo.init(jax.random.PRNGKey(4))
+    state, trained, rates = start, [], []
+    for _ in range(3):
+        before = state
+        state, m = ppo.update(state)
+        trained.append(float(m["actor_trained"]))
+        rates.append(float(current_learning_rate(cfg, state.opt_state)))
+        moved = {part: max(float(jnp.max(jnp.abs(x - y))) for x, y in
+                           zip(jax.tree.leaves(state.params[part]), jax.tree.leaves(before.params[part]), strict=True))
+                 for part in ("actor", "critic")}  # fmt: skip
+        assert moved["critic"] > 0
+        assert (moved["actor"] == 0) == (int(before.update) < 2), (int(before.update), moved)
+    assert trained == [0.0, 0.0, 1.0]
+    if schedule == "adaptive":  # held during the warm-up (the KL there is 0: the rule would raise it every step)
+        assert rates[:2] == [pytest.approx(cfg.learning_rate, rel=1e-6)] * 2 and rates[2] != rates[1]
+    with pytest.raises(ValueError, match="critic_warmup_updates must be an int >= 0"):
+        PPOConfig(critic_warmup_updates=-1)
+
+
 def test_resume_from_checkpoint_gives_the_same_next_update(ppo, tmp_path):
     state = ppo.init(jax.random.PRNGKey(3))
     state, _ = ppo.update(state)

@@ -60,3 +60,43 @@ def test_mismatched_shapes_are_refused():
     with pytest.raises(ValueError, match=r"\[B, T\] alike"):
         stop_incentive.stop_incentive(np.zeros((2, 3)), np.zeros((2, 4), bool), np.ones((2, 3), bool),
                                       np.ones(2, bool), 0.9, [0.0], 0.0, 0)  # fmt: skip
+
+
+def test_reweighted_rewards_equal_the_envs_reward_function_under_the_other_weights():
+    from tactful_jax.envs.rewards import RewardWeights, tactile_reward
+
+    rng = np.random.default_rng(3)
+    shape, horizon = (3, 50), 2000
+    new_points = rng.integers(0, 40, shape) * (rng.random(shape) < 0.3)
+    new_voxels = (rng.random(shape) < 0.4).astype(np.int64)
+    chamfer = np.where(rng.random(shape) < 0.5, np.inf, rng.uniform(0.005, 0.3, shape))
+    t = np.tile(np.arange(1, 51), (3, 1)) * 37
+    unstable = np.zeros(shape)
+    unstable[1, 10] = 1.0
+    recorded = RewardWeights(n_max=128.0, v_max=1.0, failure_penalty=60.0)
+    terms = tactile_reward(recorded, t, horizon, new_points, new_voxels, chamfer)
+    r = {"r_contact": np.asarray(terms.contact, np.float64), "r_explore": np.asarray(terms.explore, np.float64),
+         "r_recon": np.asarray(terms.recon, np.float64), "steps": t, "unstable": unstable}  # fmt: skip
+    for other in (recorded, RewardWeights(n_max=1.0, v_max=171000.0, alpha_max=0.9, lambda_min=0.0, use_explore=0.0)):
+        got = stop_incentive.reweighted_rewards(r, recorded, other, horizon)
+        want = np.where(unstable > 0, 0.0, np.asarray(tactile_reward(other, t, horizon, new_points, new_voxels,
+                                                                     chamfer).total))  # fmt: skip
+        np.testing.assert_allclose(got, want, rtol=2e-5, atol=2e-6)
+    with pytest.raises(ValueError, match="chamfer_max_m cannot change"):
+        stop_incentive.reweighted_rewards(r, recorded, RewardWeights(chamfer_max_m=0.2), horizon)
+
+
+def test_reward_sets_change_only_their_fields_and_bad_ones_are_refused():
+    from tactful_jax.agents.experiment import ExperimentConfig, RewardTuning
+    from tactful_jax.envs.rewards import RewardWeights
+
+    exp = ExperimentConfig(reward=RewardTuning(failure_penalty=60.0, alpha_max=0.4))
+    env_w = exp.reward.weights(128.0, terms=("contact", "recon"))
+    w = stop_incentive.reward_set_weights(exp, env_w, {"v_max": 171000, "n_max": 1})
+    assert (float(w.v_max), float(w.n_max), float(w.failure_penalty), float(w.alpha_max)) == (171000.0, 1.0, 60.0, 0.4)
+    assert (float(w.use_contact), float(w.use_explore), float(w.use_recon)) == (1.0, 0.0, 1.0)  # the terms kept
+    assert float(stop_incentive.reward_set_weights(exp, env_w, {}).n_max) == 128.0  # N_max None: the task's
+    assert isinstance(w, RewardWeights)
+    for bad, match in (({"vmax": 1}, "vmax"), ({"v_max": 0}, "v_max must be a number > 0"), ([1], "not a set")):
+        with pytest.raises(ValueError, match=match):
+            stop_incentive.reward_set_weights(exp, env_w, bad)
