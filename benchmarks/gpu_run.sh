@@ -78,7 +78,11 @@ for what in "$@"; do
     # resumes it. The PPO state (11 M parameters and Adam's two moments, ~126 MiB) cannot travel to a
     # fresh machine (64 MiB a call): a run lives on one warm machine. Back: $OUT/learn_run.tar (configs,
     # logs, Table I's rows and plots; no demos, no checkpoints), $OUT/train_time.jsonl once trained and
-    # $OUT/task_quality.jsonl once evaluated.
+    # $OUT/task_quality.jsonl once evaluated. The machine goes back after ~30 s idle (with the run): have
+    # the next call's command ready before a call ends (c23c442: one run lost so). A fresh machine's
+    # first call: demonstrations (64 scenes, guarded: 220-235 s on an H100), BC (~95 s) and PPO's first
+    # update (startup ~69 s, the update ~140 s cold) fill LEARN_S=545 plus the wheels' install: the call's
+    # limit (590 s) cut one off after update 1 was saved; LEARN_S=560 in a 600 s call held at 536 s.
     learn) R=/tmp/learn_run; JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache bash benchmarks/learn_pipeline.sh $R ${LEARN_S:-560}
         echo "learn: exit $?"; for f in task_quality.jsonl train_time.jsonl; do [ ! -f $R/$f ] || cp $R/$f "$OUT/"; done
         (cd $R && tar -cf "$OUT/learn_run.tar" $(ls -d experiment.json demos.json bc_metrics.jsonl ppo/experiment.json \
