@@ -77,6 +77,12 @@ class PPOConfig:
     False without --bc, and `tactful ablate` trains RL w/o BC with True)."""
     episode_length: int | None = None
     """Steps before the training wrapper truncates an episode (None: the env's own horizon)."""
+    stagger_starts: bool = False
+    """rsl_rl's `init_at_random_ep_len`: each scene's first episode is cut (a truncation, bootstrapped)
+    after a uniform random 1..L of its steps (L the episode length), so the scenes run out of phase
+    from the start. Without it every scene starts together, and an update's rollout holds the same 16
+    steps of each scene's episode (a 2000-step horizon takes 125 updates to pass once) until failures
+    spread them. The cut episodes stay out of the `episode_*` metrics (`episodes_cut` counts them)."""
     critic_warmup_updates: int = 0
     """The first this many updates of a run fit the critic alone: the actor's loss terms (policy and
     entropy) are off, so its parameters stay as they started (a BC warm start's), and the adaptive
@@ -114,6 +120,7 @@ class Transition:
     reward: jax.Array
     termination: jax.Array
     truncation: jax.Array
+    counted: jax.Array  # an episode ended here that the episode metrics count (not one cut by stagger_starts)
     metrics: dict
 
 
@@ -329,6 +336,11 @@ def make_ppo(
         if init_params is not None:  # e.g. the BC actor
             params = {**params, **init_params}
         env_state = train_env.reset(jax.random.split(k_env, config.num_envs))
+        if config.stagger_starts:  # the wrapper's step count set ahead: a first episode of L - t0 steps
+            t0 = jax.random.randint(jax.random.fold_in(k_env, 1), (config.num_envs,), 0, episode_length)
+            steps = env_state.info["steps"]
+            env_state = env_state.replace(info={**env_state.info, "steps": t0.astype(steps.dtype),
+                                                "stagger_cut": (t0 > 0).astype(jnp.float32)})  # fmt: skip
         state = PPOState(
             params=params,
             opt_state=optimizer.init(params),
@@ -351,7 +363,12 @@ def make_ppo(
             log_prob = networks.dist.log_prob(logits, raw)
             nxt = train_env.step(s, networks.dist.postprocess(raw))
             trunc = nxt.info["truncation"]
-            t = Transition(priv, raw, log_prob, nxt.reward, nxt.done * (1 - trunc), trunc, nxt.metrics)
+            counted = nxt.done
+            if config.stagger_starts:  # a cut first episode ends uncounted; the scene's later ones count
+                cut = s.info["stagger_cut"]
+                counted = nxt.done * (1 - cut)
+                nxt = nxt.replace(info={**nxt.info, "stagger_cut": cut * (1 - nxt.done)})
+            t = Transition(priv, raw, log_prob, nxt.reward, nxt.done * (1 - trunc), trunc, counted, nxt.metrics)
             return nxt, t
 
         return jax.lax.scan(one, env_state, jax.random.split(key, config.unroll_length))
@@ -433,7 +450,9 @@ def make_ppo(
         metrics["actor_trained"] = actor_on
         metrics["reward_per_step"] = jnp.mean(tr.reward)
         metrics["episodes_done"] = jnp.sum(done)
-        metrics.update(episode_metrics(tr.metrics, done, target_names))
+        metrics.update(episode_metrics(tr.metrics, tr.counted, target_names))
+        if config.stagger_starts:
+            metrics["episodes_cut"] = jnp.sum(done - tr.counted)
         metrics.update(rollout_metrics(tr.metrics))
         new = PPOState(params, opt_state, normalizer, env_state, k_next, state.update + 1,
                        state.env_steps + config.num_envs * config.unroll_length)  # fmt: skip

@@ -254,6 +254,24 @@ def test_critic_warmup_updates_fit_the_critic_alone_then_the_actor_too(schedule)
         PPOConfig(critic_warmup_updates=-1)
 
 
+def test_stagger_starts_cut_each_scenes_first_episode_at_a_random_length_and_leave_it_uncounted():
+    # ToyEnv ends its episodes after 8 steps; the wrapper truncates them at 6. A scene whose first
+    # episode starts at wrapper step t0 sees it cut after 6 - t0 steps, then full 6-step episodes.
+    cfg = dataclasses.replace(CFG, episode_length=6, stagger_starts=True)
+    ppo = make_ppo(ToyEnv(), cfg, K, D)
+    state = ppo.init(jax.random.PRNGKey(2))
+    t0 = np.asarray(state.env_state.info["steps"]).astype(int)
+    assert t0.min() >= 0 and t0.max() <= 5 and len(set(t0.tolist())) >= 4  # spread over 0..5
+    np.testing.assert_array_equal(np.asarray(state.env_state.info["stagger_cut"]), (t0 > 0).astype(np.float32))
+    _, m = ppo.update(state)  # one rollout of 8 steps
+    # every scene's first episode ends within the 8 steps (at 6 - t0); a second one (6 steps more) where t0 >= 4
+    assert float(m["episodes_done"]) == cfg.num_envs + np.sum(t0 >= 4)
+    assert float(m["episodes_cut"]) == np.sum(t0 > 0)
+    assert float(m["episodes_ended"]) == np.sum(t0 == 0) + np.sum(t0 >= 4)
+    plain = make_ppo(ToyEnv(), dataclasses.replace(cfg, stagger_starts=False), K, D).init(jax.random.PRNGKey(2))
+    assert not np.asarray(plain.env_state.info["steps"]).any() and "stagger_cut" not in plain.env_state.info
+
+
 def test_resume_from_checkpoint_gives_the_same_next_update(ppo, tmp_path):
     state = ppo.init(jax.random.PRNGKey(3))
     state, _ = ppo.update(state)
