@@ -86,7 +86,7 @@ class PPOConfig:
     critic_warmup_updates: int = 0
     """The first this many updates of a run fit the critic alone: the actor's loss terms (policy and
     entropy) are off, so its parameters stay as they started (a BC warm start's), and the adaptive
-    rate is held at its value (no actor KL to follow). A warm-started actor otherwise meets a fresh
+    rate is held at its value (no actor KL to follow; the linear schedule goes on). A warm-started actor otherwise meets a fresh
     critic's advantages. Counted by `PPOState.update`, so a resumed run goes on where it was. The
     normaliser still updates (moving the policy by `normalizer_kl`) unless `update_normalizer` is False."""
     seed: int = 0
