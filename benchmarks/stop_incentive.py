@@ -23,6 +23,9 @@ term and failures are the policy's whatever the reward, so a policy that does no
 (the heuristic; any fixed actor) gives every setting from one rollout (`reweighted_rewards`; the
 env's own setting, rebuilt the same way, must reproduce the env's rewards, or the script stops).
 Each set's rows carry it as `reward_set`; `chamfer_max_m` cannot change (r_recon is clipped at it).
+`--phase-edges 0 320 1200` adds `contact_step_rate` (steps adding a tactile point) and `new_voxel_rate`
+over each scene's first-episode steps [0, 320) and [320, 1200) (rows with `phase`): what a PPO update's
+`rollout_contact_frac` sees at the same steps while its scenes run in phase.
 """
 
 from __future__ import annotations
@@ -66,6 +69,17 @@ def stop_incentive(rewards, failed, active, ended, gamma: float, penalties, env_
         g = returns_to_go(base - p * failed, active, gamma)
         out[p] = float((g[counted] < -p).mean()) if counted.any() else float("nan")
     return out, counted
+
+
+def phase_rates(values: np.ndarray, active: np.ndarray, edges) -> list:
+    """[((lo, hi), fraction of the active steps t in [lo, hi) with values > 0, their number)] for
+    consecutive `edges`; `values`, `active` [B, T]. NaN where a phase holds no active step."""
+    t = np.arange(values.shape[1])[None]
+    out = []
+    for lo, hi in zip(edges, edges[1:], strict=False):
+        phase = active & (t >= lo) & (t < hi)
+        out.append(((lo, hi), float((values[phase] > 0).mean()) if phase.any() else float("nan"), int(phase.sum())))
+    return out
 
 
 def reweighted_rewards(r: dict, recorded, weights, horizon: int) -> np.ndarray:
@@ -120,8 +134,19 @@ def main() -> None:
         metavar="JSON",
         help="RewardTuning overrides to score the same rollout under (a policy that ignores the reward)",
     )
+    ap.add_argument(
+        "--phase-edges",
+        type=int,
+        nargs="*",
+        default=[],
+        metavar="STEP",
+        help="also the rates by episode phase: steps [e0, e1), [e1, e2), ... of each scene's rollout",
+    )
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
+    edges = args.phase_edges
+    if edges and (len(edges) < 2 or any(b <= a for a, b in zip(edges, edges[1:], strict=False)) or edges[0] < 0):
+        raise SystemExit(f"--phase-edges must be two or more increasing steps >= 0, got {edges}")
     if args.envs < 1 or args.steps < 0 or args.tail < 0 or min(args.penalties) < 0 or not 0 <= args.gamma < 1:
         raise SystemExit("--envs >= 1, --steps >= 0, --tail >= 0, --penalties >= 0 and 0 <= --gamma < 1")
     import jax
@@ -139,6 +164,8 @@ def main() -> None:
     steps = args.steps or exp.eval_steps
     if args.tail >= steps:
         raise SystemExit(f"--tail {args.tail} leaves no step of {steps} counted")
+    if edges and edges[-1] > steps:
+        raise SystemExit(f"--phase-edges {edges} go past the rollout's {steps} steps")
     gamma = args.gamma or exp.ppo.discount
     names = ("reward", "r_contact", "r_explore", "r_recon", "steps", "unstable", "failure_safety",
              "failure_misidentified")  # fmt: skip
@@ -169,6 +196,9 @@ def main() -> None:
     emit("stop_incentive", "new_voxel_rate", float((r["r_explore"][active] > 0).mean()), "fraction", args.out, **fields)
     emit("stop_incentive", "contact_step_rate", float((r["r_contact"][active] > 0).mean()), "fraction", args.out,
          **fields)  # fmt: skip
+    for name, key in (("contact_step_rate", "r_contact"), ("new_voxel_rate", "r_explore")):
+        for (lo, hi), rate, n in phase_rates(r[key], active, edges):
+            emit("stop_incentive", name, rate, "fraction", args.out, **fields, phase=[lo, hi], phase_steps=n)
     for override, w in [(None, env.weights), *zip(sets, set_weights, strict=True)]:
         base = r["reward"] + float(env.weights.failure_penalty) * failed if override is None else \
             reweighted_rewards(r, env.weights, w, horizon)  # fmt: skip

@@ -100,3 +100,13 @@ def test_reward_sets_change_only_their_fields_and_bad_ones_are_refused():
     for bad, match in (({"vmax": 1}, "vmax"), ({"v_max": 0}, "v_max must be a number > 0"), ([1], "not a set")):
         with pytest.raises(ValueError, match=match):
             stop_incentive.reward_set_weights(exp, env_w, bad)
+
+
+def test_phase_rates_count_the_active_steps_of_each_phase():
+    values = np.array([[0.0, 1.0, 0.0, 2.0, 0.0, 0.0], [3.0, 0.0, 0.0, 0.0, 5.0, 1.0]])
+    active = np.ones((2, 6), bool)
+    active[1, 3:] = False  # scene 1's episode ended at its step 2: its later values must not count
+    out = stop_incentive.phase_rates(values, active, [0, 2, 5, 6])
+    # [0, 2): 1 of scene 0's 2 and 1 of scene 1's 2; [2, 5): 1 of scene 0's 3, 0 of scene 1's 1; [5, 6): scene 0's 0
+    assert out[0] == ((0, 2), 0.5, 4) and out[1] == ((2, 5), 0.25, 4) and out[2] == ((5, 6), 0.0, 1)
+    assert np.isnan(stop_incentive.phase_rates(values, np.zeros((2, 6), bool), [0, 6])[0][1])
