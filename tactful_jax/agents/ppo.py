@@ -78,17 +78,18 @@ class PPOConfig:
     episode_length: int | None = None
     """Steps before the training wrapper truncates an episode (None: the env's own horizon)."""
     stagger_starts: bool = False
-    """rsl_rl's `init_at_random_ep_len`: each scene's first episode is cut (a truncation, bootstrapped)
-    after a uniform random 1..L of its steps (L the episode length), so the scenes run out of phase
+    """rsl_rl's `init_at_random_ep_len`: each scene's first episode is cut (a truncation, as the wrapper's
+    time-outs are) after a uniform random 1..L of its steps (L the episode length), so the scenes run out of phase
     from the start. Without it every scene starts together, and an update's rollout holds the same 16
     steps of each scene's episode (a 2000-step horizon takes 125 updates to pass once) until failures
     spread them. The cut episodes stay out of the `episode_*` metrics (`episodes_cut` counts them)."""
     critic_warmup_updates: int = 0
     """The first this many updates of a run fit the critic alone: the actor's loss terms (policy and
     entropy) are off, so its parameters stay as they started (a BC warm start's), and the adaptive
-    rate is held at its value (no actor KL to follow; the linear schedule goes on). A warm-started actor otherwise meets a fresh
-    critic's advantages. Counted by `PPOState.update`, so a resumed run goes on where it was. The
-    normaliser still updates (moving the policy by `normalizer_kl`) unless `update_normalizer` is False."""
+    rate is held at its value (no actor KL to follow; the linear schedule goes on). A warm-started
+    actor otherwise meets a fresh critic's advantages. Counted by `PPOState.update`, so a resumed run
+    goes on where it was. The normaliser still updates (moving the policy by `normalizer_kl`) unless
+    `update_normalizer` is False."""
     seed: int = 0
 
     def __post_init__(self):
