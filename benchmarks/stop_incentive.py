@@ -20,7 +20,7 @@ rollout's end (G_t truncated there: gamma^300 = 0.05 at 0.99).
 `--reward-sets` scores the same rollout under other rewards (JSON `RewardTuning` overrides of the
 experiment's, e.g. '{"v_max": 171000, "n_max": 1}'): the steps' new points, new voxels, Chamfer
 term and failures are the policy's whatever the reward, so a policy that does not read the reward
-(the heuristic; any fixed actor) gives every setting from one rollout (`reweighted_rewards`; the
+(the heuristic; any fixed actor) gives every setting from one rollout (`rescored_terms`; the
 env's own setting, rebuilt the same way, must reproduce the env's rewards, or the script stops).
 Each set's rows carry it as `reward_set`; `chamfer_max_m` cannot change (r_recon is clipped at it).
 `--phase-edges 0 320 1200` adds `contact_step_rate` (steps adding a tactile point) and `new_voxel_rate`
@@ -82,23 +82,23 @@ def phase_rates(values: np.ndarray, active: np.ndarray, edges) -> list:
     return out
 
 
-def reweighted_rewards(r: dict, recorded, weights, horizon: int) -> np.ndarray:
-    """[B, T] rewards of recorded steps under `weights` (`RewardWeights`), before any failure
-    penalty. `r` holds the env's [B, T] metrics r_contact, r_explore, r_recon, steps and unstable,
-    recorded under `recorded` (the env's `RewardWeights`): r_contact x N_max is the step's new points,
-    r_explore x V_max its new voxels. An unstable step pays 0, as in the env."""
-    from tactful_jax.envs.rewards import reward_schedule
+def rescored_terms(r: dict, recorded, weights, horizon: int):
+    """The env's `RewardTerms` of recorded steps under `weights` (`RewardWeights`), through its own
+    `tactile_reward`, before any failure penalty ([B, T] float32 arrays). `r` holds the env's [B, T]
+    metrics r_contact, r_explore, r_recon, steps and unstable, recorded under `recorded` (the env's
+    `RewardWeights`): r_contact x N_max is a step's new points, r_explore x V_max its new voxels and
+    r_recon x Chamfer_max its Chamfer, clipped there. An unstable step's total is 0, as in the env."""
+    import jax
+
+    from tactful_jax.envs.rewards import tactile_reward
 
     if float(weights.chamfer_max_m) != float(recorded.chamfer_max_m):
         raise ValueError(f"chamfer_max_m cannot change ({float(recorded.chamfer_max_m)} recorded): r_recon is "
                          "clipped at it")  # fmt: skip
-    alpha, beta, lam = (np.asarray(x, np.float64) for x in reward_schedule(weights, r["steps"], horizon))
-    new_points = r["r_contact"] * float(recorded.n_max)
-    new_voxels = r["r_explore"] * float(recorded.v_max)
-    total = (float(weights.use_contact) * alpha * new_points / float(weights.n_max)
-             + float(weights.use_explore) * beta * new_voxels / float(weights.v_max)
-             - float(weights.use_recon) * lam * r["r_recon"])  # fmt: skip
-    return np.where(r["unstable"] > 0, 0.0, total)
+    points, voxels = r["r_contact"] * float(recorded.n_max), r["r_explore"] * float(recorded.v_max)
+    terms = tactile_reward(weights, r["steps"], horizon, points, voxels, r["r_recon"] * float(recorded.chamfer_max_m))
+    terms = jax.tree.map(np.asarray, terms)
+    return terms.replace(total=np.where(r["unstable"] > 0, 0.0, terms.total))
 
 
 def reward_set_weights(exp, env_weights, override: dict):
@@ -186,7 +186,7 @@ def main() -> None:
     # a failure is penalised unless its step was unstable (which pays 0, as in the env)
     failed = ((r["failure_safety"] > 0) | (r["failure_misidentified"] > 0)) & ~(r["unstable"] > 0)
     horizon = env.config.horizon
-    own = reweighted_rewards(r, env.weights, env.weights, horizon) - float(env.weights.failure_penalty) * failed
+    own = rescored_terms(r, env.weights, env.weights, horizon).total - float(env.weights.failure_penalty) * failed
     worst = float(np.abs(np.where(active, own - r["reward"], 0.0)).max())
     if worst > 1e-4 * max(1.0, float(env.weights.failure_penalty)):
         raise SystemExit(f"the env's rewards rebuilt from its terms differ by {worst:.3g}: reweighting is not exact")
@@ -200,25 +200,20 @@ def main() -> None:
         for (lo, hi), rate, n in phase_rates(r[key], active, edges):
             emit("stop_incentive", name, rate, "fraction", args.out, **fields, phase=[lo, hi], phase_steps=n)
     for override, w in [(None, env.weights), *zip(sets, set_weights, strict=True)]:
-        base = r["reward"] + float(env.weights.failure_penalty) * failed if override is None else \
-            reweighted_rewards(r, env.weights, w, horizon)  # fmt: skip
-        emit_set(r, base, failed, active, was_done, env.weights, w, horizon, gamma, args,
+        emit_set(rescored_terms(r, env.weights, w, horizon), w, failed, active, was_done, gamma, args,
                  fields | dict(reward_set=override, env_failure_penalty=float(w.failure_penalty)))  # fmt: skip
 
 
-def emit_set(r, base, failed, active, ended, recorded, w, horizon, gamma, args, fields) -> None:
-    """The rows of one reward setting `w`: `base` [B, T] is its rewards before the failure penalty;
-    `recorded` the weights the metrics `r` were recorded under."""
-    from tactful_jax.envs.rewards import reward_schedule
-
-    fractions, counted = stop_incentive(base, failed & active, active, ended, gamma, args.penalties, 0.0, args.tail)
-    alpha, beta, lam = (np.asarray(x) for x in reward_schedule(w, r["steps"], horizon))
-    terms = {"contact_term": alpha * r["r_contact"] * float(recorded.n_max / w.n_max * w.use_contact),
-             "explore_term": beta * r["r_explore"] * float(recorded.v_max / w.v_max * w.use_explore),
-             "recon_term": -lam * r["r_recon"] * float(w.use_recon)}  # fmt: skip
-    g0 = returns_to_go(base - float(w.failure_penalty) * failed, active, gamma)
+def emit_set(terms, w, failed, active, ended, gamma, args, fields) -> None:
+    """The rows of one reward setting `w` from its `rescored_terms` (whose total has no failure penalty)."""
+    fractions, counted = stop_incentive(terms.total, failed & active, active, ended, gamma, args.penalties, 0.0,
+                                        args.tail)  # fmt: skip
+    weighted = {"contact_term": terms.alpha * terms.contact * float(w.use_contact),
+                "explore_term": terms.beta * terms.explore * float(w.use_explore),
+                "recon_term": -terms.lam * terms.recon * float(w.use_recon)}  # fmt: skip
+    g0 = returns_to_go(terms.total - float(w.failure_penalty) * failed, active, gamma)
     fields = fields | dict(counted_steps=int(counted.sum()))
-    for name, v in terms.items():
+    for name, v in weighted.items():
         emit("stop_incentive", name, float(v[active].mean()), "reward/step", args.out, **fields)
     emit("stop_incentive", "return_to_go_mean", float(g0[counted].mean()), "reward", args.out, **fields)
     for p, frac in fractions.items():

@@ -62,7 +62,7 @@ def test_mismatched_shapes_are_refused():
                                       np.ones(2, bool), 0.9, [0.0], 0.0, 0)  # fmt: skip
 
 
-def test_reweighted_rewards_equal_the_envs_reward_function_under_the_other_weights():
+def test_rescored_terms_equal_the_envs_reward_function_under_the_other_weights():
     from tactful_jax.envs.rewards import RewardWeights, tactile_reward
 
     rng = np.random.default_rng(3)
@@ -78,12 +78,12 @@ def test_reweighted_rewards_equal_the_envs_reward_function_under_the_other_weigh
     r = {"r_contact": np.asarray(terms.contact, np.float64), "r_explore": np.asarray(terms.explore, np.float64),
          "r_recon": np.asarray(terms.recon, np.float64), "steps": t, "unstable": unstable}  # fmt: skip
     for other in (recorded, RewardWeights(n_max=1.0, v_max=171000.0, alpha_max=0.9, lambda_min=0.0, use_explore=0.0)):
-        got = stop_incentive.reweighted_rewards(r, recorded, other, horizon)
+        got = stop_incentive.rescored_terms(r, recorded, other, horizon).total
         want = np.where(unstable > 0, 0.0, np.asarray(tactile_reward(other, t, horizon, new_points, new_voxels,
                                                                      chamfer).total))  # fmt: skip
         np.testing.assert_allclose(got, want, rtol=2e-5, atol=2e-6)
     with pytest.raises(ValueError, match="chamfer_max_m cannot change"):
-        stop_incentive.reweighted_rewards(r, recorded, RewardWeights(chamfer_max_m=0.2), horizon)
+        stop_incentive.rescored_terms(r, recorded, RewardWeights(chamfer_max_m=0.2), horizon)
 
 
 def test_reward_sets_change_only_their_fields_and_bad_ones_are_refused():
