@@ -38,12 +38,22 @@ class BCConfig:
     limit. Below 1 the output the fit wants is finite, atanh(target_max) (2.1 at 0.97). Measured (README,
     CPU, 09d19dd): the heuristic's BC'd actor does not saturate (pre-tanh means 0.8 on average at 1), and
     0.97 left its KL after one PPO step at lr 1e-4 as it was (0.023 against 0.021). No config sets it."""
+    dagger_rounds: int = 0
+    """DAgger rounds after the fit on the demonstrations (`agents.dagger`; 0: the paper's BC alone). Each
+    rolls out `demo_envs` scenes for `demo_steps`, a scene driven by the expert with probability
+    dagger_beta ** r in round r and by the last fit's actor otherwise, the expert labelling every step;
+    BC is then fitted afresh on the demonstrations and every round's samples (`tactful pretrain-bc`)."""
+    dagger_beta: float = 0.5
+    """The expert's share of DAgger's scenes in round 1 (round r: dagger_beta ** r)."""
 
     def __post_init__(self):
         if self.epochs < 1 or self.batch_size < 1 or not 0.0 <= self.validation_fraction < 1.0:
             raise ValueError("epochs and batch_size must be >= 1, validation_fraction in [0, 1)")
         if not 0.0 < self.target_max <= 1.0:
             raise ValueError(f"target_max must lie in (0, 1], got {self.target_max}")
+        if self.dagger_rounds < 0 or not 0.0 <= self.dagger_beta <= 1.0:
+            raise ValueError(f"dagger_rounds must be >= 0 and dagger_beta in [0, 1], got {self.dagger_rounds}, "
+                             f"{self.dagger_beta}")  # fmt: skip
 
 
 @struct.dataclass
@@ -63,6 +73,42 @@ def _chunks(index: jax.Array, size: int) -> tuple[jax.Array, jax.Array]:
     pad = -n % size
     idx = jnp.concatenate([index, jnp.zeros(pad, index.dtype)]).reshape(-1, size)
     return idx, (jnp.arange(n + pad) < n).astype(jnp.float32).reshape(-1, size)
+
+
+def actor_policy(networks: PolicyNetworks, actor: dict, normalizer: running_statistics.RunningStatisticsState,
+                 clip: float | None = None):  # fmt: skip
+    """The BC'd actor as a rollout policy `(state, obs_state, key) -> (action, state)`: its deterministic
+    action on the policy observation, normalised (and clipped) as BC fitted it (the normaliser is the
+    privileged observation's, whose prefix the policy's is)."""
+    n_policy = networks.policy_obs_size
+
+    def policy(s, obs, key):
+        priv = jnp.concatenate([obs, jnp.zeros((*obs.shape[:-1], networks.critic_obs_size - obs.shape[-1]))], -1)
+        return networks.mode({"actor": actor}, normalize_observations(priv, normalizer, clip)[..., :n_policy]), s
+
+    return policy
+
+
+def imitation_loss(networks: PolicyNetworks, actor: dict, normalizer: running_statistics.RunningStatisticsState,
+                   demos: Demos, clip: float | None = None, target_max: float = 1.0) -> float:  # fmt: skip
+    """L_BC of an actor on every sample of `demos` (the expert actions clipped to +-target_max, as BC
+    fits them), a chunk of `CHUNK` rows at a time: how far it is from the expert on those states."""
+    n = len(demos.t)
+    if n == 0:
+        raise ValueError("no samples to score")
+    data, actions = jax.device_put(demos), jnp.clip(jnp.asarray(demos.action), -target_max, target_max)
+    n_policy = networks.policy_obs_size
+
+    @jax.jit
+    def total(actor, normalizer, data, actions, chunks):
+        def add(t, c):
+            o = normalize_observations(Demos.rows(data, c[0]), normalizer, clip)[..., :n_policy]
+            err = jnp.sum((networks.mode({"actor": actor}, o) - actions[c[0]]) ** 2, axis=-1)
+            return t + jnp.sum(err * c[1]), None
+
+        return jax.lax.scan(add, jnp.zeros(()), chunks)[0]
+
+    return float(total(actor, normalizer, data, actions, _chunks(jnp.arange(n), min(CHUNK, n)))) / n
 
 
 def train_bc(networks: PolicyNetworks, obs: jax.Array | Demos, actions: jax.Array, config: BCConfig,

@@ -216,8 +216,13 @@ def chunked(one: Callable, many: Callable, carry, keys: jax.Array, chunk: int, f
 
 
 def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.Array, record: bool = False,
-                 mesh=None, on_step=None, chunk: int = 50, on_progress=None):  # fmt: skip
-    """(EpisodeResults, Demos | None). `policy_state` is one scene's (broadcast to the batch).
+                 mesh=None, on_step=None, chunk: int = 50, on_progress=None, label=None,
+                 batched_state: bool = False):  # fmt: skip
+    """(EpisodeResults, Demos | None). `policy_state` is one scene's (broadcast to the batch), or with
+    `batched_state` the batch's own ([num_envs, ...] leaves: scenes that differ, as DAgger's mixture).
+    `label(policy_state) -> [num_envs, A]`, when given, is what the demonstrations record as each step's
+    action in place of the action taken, read from the policy's state after the step (DAgger: the
+    expert's action where the learner acts, `agents.dagger`).
     `mesh` (`agents.sharding.data_mesh()`): split the scenes over its devices.
     `on_step(t, state, policy_state, action, done)`, when given, is called on the host after each step t
     (from 0) with the batch's env state and policy state after it, the actions taken and which episodes
@@ -231,7 +236,12 @@ def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.
     k_reset, k_run = jax.random.split(key)
     reset = jax.jit(jax.vmap(env.reset))
     state = reset(jax.random.split(k_reset, num_envs))
-    pstate = broadcast_batch(policy_state, num_envs)
+    pstate = policy_state if batched_state else broadcast_batch(policy_state, num_envs)
+    if batched_state:
+        bad = [jnp.shape(x) for x in jax.tree.leaves(pstate) if jnp.ndim(x) < 1 or jnp.shape(x)[0] != num_envs]
+        if bad:
+            raise ValueError(f"batched_state: every leaf of the policy state needs a leading axis of {num_envs} "
+                             f"scenes, got shapes {bad}")  # fmt: skip
     if mesh is not None:
         from tactful_jax.agents import sharding
 
@@ -251,7 +261,8 @@ def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.
         record_t = {
             "obs": state.obs["state"][:, (k - 1) * OBS_SIZE : k * OBS_SIZE],
             "extra": state.obs["privileged_state"][:, -n_extra:] if n_extra else jnp.zeros((num_envs, 0)),
-            "action": action,
+            "action": action if label is None else label(pstate),
+            "taken": action,
             "active": ~finished,
             "done": done,
             "chamfer_m": nxt.metrics["chamfer_m"],
@@ -270,11 +281,12 @@ def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.
     light = ("done", "chamfer_m")
     fetch = (lambda rec: rec) if record else (lambda rec: {n: rec[n] for n in light})  # noqa: E731
     each = None if on_step is None else (
-        lambda t, c, rec, host: on_step(t, c[0], c[1], rec["action"], host["done"]))  # fmt: skip
+        lambda t, c, rec, host: on_step(t, c[0], c[1], rec["taken"], host["done"]))  # fmt: skip
     for t, carry, rec in chunked(one, many, start, keys, chunk, fetch, each):  # noqa: B007 (read after it)
         if on_progress is not None:
             on_progress(t + 1)
         done, c = rec.pop("done"), rec.pop("chamfer_m")
+        rec.pop("taken", None)
         curve.append(np.where(active & (c >= 0), c.astype(np.float64), np.nan))
         active = ~done
         if record:

@@ -102,10 +102,6 @@ def _networks(env, exp):
 
 
 def cmd_pretrain_bc(args) -> int:
-    import jax.numpy as jnp
-
-    from tactful_jax import checkpoints
-    from tactful_jax.agents.bc import train_bc
     from tactful_jax.agents.rollout import Demos
 
     exp = _experiment(args)
@@ -120,19 +116,132 @@ def cmd_pretrain_bc(args) -> int:
         raise ValueError(f"demos were recorded with k = {demos.history}, the task has k = {env.config.history}")
     nets = _networks(env, exp)
     bc_cfg = dataclasses.replace(exp.bc, policy=exp.ppo.policy)
-    with progress(total=bc_cfg.epochs, desc="BC", unit="epoch") as bar:
+    rounds = bc_cfg.dagger_rounds
+    if rounds:
+        _check_dagger_resume(out, exp)
+    res, log = _bc_stage(out, nets, demos, bc_cfg, 0, rounds)
+    parts = [demos]
+    for r in range(1, rounds + 1):  # DAgger: the expert labels the states the last fit's actor reaches
+        parts.append(_dagger_round(out, env, exp, nets, bc_cfg, res, r, args))
+        res, log = _bc_stage(out, nets, parts, bc_cfg, r, rounds)
+    _save_bc(out / "bc", res, exp)
+    (out / "bc_metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in log))
+    print(json.dumps({"bc": str(out / "bc"), **log[-1], **({"dagger_rounds": rounds} if rounds else {})}))
+    return 0
+
+
+def _check_dagger_resume(out: Path, exp) -> None:
+    """DAgger's kept fits and rounds (out/dagger) go on only under the setting that made them (its
+    `experiment.json` there; `bc.dagger_rounds` may grow): else refused, naming what differs."""
+    from tactful_jax.checkpoints import config_to_dict
+
+    now = config_to_dict(exp)
+    now["bc"] = {k: v for k, v in now["bc"].items() if k != "dagger_rounds"}
+    path = out / "dagger" / "experiment.json"
+    if path.is_file():
+        saved = json.loads(path.read_text())
+        diff = sorted(k for k in set(saved) | set(now) if saved.get(k) != now.get(k))
+        if diff:
+            raise ValueError(f"{out / 'dagger'} holds DAgger rounds of another setting (differs in {diff}): "
+                             "use another --out, or remove that folder to start the rounds again")  # fmt: skip
+    else:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(now, indent=2))
+
+
+def _save_bc(path: Path, res, exp) -> None:
+    from tactful_jax import checkpoints
+
+    checkpoints.save(path, 0, {"params": res.params, "normalizer": res.normalizer}, exp)
+
+
+def _bc_stage(out: Path, nets, data, bc_cfg, r: int, rounds: int):
+    """BC fitted on `data` (the demonstrations, or a list: them and DAgger's rounds 1..r): (a result with
+    `params` and `normalizer`, its per-epoch log). With DAgger rounds to come, each fit is kept in
+    out/dagger/bc_<r> with its log, and a fit already kept is restored instead (a resumed command goes on
+    from the last one; the rounds' samples are kept too)."""
+    import jax
+    import jax.numpy as jnp
+
+    from tactful_jax.agents import dagger
+    from tactful_jax.agents.bc import BCResult, train_bc
+
+    keep = out / "dagger" / f"bc_{r}" if rounds else None
+    if keep is not None and (keep.parent / f"bc_{r}.jsonl").is_file():
+        actor, normalizer = _bc_init(str(keep), nets)
+        log = [json.loads(x) for x in (keep.parent / f"bc_{r}.jsonl").read_text().splitlines()]
+        print(f"DAgger: BC fit {r} restored from {keep}", file=sys.stderr)
+        return BCResult({**nets.init(jax.random.PRNGKey(0)), **actor}, normalizer, None, None), log
+    data = dagger.concat(data) if isinstance(data, list) else data
+    desc = f"BC (DAgger fit {r} of {rounds}, {len(data.t)} samples)" if rounds else "BC"
+    with progress(total=bc_cfg.epochs, desc=desc, unit="epoch") as bar:
 
         def on_epoch(i, train_loss, val_loss):
             bar.update()
             bar.set_postfix(train=f"{train_loss:.4f}", val=f"{val_loss:.4f}")
 
-        res = train_bc(nets, demos, jnp.asarray(demos.action), bc_cfg, on_epoch=on_epoch)
-    checkpoints.save(out / "bc", 0, {"params": res.params, "normalizer": res.normalizer}, exp)
-    log = [{"epoch": i, "train_loss": float(a), "val_loss": float(b)}
+        res = train_bc(nets, data, jnp.asarray(data.action), bc_cfg, on_epoch=on_epoch)
+    log = [{"epoch": i, "train_loss": float(a), "val_loss": float(b), **({"dagger_fit": r} if rounds else {})}
            for i, (a, b) in enumerate(zip(res.train_loss, res.val_loss, strict=True))]  # fmt: skip
-    (out / "bc_metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in log))
-    print(json.dumps({"bc": str(out / "bc"), **log[-1]}))
-    return 0
+    if keep is not None:
+        _save_bc(keep, res, None)
+        (keep.parent / f"bc_{r}.jsonl").write_text("".join(json.dumps(x) + "\n" for x in log))
+    return res, log
+
+
+def _dagger_round(out: Path, env, exp, nets, bc_cfg, res, r: int, args):
+    """DAgger's round r: `demo_envs` scenes for `demo_steps` (new scenes each round), the expert
+    driving each with probability dagger_beta ** r and the last fit's actor the others, the heuristic's
+    action recorded at every step. Kept in out/dagger/round_<r>.npz and a row in
+    out/dagger_metrics.jsonl (success by who drove; the last fit's L_BC on the states its actor reached,
+    before it is fitted on them); a kept round is loaded instead."""
+    import jax
+    import numpy as np
+
+    from tactful_jax.agents import dagger
+    from tactful_jax.agents.bc import actor_policy, imitation_loss
+    from tactful_jax.agents.rollout import Demos, run_episodes
+
+    path = out / "dagger" / f"round_{r}.npz"
+    if path.is_file():
+        print(f"DAgger: round {r}'s samples loaded from {path}", file=sys.stderr)
+        return Demos.load(path)
+    beta = dagger.round_beta(bc_cfg.dagger_beta, r)
+    expert, expert_state = _heuristic_policy(env, exp)
+    learner = actor_policy(nets, res.params["actor"], res.normalizer, bc_cfg.policy.obs_clip)
+    k_run, k_drive = jax.random.split(jax.random.fold_in(jax.random.PRNGKey(exp.seed), r))
+    start = dagger.init_mixture(expert_state, exp.demo_envs, env.action_size, beta, k_drive)
+    t0 = time.perf_counter()
+    with progress(total=exp.demo_steps, desc=f"DAgger round {r} (beta {beta:g})", unit="step") as bar:
+        results, demos = run_episodes(env, dagger.mixture(learner, expert), start, exp.demo_envs, exp.demo_steps,
+                                      k_run, record=True, mesh=_mesh(args), on_progress=_advance(bar),
+                                      label=dagger.label, batched_state=True)  # fmt: skip
+    drive, success = np.asarray(start.drive), np.asarray(results.success) > 0
+    learner_steps = ~drive[demos.episode]
+    row = {"round": r, "beta": beta, "samples": int(len(demos.t)), "expert_driven": int(drive.sum()),
+           "success": float(success.mean()),
+           "success_expert_driven": float(success[drive].mean()) if drive.any() else None,
+           "success_learner_driven": float(success[~drive].mean()) if (~drive).any() else None,
+           "learner_samples": int(learner_steps.sum()),
+           "loss_on_learner_states": imitation_loss(nets, res.params["actor"], res.normalizer,
+                                                    _select(demos, learner_steps), bc_cfg.policy.obs_clip,
+                                                    bc_cfg.target_max) if learner_steps.any() else None,
+           "wall_s": round(time.perf_counter() - t0, 1)}  # fmt: skip
+    path.parent.mkdir(parents=True, exist_ok=True)
+    demos.save(path.with_suffix(".part.npz"))
+    Path(path.with_suffix(".part.npz")).replace(path)
+    with (out / "dagger_metrics.jsonl").open("a") as f:
+        f.write(json.dumps(row) + "\n")
+    print(json.dumps(row), file=sys.stderr)
+    return demos
+
+
+def _select(demos, keep):
+    """The samples `keep` ([N] bool) of `demos`, whole episodes (a window reads its episode's earlier steps)."""
+    from tactful_jax.agents.rollout import Demos
+
+    return Demos(demos.obs[keep], demos.extra[keep], demos.action[keep], demos.episode[keep], demos.t[keep],
+                 demos.history)  # fmt: skip
 
 
 def _bc_init(path: str, nets):
