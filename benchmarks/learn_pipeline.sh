@@ -10,7 +10,8 @@
 #   bash benchmarks/learn_pipeline.sh RUN_DIR SECONDS
 #
 # LEARN_CONFIG (experiment_paper), LEARN_SET (JSON overrides of the first call; a resumed training
-# keeps its own), LEARN_EVAL_ENVS (0: the config's eval_envs), LEARN_EVAL_BC (set: evaluate the BC
+# keeps its own; with bc.dagger_rounds the BC stage runs DAgger and is evaluated as bc_dagger beside its
+# first fit, bc), LEARN_EVAL_ENVS (0: the config's eval_envs), LEARN_EVAL_BC (set: evaluate the BC
 # actor alone too, method bc), LEARN_BC_ONLY (set: no PPO; demonstrations, BC and the BC actor's evaluation
 # alone: a BC setting measured in one call), LEARN_PPO_STOP (set: PPO ends at its newest checkpoint, the training time
 # and the evaluation follow: what a session whose device time ends first can still measure), LEARN_CACHE
@@ -38,6 +39,9 @@ if [ ! -f "$R/bc_metrics.jsonl" ]; then
 fi
 METHODS="ours ${LEARN_EVAL_BC:+bc}"
 [ -z "${LEARN_BC_ONLY:-}" ] || METHODS=bc  # a later call without it trains PPO from this BC
+# with DAgger (bc.dagger_rounds): bc_dagger is the last fit ($R/bc, what PPO starts from), bc the first
+# ($R/dagger/bc_0: the paper's BC on the demonstrations alone, the same fit a run without rounds makes)
+[ ! -d "$R/dagger/bc_0" ] || METHODS=${METHODS/bc/bc_dagger bc}
 if [ -n "${LEARN_PPO_STOP:-}" ] && [ ! -f "$R/ppo/done" ]; then
   echo "[learn] PPO ends at its newest checkpoint (LEARN_PPO_STOP)"; touch "$R/ppo/done"
 fi
@@ -63,7 +67,7 @@ if [ -z "${LEARN_BC_ONLY:-}" ] && [ ! -f "$R/train_time.jsonl" ]; then
   mv "$R/train_time.jsonl.part" "$R/train_time.jsonl"
 fi
 for m in $METHODS; do  # Table I's rows (benchmarks/task_quality.py) into $R/task_quality.jsonl
-  run=$R/ppo; [ $m = bc ] && run=$R/bc
+  case $m in ours) run=$R/ppo ;; bc_dagger) run=$R/bc ;; bc) run=$R/bc; [ ! -d "$R/dagger/bc_0" ] || run=$R/dagger/bc_0 ;; esac
   [ -f "$R/eval_$m/eval_$m.json" ] && continue
   need "eval $m"; echo "[learn] eval $m ($(left) s left)"
   timeout "$(left)" "$PY" benchmarks/task_quality.py --run "$run" --method $m --config "${LEARN_CONFIG:-experiment_paper}" \

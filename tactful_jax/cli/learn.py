@@ -132,7 +132,9 @@ def cmd_pretrain_bc(args) -> int:
 
 def _check_dagger_resume(out: Path, exp) -> None:
     """DAgger's kept fits and rounds (out/dagger) go on only under the setting that made them (its
-    `experiment.json` there; `bc.dagger_rounds` may grow): else refused, naming what differs."""
+    `experiment.json` there; `bc.dagger_rounds` may grow): else refused, naming what differs. That file
+    is also the experiment of the BC folders beside it (`tactful eval --run out/dagger/bc_0`: the fit on
+    the demonstrations alone, the paper's BC)."""
     from tactful_jax.checkpoints import config_to_dict
 
     now = config_to_dict(exp)
@@ -150,9 +152,23 @@ def _check_dagger_resume(out: Path, exp) -> None:
 
 
 def _save_bc(path: Path, res, exp) -> None:
+    """The fit as a BC folder (one checkpoint, step 0). One already there (a command run again, DAgger
+    with more rounds) is replaced once the new one is written whole."""
+    import shutil
+
     from tactful_jax import checkpoints
 
-    checkpoints.save(path, 0, {"params": res.params, "normalizer": res.normalizer}, exp)
+    part = path.with_name(path.name + ".part")
+    shutil.rmtree(part, ignore_errors=True)
+    checkpoints.save(part, 0, {"params": res.params, "normalizer": res.normalizer}, exp)
+    if path.exists():
+        old = path.with_name(path.name + ".old")
+        shutil.rmtree(old, ignore_errors=True)
+        path.rename(old)
+        part.rename(path)
+        shutil.rmtree(old)
+    else:
+        part.rename(path)
 
 
 def _bc_stage(out: Path, nets, data, bc_cfg, r: int, rounds: int):

@@ -107,3 +107,41 @@ def test_demos_bc_ppo_resume_eval(tmp_path, capsys):
     assert "unknown object name(s) ['teapot']" in capsys.readouterr().err
     assert main(["eval", "--run", str(tmp_path / "nothing")]) == 2
     assert "not a training or BC run" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_dagger_rounds_label_the_bc_actors_states_and_resume_round_by_round(tmp_path, capsys):
+    """`bc.dagger_rounds`: after BC on the demonstrations, a round of 2 scenes (beta 0: the BC actor
+    drives both, the heuristic labels every step), then BC on both parts. A second command restores
+    every kept fit and round (nothing rolled out again); a changed setting is refused; one more round
+    goes on from the kept ones."""
+    out = tmp_path / "exp"
+    one = json.loads(SMALL) | {"bc": {"dagger_rounds": 1, "dagger_beta": 0.0, "epochs": 2}}
+    assert main(["collect-demos", "--set", SMALL, "--out", str(out)]) == 0
+    capsys.readouterr()
+    bc = ["pretrain-bc", "--out", str(out), "--demos", str(out / "demos.npz")]
+    assert main([*bc, "--set", json.dumps(one)]) == 0
+    got = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert got["dagger_rounds"] == 1 and got["dagger_fit"] == 1 and math.isfinite(got["val_loss"])
+    rows = [json.loads(x) for x in open(out / "dagger_metrics.jsonl")]
+    assert [(r["round"], r["beta"], r["expert_driven"]) for r in rows] == [(1, 0.0, 0)]
+    assert 2 <= rows[0]["learner_samples"] == rows[0]["samples"] <= 16 and rows[0]["success_expert_driven"] is None
+    assert rows[0]["loss_on_learner_states"] > 0 and math.isfinite(rows[0]["loss_on_learner_states"])
+    fits = [json.loads(x) for x in open(out / "bc_metrics.jsonl")]
+    assert [r["dagger_fit"] for r in fits] == [1, 1]  # the log is the last fit's (2 epochs)
+    for f in ("bc_0", "bc_1", "round_1.npz", "experiment.json"):
+        assert (out / "dagger" / f).exists(), f
+    assert main([*bc, "--set", json.dumps(one)]) == 0
+    err = capsys.readouterr().err
+    assert "BC fit 0 restored" in err and "round 1's samples loaded" in err and "BC fit 1 restored" in err
+    assert len(open(out / "dagger_metrics.jsonl").readlines()) == 1  # not rolled out again
+    other = one | {"bc": one["bc"] | {"dagger_beta": 0.5}}
+    assert main([*bc, "--set", json.dumps(other)]) == 2
+    assert "holds DAgger rounds of another setting (differs in ['bc'])" in capsys.readouterr().err
+    two = one | {"bc": one["bc"] | {"dagger_rounds": 2}}
+    assert main([*bc, "--set", json.dumps(two)]) == 0
+    err = capsys.readouterr().err
+    assert "BC fit 1 restored" in err and "BC fit 2 restored" not in err
+    rows = [json.loads(x) for x in open(out / "dagger_metrics.jsonl")]
+    assert [(r["round"], r["expert_driven"]) for r in rows] == [(1, 0), (2, 0)]
+    assert [json.loads(x)["dagger_fit"] for x in open(out / "bc_metrics.jsonl")] == [2, 2]
