@@ -86,6 +86,7 @@ for what in "$@"; do
     learn) R=/tmp/learn_run; JAX_COMPILATION_CACHE_DIR=/tmp/jax_cache bash benchmarks/learn_pipeline.sh $R ${LEARN_S:-560}
         echo "learn: exit $?"; for f in task_quality.jsonl train_time.jsonl; do [ ! -f $R/$f ] || cp $R/$f "$OUT/"; done
         (cd $R && tar -cf "$OUT/learn_run.tar" $(ls -d experiment.json demos.json bc_metrics.jsonl ppo/experiment.json \
+          dagger_metrics.jsonl dagger/experiment.json dagger/bc_*.jsonl \
           ppo/metrics.jsonl ppo/training_curves.png eval_* 2>/dev/null)) ;;
     # a distill student's rollout (256 scenes, ROLLSPEED_STEPS steps, unguarded) one step a host round
     # trip against 50 a compiled scan (benchmarks/rollout_speed.py): two compiles, three runs of the steps each
