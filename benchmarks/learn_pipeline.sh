@@ -35,7 +35,10 @@ if [ ! -f "$R/bc_metrics.jsonl" ]; then
     need collect-demos; echo "[learn] collect-demos ($(left) s left)"; timeout "$(left)" "${TJ[@]}" collect-demos "${C[@]}" --out "$R" "${K[@]}" || exit 1
   fi
   need pretrain-bc; echo "[learn] pretrain-bc ($(left) s left)"
-  timeout "$(left)" "${TJ[@]}" pretrain-bc "${C[@]}" --out "$R" --demos "$R/demos.npz" "${K[@]}" || exit 1
+  timeout "$(left)" "${TJ[@]}" pretrain-bc "${C[@]}" --out "$R" --demos "$R/demos.npz" "${K[@]}"; rc=$?
+  # cut off by the call's time: DAgger's fits and rounds done so far are kept, the next call goes on
+  [ $rc -ne 124 ] || { echo "[learn] pretrain-bc stopped for time: call again"; exit 3; }
+  [ $rc -eq 0 ] || exit 1
 fi
 METHODS="ours ${LEARN_EVAL_BC:+bc}"
 [ -z "${LEARN_BC_ONLY:-}" ] || METHODS=bc  # a later call without it trains PPO from this BC

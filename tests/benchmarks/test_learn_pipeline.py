@@ -22,6 +22,10 @@ if args[:2] == ["-m", "tactful_jax.cli.main"]:
     if cmd == "collect-demos":
         out.mkdir(parents=True, exist_ok=True); (out / "demos.json").write_text("{{}}")
     elif cmd == "pretrain-bc":
+        if os.environ.get("FAKE_BC_RC"):  # 124: stopped by the call's `timeout`
+            sys.exit(int(os.environ["FAKE_BC_RC"]))
+        if os.environ.get("FAKE_DAGGER"):  # bc.dagger_rounds: the first fit kept beside the rounds
+            (out / "dagger" / "bc_0").mkdir(parents=True, exist_ok=True)
         (out / "bc").mkdir(exist_ok=True); (out / "bc_metrics.jsonl").write_text("{{}}\\n")
     elif cmd == "train":
         out.mkdir(exist_ok=True); (out / "experiment.json").write_text("{{}}")
@@ -99,3 +103,21 @@ def test_learn_ppo_stop_evaluates_the_newest_checkpoint(tmp_path):
     assert _stages(calls) == ["train_time.py", "task_quality.py", "task_quality.py"]  # no training
     assert [c[c.index("--method") + 1] for c in calls[1:]] == ["ours", "bc"]
     assert "LEARN_PPO_STOP" in p.stdout
+
+
+def test_dagger_bc_stopped_for_time_is_called_again_then_both_fits_are_evaluated(tmp_path):
+    """A pretrain-bc cut off by the call's time (`timeout`: 124) asks for another call (3), not a failure;
+    a failing one is a failure (1). With DAgger's folder, LEARN_BC_ONLY evaluates the last fit as bc_dagger
+    ($R/bc) and the first, on the demonstrations alone, as bc ($R/dagger/bc_0)."""
+    run = tmp_path / "run"
+    p, calls = _call(tmp_path, run, LEARN_BC_ONLY="1", FAKE_BC_RC="124")
+    assert p.returncode == 3 and "pretrain-bc stopped for time" in p.stdout, p.stdout + p.stderr
+    assert _stages(calls) == ["collect-demos", "pretrain-bc"]
+    p, calls = _call(tmp_path, run, LEARN_BC_ONLY="1", FAKE_BC_RC="2")
+    assert p.returncode == 1 and _stages(calls) == ["pretrain-bc"]
+    p, calls = _call(tmp_path, run, LEARN_BC_ONLY="1", FAKE_DAGGER="1")
+    assert p.returncode == 0, p.stdout + p.stderr
+    assert _stages(calls) == ["pretrain-bc", "task_quality.py", "task_quality.py"]
+    rows = [json.loads(line) for line in (run / "task_quality.jsonl").read_text().splitlines()]
+    assert rows == [{"method": "bc_dagger", "run": str(run / "bc")},
+                    {"method": "bc", "run": str(run / "dagger" / "bc_0")}]  # fmt: skip
