@@ -89,6 +89,17 @@ def actor_policy(networks: PolicyNetworks, actor: dict, normalizer: running_stat
     return policy
 
 
+def _squared_error(predict, rows, actor, data, actions, chunks) -> jax.Array:
+    """sum over the samples `chunks` (`_chunks`: indices and 0/1 weights) of ||predict(actor, rows) - a||^2,
+    a chunk at a time (bounded memory)."""
+
+    def add(total, c):
+        err = jnp.sum((predict(actor, rows(data, c[0])) - actions[c[0]]) ** 2, axis=-1)
+        return total + jnp.sum(err * c[1]), None
+
+    return jax.lax.scan(add, jnp.zeros(()), chunks)[0]
+
+
 def imitation_loss(networks: PolicyNetworks, actor: dict, normalizer: running_statistics.RunningStatisticsState,
                    demos: Demos, clip: float | None = None, target_max: float = 1.0) -> float:  # fmt: skip
     """L_BC of an actor on every sample of `demos` (the expert actions clipped to +-target_max, as BC
@@ -101,12 +112,10 @@ def imitation_loss(networks: PolicyNetworks, actor: dict, normalizer: running_st
 
     @jax.jit
     def total(actor, normalizer, data, actions, chunks):
-        def add(t, c):
-            o = normalize_observations(Demos.rows(data, c[0]), normalizer, clip)[..., :n_policy]
-            err = jnp.sum((networks.mode({"actor": actor}, o) - actions[c[0]]) ** 2, axis=-1)
-            return t + jnp.sum(err * c[1]), None
+        def predict(actor, o):
+            return networks.mode({"actor": actor}, normalize_observations(o, normalizer, clip)[..., :n_policy])
 
-        return jax.lax.scan(add, jnp.zeros(()), chunks)[0]
+        return _squared_error(predict, Demos.rows, actor, data, actions, chunks)
 
     return float(total(actor, normalizer, data, actions, _chunks(jnp.arange(n), min(CHUNK, n)))) / n
 
@@ -171,11 +180,7 @@ def train_bc(networks: PolicyNetworks, obs: jax.Array | Demos, actions: jax.Arra
         return losses.bc_loss(predict(actor, o), a)
 
     def val_loss(actor, data, actions, chunks):  # L_BC over the validation samples, a chunk at a time
-        def add(total, c):
-            err = jnp.sum((predict(actor, rows(data, c[0])) - actions[c[0]]) ** 2, axis=-1)
-            return total + jnp.sum(err * c[1]), None
-
-        return jax.lax.scan(add, jnp.zeros(()), chunks)[0] / n_val
+        return _squared_error(predict, rows, actor, data, actions, chunks) / n_val
 
     val_chunks = _chunks(val_idx, min(CHUNK, max(n_val, 1)))
 

@@ -262,7 +262,7 @@ def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.
             "obs": state.obs["state"][:, (k - 1) * OBS_SIZE : k * OBS_SIZE],
             "extra": state.obs["privileged_state"][:, -n_extra:] if n_extra else jnp.zeros((num_envs, 0)),
             "action": action if label is None else label(pstate),
-            "taken": action,
+            **({} if label is None else {"taken": action}),  # the action taken, for on_step
             "active": ~finished,
             "done": done,
             "chamfer_m": nxt.metrics["chamfer_m"],
@@ -279,14 +279,15 @@ def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.
     keys = jax.random.split(k_run, steps)
 
     light = ("done", "chamfer_m")
-    fetch = (lambda rec: rec) if record else (lambda rec: {n: rec[n] for n in light})  # noqa: E731
+    fetch = (lambda rec: {n: v for n, v in rec.items() if n != "taken"}) if record else (  # noqa: E731
+        lambda rec: {n: rec[n] for n in light})  # fmt: skip
     each = None if on_step is None else (
-        lambda t, c, rec, host: on_step(t, c[0], c[1], rec["taken"], host["done"]))  # fmt: skip
+        lambda t, c, rec, host: on_step(t, c[0], c[1], rec["taken" if label is not None else "action"],
+                                        host["done"]))  # fmt: skip
     for t, carry, rec in chunked(one, many, start, keys, chunk, fetch, each):  # noqa: B007 (read after it)
         if on_progress is not None:
             on_progress(t + 1)
         done, c = rec.pop("done"), rec.pop("chamfer_m")
-        rec.pop("taken", None)
         curve.append(np.where(active & (c >= 0), c.astype(np.float64), np.nan))
         active = ~done
         if record:

@@ -244,8 +244,9 @@ def _dagger_round(out: Path, env, exp, nets, bc_cfg, res, r: int, args):
                                                     bc_cfg.target_max) if learner_steps.any() else None,
            "wall_s": round(time.perf_counter() - t0, 1)}  # fmt: skip
     path.parent.mkdir(parents=True, exist_ok=True)
-    demos.save(path.with_suffix(".part.npz"))
-    Path(path.with_suffix(".part.npz")).replace(path)
+    part = path.with_suffix(".part.npz")
+    demos.save(part)
+    part.replace(path)
     with (out / "dagger_metrics.jsonl").open("a") as f:
         f.write(json.dumps(row) + "\n")
     print(json.dumps(row), file=sys.stderr)
@@ -479,22 +480,23 @@ def load_policy(run_arg: str, args):
     from tactful_jax.envs.bin_search import OBS_SIZE
 
     nets = _networks(env, exp)  # observation and action sizes do not depend on the bin's objects
+    if is_bc:  # the actor as BC fitted it (its normaliser and clip), as a DAgger round runs it
+        from tactful_jax.agents.bc import actor_policy
+
+        actor, norm = _bc_init(run_arg, nets)
+        return exp, env, actor_policy(nets, actor["actor"], norm, exp.ppo.policy.obs_clip), jax.numpy.zeros(()), "bc"
     # A PPO checkpoint holds its training scenes (every object's bodies): its template (shapes only,
     # `jax.eval_shape`: no scenes are reset) comes from the run's own env, and the policy acts in `env`.
-    run_env = _env(exp) if objects and not is_bc else env
+    run_env = _env(exp) if objects else env
     ppo = make_ppo(run_env, exp.ppo, env.config.history, OBS_SIZE)  # the template matches the run
-    if is_bc:
-        actor, norm = _bc_init(run_arg, nets)
-        params = {**nets.init(jax.random.PRNGKey(0)), **actor}
-    else:
-        _, state = checkpoints.restore_latest(run_arg, jax.eval_shape(ppo.init, jax.random.PRNGKey(0)))
-        params, norm = state.params, state.normalizer
+    _, state = checkpoints.restore_latest(run_arg, jax.eval_shape(ppo.init, jax.random.PRNGKey(0)))
+    params, norm = state.params, state.normalizer
 
     def policy(s, obs, key):
         priv_like = jax.numpy.concatenate([obs, jax.numpy.zeros(nets.critic_obs_size - obs.shape[-1])])
         return nets.mode(params, ppo.policy_obs(norm, priv_like)), s
 
-    return exp, env, policy, jax.numpy.zeros(()), "bc" if is_bc else "ppo"
+    return exp, env, policy, jax.numpy.zeros(()), "ppo"
 
 
 def evaluate(run: str, args, envs: int, steps: int, seed: int):
