@@ -45,6 +45,14 @@ class BCConfig:
     BC is then fitted afresh on the demonstrations and every round's samples (`tactful pretrain-bc`)."""
     dagger_beta: float = 0.5
     """The expert's share of DAgger's scenes in round 1 (round r: dagger_beta ** r)."""
+    dagger_warm_start: bool = False
+    """Fit round r's BC from the last fit (its actor, and its normaliser kept as it is) for
+    `dagger_warm_epochs` on all the data, instead of afresh for `epochs` (False, classic DAgger). A
+    fresh fit's time grows with the data (~95 s per 95 k samples on an H100); a warm one's is
+    warm_epochs / epochs of that. The normaliser stays the first fit's, the demonstrations' statistics:
+    a new one would move the fitted actor's inputs under it."""
+    dagger_warm_epochs: int = 5
+    """Epochs of a warm-started DAgger refit (`dagger_warm_start`)."""
 
     def __post_init__(self):
         if self.epochs < 1 or self.batch_size < 1 or not 0.0 <= self.validation_fraction < 1.0:
@@ -54,6 +62,8 @@ class BCConfig:
         if self.dagger_rounds < 0 or not 0.0 <= self.dagger_beta <= 1.0:
             raise ValueError(f"dagger_rounds must be >= 0 and dagger_beta in [0, 1], got {self.dagger_rounds}, "
                              f"{self.dagger_beta}")  # fmt: skip
+        if self.dagger_warm_epochs < 1:
+            raise ValueError(f"dagger_warm_epochs must be >= 1, got {self.dagger_warm_epochs}")
 
 
 @struct.dataclass
@@ -73,6 +83,17 @@ def _chunks(index: jax.Array, size: int) -> tuple[jax.Array, jax.Array]:
     pad = -n % size
     idx = jnp.concatenate([index, jnp.zeros(pad, index.dtype)]).reshape(-1, size)
     return idx, (jnp.arange(n + pad) < n).astype(jnp.float32).reshape(-1, size)
+
+
+def validation_split(n: int, fraction: float, seed: int) -> tuple[jax.Array, jax.Array]:
+    """(validation indices, training indices) of n samples: sample i is held out when a uniform draw
+    keyed by (seed, i) falls under `fraction`. The draw of a sample depends on its index alone, so
+    samples appended after the first n (DAgger's rounds after the demonstrations) never move an
+    earlier one between the sets: a later fit's validation loss is measured on samples no earlier fit
+    trained on, and its demonstrations' share is the same samples as the first fit's."""
+    key = jax.random.PRNGKey(seed)
+    held = jax.vmap(lambda i: jax.random.uniform(jax.random.fold_in(key, i)))(jnp.arange(n)) < fraction
+    return jnp.nonzero(held)[0], jnp.nonzero(~held)[0]
 
 
 def actor_policy(networks: PolicyNetworks, actor: dict, normalizer: running_statistics.RunningStatisticsState,
@@ -121,14 +142,17 @@ def imitation_loss(networks: PolicyNetworks, actor: dict, normalizer: running_st
 
 
 def train_bc(networks: PolicyNetworks, obs: jax.Array | Demos, actions: jax.Array, config: BCConfig,
-             on_epoch=None) -> BCResult:  # fmt: skip
+             on_epoch=None, init: BCResult | None = None, epochs: int | None = None) -> BCResult:  # fmt: skip
     """Fit the actor to (privileged obs [N, P], expert actions [N, A]) with minibatch AdamW.
 
     `obs` is the observations themselves or the `Demos` that rebuild them (`Demos.rows`, a
     minibatch at a time on the device: the paper's 256 x 2000 demonstration steps take 4.4 GB so
     and would take 44 GB as windows). The normaliser and the validation loss pass over the data in
     chunks of `CHUNK` rows. `on_epoch(epoch, train loss, validation loss)` after each epoch (floats:
-    a progress bar; it waits for the epoch)."""
+    a progress bar; it waits for the epoch). The validation samples are `validation_split`'s.
+
+    With `init` (an earlier fit) the actor starts from its actor and keeps its normaliser (not
+    recomputed); `epochs` (default `config.epochs`) sets the fit's length and its learning-rate decay."""
     if isinstance(obs, Demos):
         data, rows, shape = jax.device_put(obs), Demos.rows, (len(obs.t), obs.window_size)
         if obs.obs.ndim != 2 or not (len(obs.obs) == len(obs.extra) == len(obs.episode) == len(obs.t)):
@@ -147,19 +171,24 @@ def train_bc(networks: PolicyNetworks, obs: jax.Array | Demos, actions: jax.Arra
     if jnp.max(jnp.abs(actions)) > 1.0:
         raise ValueError("expert actions must lie in [-1, 1] (the env's action range)")
     actions = jnp.clip(actions, -config.target_max, config.target_max)
+    epochs = config.epochs if epochs is None else epochs
+    if epochs < 1:
+        raise ValueError(f"BC needs epochs >= 1, got {epochs}")
     key = jax.random.PRNGKey(config.seed)
-    k_split, k_init, k_train = jax.random.split(key, 3)
+    _, k_init, k_train = jax.random.split(key, 3)
     n = shape[0]
-    n_val = int(n * config.validation_fraction)
-    perm = jax.random.permutation(k_split, n)
-    val_idx, train_idx = perm[:n_val], perm[n_val:]
-    n_train = train_idx.shape[0]
+    val_idx, train_idx = validation_split(n, config.validation_fraction, config.seed)
+    n_val, n_train = val_idx.shape[0], train_idx.shape[0]
+    if n_train == 0:
+        raise ValueError(f"BC has no training samples ({n} samples, validation_fraction {config.validation_fraction})")
     batch = min(config.batch_size, n_train)
     steps_per_epoch = max(n_train // batch, 1)
     n_policy, clip = networks.policy_obs_size, config.policy.obs_clip
     params = networks.init(k_init)
+    if init is not None:
+        params = {**params, "actor": init.params["actor"]}
     opt = optax.adamw(
-        optax.cosine_decay_schedule(config.learning_rate, config.epochs * steps_per_epoch),
+        optax.cosine_decay_schedule(config.learning_rate, epochs * steps_per_epoch),
         weight_decay=config.weight_decay,
     )
     opt_state = opt.init(params["actor"])
@@ -171,7 +200,7 @@ def train_bc(networks: PolicyNetworks, obs: jax.Array | Demos, actions: jax.Arra
 
         return jax.lax.scan(add, init_normalizer(shape[1]), chunks)[0]
 
-    normalizer = normalizer_of(data, _chunks(train_idx, min(CHUNK, n_train)))
+    normalizer = normalizer_of(data, _chunks(train_idx, min(CHUNK, n_train))) if init is None else init.normalizer
 
     def predict(actor, o):
         return networks.mode({"actor": actor}, normalize_observations(o, normalizer, clip)[..., :n_policy])
@@ -201,7 +230,7 @@ def train_bc(networks: PolicyNetworks, obs: jax.Array | Demos, actions: jax.Arra
 
     actor = params["actor"]
     train_losses, val_losses = [], []
-    for i, k in enumerate(jax.random.split(k_train, config.epochs)):
+    for i, k in enumerate(jax.random.split(k_train, epochs)):
         (actor, opt_state), (tl, vl) = epoch((actor, opt_state), k, data, actions)
         train_losses.append(tl)
         val_losses.append(vl)

@@ -123,7 +123,7 @@ def cmd_pretrain_bc(args) -> int:
     parts = [demos]
     for r in range(1, rounds + 1):  # DAgger: the expert labels the states the last fit's actor reaches
         parts.append(_dagger_round(out, env, exp, nets, bc_cfg, res, r, args))
-        res, log = _bc_stage(out, nets, parts, bc_cfg, r, rounds)
+        res, log = _bc_stage(out, nets, parts, bc_cfg, r, rounds, init=res if bc_cfg.dagger_warm_start else None)
     _save_bc(out / "bc", res, exp)
     (out / "bc_metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in log))
     print(json.dumps({"bc": str(out / "bc"), **log[-1], **({"dagger_rounds": rounds} if rounds else {})}))
@@ -171,9 +171,10 @@ def _save_bc(path: Path, res, exp) -> None:
         part.rename(path)
 
 
-def _bc_stage(out: Path, nets, data, bc_cfg, r: int, rounds: int):
+def _bc_stage(out: Path, nets, data, bc_cfg, r: int, rounds: int, init=None):
     """BC fitted on `data` (the demonstrations, or a list: them and DAgger's rounds 1..r): (a result with
-    `params` and `normalizer`, its per-epoch log). With DAgger rounds to come, each fit is kept in
+    `params` and `normalizer`, its per-epoch log); with `init` (the last fit: `bc.dagger_warm_start`) from
+    it, for `bc.dagger_warm_epochs`. With DAgger rounds to come, each fit is kept in
     out/dagger/bc_<r> with its log, and a fit already kept is restored instead (a resumed command goes on
     from the last one; the rounds' samples are kept too)."""
     import jax
@@ -189,14 +190,16 @@ def _bc_stage(out: Path, nets, data, bc_cfg, r: int, rounds: int):
         print(f"DAgger: BC fit {r} restored from {keep}", file=sys.stderr)
         return BCResult({**nets.init(jax.random.PRNGKey(0)), **actor}, normalizer, None, None), log
     data = dagger.concat(data) if isinstance(data, list) else data
-    desc = f"BC (DAgger fit {r} of {rounds}, {len(data.t)} samples)" if rounds else "BC"
-    with progress(total=bc_cfg.epochs, desc=desc, unit="epoch") as bar:
+    warm = init is not None
+    desc = f"BC (DAgger fit {r} of {rounds}, {len(data.t)} samples{', warm' if warm else ''})" if rounds else "BC"
+    epochs = bc_cfg.dagger_warm_epochs if warm else bc_cfg.epochs
+    with progress(total=epochs, desc=desc, unit="epoch") as bar:
 
         def on_epoch(i, train_loss, val_loss):
             bar.update()
             bar.set_postfix(train=f"{train_loss:.4f}", val=f"{val_loss:.4f}")
 
-        res = train_bc(nets, data, jnp.asarray(data.action), bc_cfg, on_epoch=on_epoch)
+        res = train_bc(nets, data, jnp.asarray(data.action), bc_cfg, on_epoch=on_epoch, init=init, epochs=epochs)
     log = [{"epoch": i, "train_loss": float(a), "val_loss": float(b), **({"dagger_fit": r} if rounds else {})}
            for i, (a, b) in enumerate(zip(res.train_loss, res.val_loss, strict=True))]  # fmt: skip
     if keep is not None:

@@ -122,6 +122,54 @@ def test_bc_fits_the_expert_actions_clipped_to_target_max():
             BCConfig(target_max=bad)
 
 
+def test_bc_validation_split_keeps_earlier_samples_where_they_were():
+    """Appending samples (DAgger's rounds) never moves an earlier one between the training and the
+    validation set; about `fraction` of them is held out, and a fit reports the loss of exactly those."""
+    from tactful_jax.agents.bc import validation_split
+    from tactful_jax.agents.ppo import normalize_observations
+
+    v1, t1 = (np.asarray(x) for x in validation_split(1000, 0.1, 3))
+    v2, t2 = (np.asarray(x) for x in validation_split(2600, 0.1, 3))
+    np.testing.assert_array_equal(v2[v2 < 1000], v1)
+    np.testing.assert_array_equal(t2[t2 < 1000], t1)
+    assert sorted([*v2, *t2]) == list(range(2600)) and 0.08 < len(v2) / 2600 < 0.12, len(v2)
+    assert not np.array_equal(v1, np.asarray(validation_split(1000, 0.1, 4)[0]))  # the seed picks them
+    assert validation_split(50, 0.0, 3)[0].shape == (0,)
+    # the fit's validation loss is the mean squared error over exactly those samples
+    obs, actions = _expert_data(300)
+    nets = make_policy_networks(TINY, K, D, A, 1)
+    res = train_bc(nets, obs, actions, BCConfig(policy=TINY, epochs=1, batch_size=64))
+    val = np.asarray(validation_split(300, 0.1, 0)[0])
+    seen = normalize_observations(obs, res.normalizer, TINY.obs_clip)[..., : nets.policy_obs_size]
+    err = np.sum((np.asarray(nets.mode(res.params, seen)) - np.asarray(actions)) ** 2, -1)
+    np.testing.assert_allclose(float(res.val_loss[-1]), err[val].mean(), rtol=1e-4)
+    with pytest.raises(ValueError, match="no training samples"):
+        train_bc(nets, obs[:3], actions[:3], BCConfig(policy=TINY, validation_fraction=0.99))
+
+
+def test_bc_warm_start_goes_on_from_the_earlier_fit():
+    """A warm fit (DAgger's `dagger_warm_start`) starts from the earlier fit's actor and keeps its
+    normaliser: one more epoch on data the first fit has seen is about as good as the first fit's end
+    and far better than one epoch from scratch; on other data its normaliser is still the first's."""
+    obs, actions = _expert_data(512)
+    nets = make_policy_networks(TINY, K, D, A, 1)
+    cfg = BCConfig(policy=TINY, epochs=30, batch_size=64, learning_rate=3e-3)
+    first = train_bc(nets, obs, actions, cfg)
+    warm = train_bc(nets, obs, actions, cfg, init=first, epochs=1)
+    cold = train_bc(nets, obs, actions, cfg, epochs=1)
+    assert warm.train_loss.shape == (1,) and cold.train_loss.shape == (1,)
+    assert float(warm.val_loss[0]) < 2 * float(first.val_loss[-1]) < 0.2 * float(cold.val_loss[0]), (
+        float(warm.val_loss[0]), float(first.val_loss[-1]), float(cold.val_loss[0]))  # fmt: skip
+    shifted = train_bc(nets, obs * 3.0 + 1.0, actions, cfg, init=first, epochs=1)
+    jax.tree.map(np.testing.assert_array_equal, shifted.normalizer, first.normalizer)
+    assert not np.allclose(train_bc(nets, obs * 3.0 + 1.0, actions, cfg, epochs=1).normalizer.mean,
+                           first.normalizer.mean)  # fmt: skip
+    with pytest.raises(ValueError, match="epochs >= 1"):
+        train_bc(nets, obs, actions, cfg, epochs=0)
+    with pytest.raises(ValueError, match="dagger_warm_epochs"):
+        BCConfig(dagger_warm_epochs=0)
+
+
 def _demos(lengths, k, n_extra, seed=0):
     """Episodes of random observations in time order, as `record=True` stores them."""
     rng = np.random.default_rng(seed)

@@ -2,6 +2,7 @@
 
 import json
 import math
+import shutil
 
 import jax
 import numpy as np
@@ -145,3 +146,28 @@ def test_dagger_rounds_label_the_bc_actors_states_and_resume_round_by_round(tmp_
     rows = [json.loads(x) for x in open(out / "dagger_metrics.jsonl")]
     assert [(r["round"], r["expert_driven"]) for r in rows] == [(1, 0), (2, 0)]
     assert [json.loads(x)["dagger_fit"] for x in open(out / "bc_metrics.jsonl")] == [2, 2]
+    # bc.dagger_warm_start: the same rounds (copied, their setting made the warm one's), the fits after the
+    # first from the last for dagger_warm_epochs (1), with the first fit's normaliser kept
+    warm_out, warm = tmp_path / "warm", two | {"bc": two["bc"] | {"dagger_warm_start": True, "dagger_warm_epochs": 1}}
+    shutil.copytree(out, warm_out)
+    for f in ("bc_1", "bc_2"):
+        shutil.rmtree(warm_out / "dagger" / f)
+        (warm_out / "dagger" / f"{f}.jsonl").unlink()
+    saved = json.loads((warm_out / "dagger" / "experiment.json").read_text())
+    saved["bc"] |= {"dagger_warm_start": True, "dagger_warm_epochs": 1}
+    (warm_out / "dagger" / "experiment.json").write_text(json.dumps(saved))
+    bc_warm = ["pretrain-bc", "--out", str(warm_out), "--demos", str(warm_out / "demos.npz")]
+    assert main([*bc_warm, "--set", json.dumps(warm)]) == 0
+    err = capsys.readouterr().err
+    assert "BC fit 0 restored" in err and "round 2's samples loaded" in err and "BC fit 1 restored" not in err
+    assert [json.loads(x)["dagger_fit"] for x in open(warm_out / "bc_metrics.jsonl")] == [2]  # 1 epoch
+    from tactful_jax.agents.experiment import ExperimentConfig
+    from tactful_jax.cli.config import load_config
+    from tactful_jax.cli.learn import _bc_init, _env, _networks
+
+    exp = load_config("experiment_smoke", json.loads(SMALL), cls=ExperimentConfig)
+    nets = _networks(_env(exp), exp)
+    norm = {f: _bc_init(str(warm_out / "dagger" / f), nets)[1] for f in ("bc_0", "bc_2")}
+    jax.tree.map(np.testing.assert_array_equal, norm["bc_2"], norm["bc_0"])
+    fresh = _bc_init(str(out / "dagger" / "bc_2"), nets)[1]  # a fresh refit's normaliser is the new data's
+    assert not np.allclose(fresh.mean, norm["bc_0"].mean)
