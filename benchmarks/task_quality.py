@@ -5,7 +5,9 @@ method (the heuristic, a BC folder or a PPO run), from `tactful eval`.
   python benchmarks/task_quality.py --run heuristic --config experiment_smoke --envs 4 --steps 20      # CPU
   python benchmarks/task_quality.py --run heuristic --config experiment_paper --objects sphere bottle torus ...
 
-Rows name the bin's objects (`bin`) and whether the target is a held-out object (`held_out`).
+Rows name the bin's objects (`bin`), whether the target is a held-out object (`held_out`) and whether
+the policy acted through the contact guard (`guard`: the evaluated experiment's `guard.enabled`; rows
+before 86b7039 do not say, and their runs' `experiment.json` does).
 """
 
 from __future__ import annotations
@@ -22,12 +24,13 @@ sys.path.insert(0, os.path.dirname(__file__))
 from _common import emit  # noqa: E402
 
 
-def _task(args):
-    """The evaluated task's config (the run's experiment, or --config/--set for the heuristic)."""
+def _experiment(args):
+    """The evaluated experiment (the run's, or --config/--set for the heuristic) and its task's config."""
     from tactful_jax.cli.config import load_config
     from tactful_jax.cli.learn import run_experiment
 
-    return load_config(run_experiment(args.run, args)[0].task)
+    exp = run_experiment(args.run, args)[0]
+    return exp, load_config(exp.task)
 
 
 def main() -> None:
@@ -58,11 +61,12 @@ def main() -> None:
         raise SystemExit("eval failed")
     minutes = round((time.perf_counter() - t0) / 60, 2)
     (path,) = [p for p in os.listdir(folder) if p.startswith("eval_") and p.endswith(".json")]
-    scoring = "per_object" if _task(args).per_object else "whole_cloud"
+    exp, task = _experiment(args)
+    scoring = "per_object" if task.per_object else "whole_cloud"
     for r in json.load(open(os.path.join(folder, path))):
         fields = dict(method=r["method"], object=r["object"], batch=r["episodes"], config=args.config,
                       steps=args.steps or None, seed=args.seed, eval_minutes=minutes, set=args.set or None,
-                      scoring=scoring, bin=r["bin"], held_out=r["held_out"])  # fmt: skip
+                      scoring=scoring, bin=r["bin"], held_out=r["held_out"], guard=bool(exp.guard.enabled))  # fmt: skip
         emit("task_quality", "success_rate", r["success_rate"], "fraction", args.out, **fields)
         emit("task_quality", "chamfer_m", r["chamfer_m"], "m", args.out, std=r["chamfer_std_m"], **fields)
         emit("task_quality", "init_distance_m", r["init_distance_m"], "m", args.out, **fields)
