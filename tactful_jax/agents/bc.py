@@ -122,10 +122,13 @@ def _squared_error(predict, rows, actor, data, actions, chunks) -> jax.Array:
 
 
 def imitation_loss(networks: PolicyNetworks, actor: dict, normalizer: running_statistics.RunningStatisticsState,
-                   demos: Demos, clip: float | None = None, target_max: float = 1.0) -> float:  # fmt: skip
-    """L_BC of an actor on every sample of `demos` (the expert actions clipped to +-target_max, as BC
-    fits them), a chunk of `CHUNK` rows at a time: how far it is from the expert on those states."""
-    n = len(demos.t)
+                   demos: Demos, clip: float | None = None, target_max: float = 1.0,
+                   index: jax.Array | None = None) -> float:  # fmt: skip
+    """L_BC of an actor on every sample of `demos` (or those at `index`; their windows are still read
+    from all of `demos`), the expert actions clipped to +-target_max as BC fits them, a chunk of `CHUNK`
+    rows at a time: how far it is from the expert on those states."""
+    index = jnp.arange(len(demos.t)) if index is None else jnp.asarray(index)
+    n = index.shape[0]
     if n == 0:
         raise ValueError("no samples to score")
     data, actions = jax.device_put(demos), jnp.clip(jnp.asarray(demos.action), -target_max, target_max)
@@ -138,7 +141,25 @@ def imitation_loss(networks: PolicyNetworks, actor: dict, normalizer: running_st
 
         return _squared_error(predict, Demos.rows, actor, data, actions, chunks)
 
-    return float(total(actor, normalizer, data, actions, _chunks(jnp.arange(n), min(CHUNK, n)))) / n
+    return float(total(actor, normalizer, data, actions, _chunks(index, min(CHUNK, n)))) / n
+
+
+def validation_loss_by_part(networks: PolicyNetworks, fit: BCResult, demos: Demos, sizes: list[int],
+                            config: BCConfig) -> list[float | None]:  # fmt: skip
+    """A fit's L_BC on its validation samples (`validation_split`) within each part of `demos`, the
+    parts being its first sizes[0] samples, the next sizes[1], ... (DAgger: the demonstrations, then
+    each round's, the learner's states): [one per part] (None where a part has none held out). Their
+    mean weighted by the held-out counts is the fit's validation loss."""
+    if sum(sizes) != len(demos.t):
+        raise ValueError(f"parts of {sizes} samples ({sum(sizes)}) do not make up the {len(demos.t)} given")
+    val = validation_split(len(demos.t), config.validation_fraction, config.seed)[0]
+    ends = jnp.cumsum(jnp.asarray([0, *sizes]))
+    out = []
+    for i in range(len(sizes)):
+        idx = val[(val >= ends[i]) & (val < ends[i + 1])]
+        out.append(imitation_loss(networks, fit.params["actor"], fit.normalizer, demos, config.policy.obs_clip,
+                                  config.target_max, idx) if idx.shape[0] else None)  # fmt: skip
+    return out
 
 
 def train_bc(networks: PolicyNetworks, obs: jax.Array | Demos, actions: jax.Array, config: BCConfig,

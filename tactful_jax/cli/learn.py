@@ -176,12 +176,13 @@ def _bc_stage(out: Path, nets, data, bc_cfg, r: int, rounds: int, init=None):
     `params` and `normalizer`, its per-epoch log); with `init` (the last fit: `bc.dagger_warm_start`) from
     it, for `bc.dagger_warm_epochs`. With DAgger rounds to come, each fit is kept in
     out/dagger/bc_<r> with its log, and a fit already kept is restored instead (a resumed command goes on
-    from the last one; the rounds' samples are kept too)."""
+    from the last one; the rounds' samples are kept too). A fit on several parts logs, in its last epoch's
+    row, `val_loss_parts`: its validation loss within each (the demonstrations, round 1, ...)."""
     import jax
     import jax.numpy as jnp
 
     from tactful_jax.agents import dagger
-    from tactful_jax.agents.bc import BCResult, train_bc
+    from tactful_jax.agents.bc import BCResult, train_bc, validation_loss_by_part
 
     keep = out / "dagger" / f"bc_{r}" if rounds else None
     if keep is not None and (keep.parent / f"bc_{r}.jsonl").is_file():
@@ -189,7 +190,8 @@ def _bc_stage(out: Path, nets, data, bc_cfg, r: int, rounds: int, init=None):
         log = [json.loads(x) for x in (keep.parent / f"bc_{r}.jsonl").read_text().splitlines()]
         print(f"DAgger: BC fit {r} restored from {keep}", file=sys.stderr)
         return BCResult({**nets.init(jax.random.PRNGKey(0)), **actor}, normalizer, None, None), log
-    data = dagger.concat(data) if isinstance(data, list) else data
+    sizes = [len(p.t) for p in data] if isinstance(data, list) else None
+    data = dagger.concat(data) if sizes else data
     warm = init is not None
     desc = f"BC (DAgger fit {r} of {rounds}, {len(data.t)} samples{', warm' if warm else ''})" if rounds else "BC"
     epochs = bc_cfg.dagger_warm_epochs if warm else bc_cfg.epochs
@@ -202,6 +204,8 @@ def _bc_stage(out: Path, nets, data, bc_cfg, r: int, rounds: int, init=None):
         res = train_bc(nets, data, jnp.asarray(data.action), bc_cfg, on_epoch=on_epoch, init=init, epochs=epochs)
     log = [{"epoch": i, "train_loss": float(a), "val_loss": float(b), **({"dagger_fit": r} if rounds else {})}
            for i, (a, b) in enumerate(zip(res.train_loss, res.val_loss, strict=True))]  # fmt: skip
+    if sizes and len(sizes) > 1:
+        log[-1]["val_loss_parts"] = validation_loss_by_part(nets, res, data, sizes, bc_cfg)
     if keep is not None:
         _save_bc(keep, res, None)
         (keep.parent / f"bc_{r}.jsonl").write_text("".join(json.dumps(x) + "\n" for x in log))

@@ -181,6 +181,34 @@ def _demos(lengths, k, n_extra, seed=0):
     return Demos(obs, extra, rng.uniform(-0.9, 0.9, (n, A)).astype(np.float32), episode, t, k)
 
 
+def test_bc_validation_loss_by_part_is_the_held_out_error_within_each_part():
+    """A fit on two joined parts (DAgger's demonstrations and a round): its validation loss within each
+    part against NumPy on the materialised windows, and their held-out-weighted mean is the fit's."""
+    from tactful_jax.agents import dagger
+    from tactful_jax.agents.bc import validation_loss_by_part, validation_split
+    from tactful_jax.agents.ppo import normalize_observations
+
+    k, n_extra = 3, 2
+    parts = [_demos([60, 90], k, n_extra, seed=1), _demos([40, 130, 30], k, n_extra, seed=2)]
+    parts[1] = dataclasses.replace(parts[1], action=np.clip(parts[1].action * 3, -1, 1))  # a harder part
+    data = dagger.concat(parts)
+    nets = make_policy_networks(TINY, k, OBS_SIZE, A, n_extra)
+    cfg = BCConfig(policy=TINY, epochs=2, batch_size=32, validation_fraction=0.2)
+    fit = train_bc(nets, data, jnp.asarray(data.action), cfg)
+    got = validation_loss_by_part(nets, fit, data, [150, 200], cfg)
+    val = np.asarray(validation_split(350, 0.2, cfg.seed)[0])
+    windows = jnp.asarray(data.windows())
+    seen = normalize_observations(windows, fit.normalizer, TINY.obs_clip)[..., : nets.policy_obs_size]
+    err = np.sum((np.asarray(nets.mode(fit.params, seen)) - data.action) ** 2, -1)
+    first, second = val[val < 150], val[val >= 150]
+    np.testing.assert_allclose(got, [err[first].mean(), err[second].mean()], rtol=1e-4)
+    assert got[1] > got[0]  # the round's actions are the larger
+    mean = (got[0] * len(first) + got[1] * len(second)) / len(val)
+    np.testing.assert_allclose(mean, float(fit.val_loss[-1]), rtol=1e-4)
+    with pytest.raises(ValueError, match="do not make up"):
+        validation_loss_by_part(nets, fit, data, [150, 199], cfg)
+
+
 def test_bc_on_demos_builds_its_windows_a_minibatch_at_a_time(monkeypatch):
     """BC from `Demos` (windows rebuilt on the device per minibatch, the normaliser and the
     validation loss in padded chunks) is BC on the materialised windows in one piece; with no

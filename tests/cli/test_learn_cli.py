@@ -130,6 +130,10 @@ def test_dagger_rounds_label_the_bc_actors_states_and_resume_round_by_round(tmp_
     assert rows[0]["loss_on_learner_states"] > 0 and math.isfinite(rows[0]["loss_on_learner_states"])
     fits = [json.loads(x) for x in open(out / "bc_metrics.jsonl")]
     assert [r["dagger_fit"] for r in fits] == [1, 1]  # the log is the last fit's (2 epochs)
+    parts = fits[-1]["val_loss_parts"]  # the demonstrations', round 1's (None: none held out of it)
+    assert len(parts) == 2 and all(p is None or (p > 0 and math.isfinite(p)) for p in parts), parts
+    assert "val_loss_parts" not in fits[0] and "val_loss_parts" not in json.loads(
+        open(out / "dagger" / "bc_0.jsonl").readlines()[-1])  # fmt: skip
     for f in ("bc_0", "bc_1", "round_1.npz", "experiment.json"):
         assert (out / "dagger" / f).exists(), f
     assert main([*bc, "--set", json.dumps(one)]) == 0
@@ -146,6 +150,7 @@ def test_dagger_rounds_label_the_bc_actors_states_and_resume_round_by_round(tmp_
     rows = [json.loads(x) for x in open(out / "dagger_metrics.jsonl")]
     assert [(r["round"], r["expert_driven"]) for r in rows] == [(1, 0), (2, 0)]
     assert [json.loads(x)["dagger_fit"] for x in open(out / "bc_metrics.jsonl")] == [2, 2]
+    assert len(json.loads(open(out / "bc_metrics.jsonl").readlines()[-1])["val_loss_parts"]) == 3
     # bc.dagger_warm_start: the same rounds (copied, their setting made the warm one's), the fits after the
     # first from the last for dagger_warm_epochs (1), with the first fit's normaliser kept
     warm_out, warm = tmp_path / "warm", two | {"bc": two["bc"] | {"dagger_warm_start": True, "dagger_warm_epochs": 1}}
