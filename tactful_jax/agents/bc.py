@@ -48,9 +48,9 @@ class BCConfig:
     dagger_warm_start: bool = False
     """Fit round r's BC from the last fit (its actor, and its normaliser kept as it is) for
     `dagger_warm_epochs` on all the data, instead of afresh for `epochs` (False, classic DAgger). A
-    fresh fit's time grows with the data (~95 s per 95 k samples on an H100); a warm one's is
-    warm_epochs / epochs of that. The normaliser stays the first fit's, the demonstrations' statistics:
-    a new one would move the fitted actor's inputs under it."""
+    fresh fit's time grows with the data (the first DAgger run's fit 1, 198 k samples, 20 epochs: ~100 s
+    on an H200, README); a warm one's is warm_epochs / epochs of that. The normaliser stays the first
+    fit's, the demonstrations' statistics: a new one would move the fitted actor's inputs under it."""
     dagger_warm_epochs: int = 5
     """Epochs of a warm-started DAgger refit (`dagger_warm_start`)."""
 
