@@ -12,6 +12,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from brax.training.acme import running_statistics
 from flax import struct
@@ -110,23 +111,24 @@ def actor_policy(networks: PolicyNetworks, actor: dict, normalizer: running_stat
     return policy
 
 
+def _sample_errors(predict, rows, actor, data, actions, chunks) -> jax.Array:
+    """||predict(actor, rows) - a||^2 of the samples `chunks` (`_chunks`: indices and 0/1 weights), a
+    chunk at a time (bounded memory): [chunks, size], 0 at the padding."""
+    return jax.lax.map(lambda c: jnp.sum((predict(actor, rows(data, c[0])) - actions[c[0]]) ** 2, axis=-1) * c[1],
+                       chunks)  # fmt: skip
+
+
 def _squared_error(predict, rows, actor, data, actions, chunks) -> jax.Array:
-    """sum over the samples `chunks` (`_chunks`: indices and 0/1 weights) of ||predict(actor, rows) - a||^2,
-    a chunk at a time (bounded memory)."""
-
-    def add(total, c):
-        err = jnp.sum((predict(actor, rows(data, c[0])) - actions[c[0]]) ** 2, axis=-1)
-        return total + jnp.sum(err * c[1]), None
-
-    return jax.lax.scan(add, jnp.zeros(()), chunks)[0]
+    """The sum of `_sample_errors`."""
+    return jnp.sum(_sample_errors(predict, rows, actor, data, actions, chunks))
 
 
-def imitation_loss(networks: PolicyNetworks, actor: dict, normalizer: running_statistics.RunningStatisticsState,
-                   demos: Demos, clip: float | None = None, target_max: float = 1.0,
-                   index: jax.Array | None = None) -> float:  # fmt: skip
-    """L_BC of an actor on every sample of `demos` (or those at `index`; their windows are still read
-    from all of `demos`), the expert actions clipped to +-target_max as BC fits them, a chunk of `CHUNK`
-    rows at a time: how far it is from the expert on those states."""
+def sample_errors(networks: PolicyNetworks, actor: dict, normalizer: running_statistics.RunningStatisticsState,
+                  demos: Demos, clip: float | None = None, target_max: float = 1.0,
+                  index: jax.Array | None = None) -> np.ndarray:  # fmt: skip
+    """Each sample's squared action error [n] of an actor on `demos` (or on those at `index`; their
+    windows are still read from all of `demos`), against the expert actions clipped to +-target_max as
+    BC fits them: one compiled pass, a chunk of `CHUNK` rows at a time."""
     index = jnp.arange(len(demos.t)) if index is None else jnp.asarray(index)
     n = index.shape[0]
     if n == 0:
@@ -135,13 +137,20 @@ def imitation_loss(networks: PolicyNetworks, actor: dict, normalizer: running_st
     n_policy = networks.policy_obs_size
 
     @jax.jit
-    def total(actor, normalizer, data, actions, chunks):
+    def errors(actor, normalizer, data, actions, chunks):
         def predict(actor, o):
             return networks.mode({"actor": actor}, normalize_observations(o, normalizer, clip)[..., :n_policy])
 
-        return _squared_error(predict, Demos.rows, actor, data, actions, chunks)
+        return _sample_errors(predict, Demos.rows, actor, data, actions, chunks)
 
-    return float(total(actor, normalizer, data, actions, _chunks(index, min(CHUNK, n)))) / n
+    return np.asarray(errors(actor, normalizer, data, actions, _chunks(index, min(CHUNK, n)))).reshape(-1)[:n]
+
+
+def imitation_loss(networks: PolicyNetworks, actor: dict, normalizer: running_statistics.RunningStatisticsState,
+                   demos: Demos, clip: float | None = None, target_max: float = 1.0) -> float:  # fmt: skip
+    """L_BC of an actor on every sample of `demos` (the mean of `sample_errors`): how far it is from
+    the expert on those states."""
+    return float(np.mean(sample_errors(networks, actor, normalizer, demos, clip, target_max), dtype=np.float64))
 
 
 def validation_loss_by_part(networks: PolicyNetworks, fit: BCResult, demos: Demos, sizes: list[int],
@@ -149,17 +158,16 @@ def validation_loss_by_part(networks: PolicyNetworks, fit: BCResult, demos: Demo
     """A fit's L_BC on its validation samples (`validation_split`) within each part of `demos`, the
     parts being its first sizes[0] samples, the next sizes[1], ... (DAgger: the demonstrations, then
     each round's, the learner's states): [one per part] (None where a part has none held out). Their
-    mean weighted by the held-out counts is the fit's validation loss."""
+    mean weighted by the held-out counts is the fit's validation loss. One pass over the held-out samples."""
     if sum(sizes) != len(demos.t):
         raise ValueError(f"parts of {sizes} samples ({sum(sizes)}) do not make up the {len(demos.t)} given")
-    val = validation_split(len(demos.t), config.validation_fraction, config.seed)[0]
-    ends = jnp.cumsum(jnp.asarray([0, *sizes]))
-    out = []
-    for i in range(len(sizes)):
-        idx = val[(val >= ends[i]) & (val < ends[i + 1])]
-        out.append(imitation_loss(networks, fit.params["actor"], fit.normalizer, demos, config.policy.obs_clip,
-                                  config.target_max, idx) if idx.shape[0] else None)  # fmt: skip
-    return out
+    val = np.asarray(validation_split(len(demos.t), config.validation_fraction, config.seed)[0])
+    if val.size == 0:
+        return [None] * len(sizes)
+    err = sample_errors(networks, fit.params["actor"], fit.normalizer, demos, config.policy.obs_clip,
+                        config.target_max, val)  # fmt: skip
+    part = np.searchsorted(np.cumsum(sizes), val, side="right")  # the part each held-out sample is in
+    return [float(np.mean(err[part == i], dtype=np.float64)) if np.any(part == i) else None for i in range(len(sizes))]
 
 
 def train_bc(networks: PolicyNetworks, obs: jax.Array | Demos, actions: jax.Array, config: BCConfig,
