@@ -75,17 +75,27 @@ def episode_rows(results: EpisodeResults, objects: tuple[str, ...]) -> list[dict
     """One row per episode (scene): its target object, how it ended (`ended`: the outcomes that
     held at its last step, usually one; none for an episode cut off by the caller's steps), the
     safety rules a stop broke, its length, the target's Chamfer (None: no points), points, Init Δ
-    and the largest hand-link force at its last step."""
+    and the largest hand-link force at its last step. With the per-step Chamfer curve also when the
+    target's first point was stored (`first_target_point_step`: the steps taken by then, None if
+    never) and the lowest target Chamfer of the episode (`chamfer_min_m`: how near success, < 0.02 m
+    held for 10 steps, it came), which tell a time-out that never touched the target from one that
+    touched it late or did not cover it."""
     flag = lambda name, i: bool(np.asarray(getattr(results, name))[i] > 0)  # noqa: E731
+    curve = results.chamfer_curve
     rows = []
     for i, t in enumerate(np.asarray(results.target).astype(int)):
         chamfer = float(results.chamfer_m[i])
+        extra = {}
+        if curve is not None:
+            seen = np.flatnonzero(np.isfinite(curve[i]))
+            extra = {"first_target_point_step": int(seen[0]) + 1 if len(seen) else None,
+                     "chamfer_min_m": float(np.min(curve[i, seen])) if len(seen) else None}  # fmt: skip
         rows.append({
             "episode": i, "target": objects[t], "ended": [e for e in ENDINGS if flag(e, i)],
             "safety_rules": [k for k in SAFETY_RULES if flag(f"safety_{k}", i)], "steps": int(results.steps[i]),
             "chamfer_m": chamfer if chamfer >= 0 else None, "points": int(results.points[i]),
             "init_distance_m": float(results.init_distance_m[i]),
-            "link_force_max_n": float(results.link_force_max_n[i]),
+            "link_force_max_n": float(results.link_force_max_n[i]), **extra,
         })  # fmt: skip
     return rows
 

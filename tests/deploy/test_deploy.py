@@ -567,6 +567,15 @@ def test_an_evaluation_says_how_its_episodes_ended_overall_and_per_target_object
     assert [r["chamfer_m"] for r in ep] == pytest.approx([0.01, None, 0.05, 0.02, 0.04, None])
     assert [r["link_force_max_n"] for r in ep] == [3, 0, 52.5, 8, 1, 0]
     assert ep[3]["init_distance_m"] == pytest.approx(0.4)
+    assert "first_target_point_step" not in ep[0]  # no per-step curve, no such fields
+    # with the per-step Chamfer curve (NaN: no target point yet, or the episode over): when the target's
+    # first point came (the steps taken by then) and the lowest Chamfer, by hand
+    nan = np.nan
+    curve = np.array([[nan, 0.05, 0.01, nan, nan], [nan] * 5, [0.09, 0.07, 0.08, 0.05, nan],
+                      [nan, nan, nan, 0.03, 0.02], [nan, nan, 0.06, 0.04, 0.045], [nan] * 5])  # fmt: skip
+    ep = rollout.episode_rows(rollout.episode_results(metrics, metrics["target"], curve), objects)
+    assert [r["first_target_point_step"] for r in ep] == [2, None, 1, 4, 3, None]
+    assert [r["chamfer_min_m"] for r in ep] == pytest.approx([0.01, None, 0.05, 0.02, 0.04, None])
     # no episode gathered points: no Chamfer (None), not -1
     assert ds.episode_summary({**metrics, "chamfer_m": f(-1, -1, -1, -1, -1, -1)}, ("a", "b", "c"))["chamfer_m"] is None
     with pytest.raises(ValueError, match=r"targets \[0, 1, 2\] do not index the bin's 2 objects"):
