@@ -7,7 +7,12 @@ method (the heuristic, a BC folder or a PPO run), from `tactful eval`.
 
 Rows name the bin's objects (`bin`), whether the target is a held-out object (`held_out`) and whether
 the policy acted through the contact guard (`guard`: the evaluated experiment's `guard.enabled`; rows
-before 86b7039 do not say, and their runs' `experiment.json` does).
+before 86b7039 do not say, and their runs' `experiment.json` does). Rows from a30f51e on also say how
+often the horizon ended an episode (`timeout_rate`, with `untouched_rate`: of all the episodes, those
+that timed out with no point ever stored on the target), how often the target was touched at all
+(`target_touched_rate`, with the median step of its first point) and the mean lowest target Chamfer
+of the touched episodes (`chamfer_min_m`): a time-out that never found the target told from one that
+did not cover it.
 """
 
 from __future__ import annotations
@@ -74,6 +79,12 @@ def main() -> None:
              misidentified_rate=r["misidentified_rate"], safety_rate=r["safety_rate"],
              **{f"safety_{k}_rate": r[f"safety_{k}_rate"] for k in SAFETY_RULES}, **fields)  # fmt: skip
         emit("task_quality", "episode_steps", r["steps_mean"], "steps", args.out, **fields)
+        emit("task_quality", "timeout_rate", r["timeout_rate"], "fraction", args.out,
+             untouched_rate=r.get("timeout_untouched_rate"), **fields)  # fmt: skip
+        if "target_touched_rate" in r:  # how the target was reached (the evaluation's per-step Chamfer)
+            emit("task_quality", "target_touched_rate", r["target_touched_rate"], "fraction", args.out,
+                 first_point_step_median=r["first_target_point_step_median"], **fields)  # fmt: skip
+            emit("task_quality", "chamfer_min_m", r["chamfer_min_m"], "m", args.out, **fields)
 
 
 if __name__ == "__main__":

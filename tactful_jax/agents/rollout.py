@@ -105,10 +105,27 @@ def summarise(results: EpisodeResults, sel: np.ndarray) -> dict:
     that gathered points (None where none did), Init Δ, how the others ended (failure = misidentified
     + safety stop; the horizon reached; unstable physics; an episode cut off by the caller's own
     steps is none of these), which safety rules stopped them (`safety_<rule>_rate`, of all the
-    episodes; a stop may break several) and the mean episode length."""
+    episodes; a stop may break several) and the mean episode length. With the per-step Chamfer curve
+    also how the target was reached: the share of episodes that stored a point on it
+    (`target_touched_rate`), of those that timed out without one (`timeout_untouched_rate`), the
+    median step of the target's first point over the episodes that touched it and the mean of their
+    lowest target Chamfer (`chamfer_min_m`; None where none touched it)."""
     ch = results.chamfer_m[sel]
     ch = ch[ch >= 0]
     rate = lambda x: float(np.mean(x[sel] > 0))  # noqa: E731
+    reached = {}
+    curve = results.chamfer_curve
+    if curve is not None and curve.shape[1] > 0:
+        seen = np.isfinite(curve[sel])
+        touched = seen.any(axis=1)
+        first = np.argmax(seen, axis=1)[touched] + 1  # the steps taken when its first point was stored
+        low = np.min(np.where(seen, curve[sel], np.inf), axis=1)[touched]
+        reached = {
+            "target_touched_rate": float(touched.mean()),
+            "timeout_untouched_rate": float(np.mean((results.timeout[sel] > 0) & ~touched)),
+            "first_target_point_step_median": float(np.median(first)) if len(first) else None,
+            "chamfer_min_m": float(low.mean()) if len(low) else None,
+        }  # fmt: skip
     return {
         "episodes": int(sel.sum()), "success_rate": rate(results.success),
         "chamfer_m": float(ch.mean()) if len(ch) else None, "chamfer_std_m": float(ch.std()) if len(ch) else None,
@@ -116,7 +133,7 @@ def summarise(results: EpisodeResults, sel: np.ndarray) -> dict:
         "misidentified_rate": rate(results.misidentified), "safety_rate": rate(results.safety),
         "timeout_rate": rate(results.timeout), "unstable_rate": rate(results.unstable),
         "steps_mean": float(results.steps[sel].mean()),
-        **{f"safety_{k}_rate": rate(getattr(results, f"safety_{k}")) for k in SAFETY_RULES},
+        **{f"safety_{k}_rate": rate(getattr(results, f"safety_{k}")) for k in SAFETY_RULES}, **reached,
     }  # fmt: skip
 
 

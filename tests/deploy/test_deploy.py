@@ -572,10 +572,24 @@ def test_an_evaluation_says_how_its_episodes_ended_overall_and_per_target_object
     # first point came (the steps taken by then) and the lowest Chamfer, by hand
     nan = np.nan
     curve = np.array([[nan, 0.05, 0.01, nan, nan], [nan] * 5, [0.09, 0.07, 0.08, 0.05, nan],
-                      [nan, nan, nan, 0.03, 0.02], [nan, nan, 0.06, 0.04, 0.045], [nan] * 5])  # fmt: skip
+                      [nan, nan, nan, 0.03, 0.02], [nan, nan, 0.09, 0.08, 0.085], [nan] * 5])  # fmt: skip
     ep = rollout.episode_rows(rollout.episode_results(metrics, metrics["target"], curve), objects)
     assert [r["first_target_point_step"] for r in ep] == [2, None, 1, 4, 3, None]
-    assert [r["chamfer_min_m"] for r in ep] == pytest.approx([0.01, None, 0.05, 0.02, 0.04, None])
+    assert [r["chamfer_min_m"] for r in ep] == pytest.approx([0.01, None, 0.05, 0.02, 0.08, None])
+    # and the summary's: targets touched, time-outs that never touched theirs (the last episode made one
+    # here), the median first-point step and the mean lowest Chamfer of those touched, all and per object
+    res = rollout.episode_results({**metrics, "timeout": f(0, 0, 0, 0, 1, 1)}, metrics["target"], curve)
+    target = np.asarray(metrics["target"])
+    hand = [(target >= 0, 4 / 6, 1 / 6, 2.5, 0.04), (target == 0, 0.5, 0, 2, 0.01),
+            (target == 1, 0.5, 0.5, 1, 0.05), (target == 2, 1, 0, 3.5, 0.05)]  # fmt: skip
+    for sel, touched, untouched, first, low in hand:
+        got = rollout.summarise(res, sel)
+        assert got["target_touched_rate"] == pytest.approx(touched) and got["timeout_untouched_rate"] == untouched
+        assert got["first_target_point_step_median"] == first and got["chamfer_min_m"] == pytest.approx(low)
+    never = rollout.summarise(res, np.arange(6) == 5)  # the cylinder episode that never touched it
+    assert never["target_touched_rate"] == 0
+    assert never["chamfer_min_m"] is None and never["first_target_point_step_median"] is None
+    assert "target_touched_rate" not in rollout.summarise(rollout.episode_results(metrics, target), target >= 0)
     # no episode gathered points: no Chamfer (None), not -1
     assert ds.episode_summary({**metrics, "chamfer_m": f(-1, -1, -1, -1, -1, -1)}, ("a", "b", "c"))["chamfer_m"] is None
     with pytest.raises(ValueError, match=r"targets \[0, 1, 2\] do not index the bin's 2 objects"):
