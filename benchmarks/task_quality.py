@@ -7,7 +7,7 @@ method (the heuristic, a BC folder or a PPO run), from `tactful eval`.
 
 Rows name the bin's objects (`bin`), whether the target is a held-out object (`held_out`) and whether
 the policy acted through the contact guard (`guard`: the evaluated experiment's `guard.enabled`; rows
-before 86b7039 do not say, and their runs' `experiment.json` does). Rows from a30f51e on also say how
+before 86b7039 do not say, and their runs' `experiment.json` does). Rows from 08b16da on also say how
 often the horizon ended an episode (`timeout_rate`, with `untouched_rate`: of all the episodes, those
 that timed out with no point ever stored on the target), how often the target was touched at all
 (`target_touched_rate`, with the median step of its first point) and the mean lowest target Chamfer
