@@ -191,6 +191,17 @@ class HeuristicState:
     objects: jax.Array  # [] int32 explorations started
     explored: jax.Array  # [max_explored, 3]
     explored_mask: jax.Array  # [max_explored] bool
+    # the tuning knobs (SWEEP_KNOBS), from the config: in the state so that scenes of one batch may
+    # differ in them (`sweep`: several tunings in one compiled rollout)
+    explore_steps: jax.Array  # [] int32
+    stall_steps: jax.Array  # [] int32 (0: off)
+    low_speed: jax.Array  # [] float32
+    open_speed: jax.Array  # [] float32
+
+
+SWEEP_KNOBS = ("explore_steps", "stall_steps", "low_speed", "open_speed")
+"""The config's fields its state carries, and act reads from the state: tunings that differ only in
+these run as one compiled policy (`sweep`)."""
 
 
 def sweep_clearance(config: HeuristicConfig) -> float:
@@ -236,7 +247,29 @@ def init_state(config: HeuristicConfig) -> HeuristicState:
         objects=jnp.int32(0),
         explored=jnp.zeros((config.max_explored, 3)),
         explored_mask=jnp.zeros(config.max_explored, bool),
+        explore_steps=jnp.int32(config.explore_steps),
+        stall_steps=jnp.int32(config.stall_steps),
+        low_speed=jnp.float32(config.low_speed),
+        open_speed=jnp.float32(config.open_speed),
     )
+
+
+def sweep(configs) -> tuple[HeuristicConfig, HeuristicState]:
+    """Several heuristics as one: (the first config, their initial states stacked [len(configs)]).
+    `act` with that config on a scene whose state is the i-th acts as `act` with configs[i], so one
+    compiled rollout evaluates every tuning (`tactful eval --sweep`). The configs may differ only in
+    SWEEP_KNOBS (and their kinematics, which must be the same hand's)."""
+    configs = list(configs)
+    if not configs:
+        raise ValueError("heuristic.sweep needs at least one config")
+    base = configs[0]
+    keep = [f.name for f in dataclasses.fields(HeuristicConfig) if f.name not in (*SWEEP_KNOBS, "kinematics")]
+    for i, c in enumerate(configs[1:], 1):
+        differ = [n for n in keep if getattr(c, n) != getattr(base, n)]
+        if differ:
+            raise ValueError(f"heuristic.sweep: config {i} differs from the first in {differ}; a sweep varies only "
+                             f"{list(SWEEP_KNOBS)} (one compiled policy)")  # fmt: skip
+    return base, jax.tree.map(lambda *x: jnp.stack(x), *[init_state(c) for c in configs])
 
 
 def _newest(config: HeuristicConfig, policy_obs: jax.Array):
@@ -288,9 +321,11 @@ def palm_direction(sin_cos: jax.Array) -> jax.Array:
     return euler_matrix(sin_cos)[:2, 1]  # the second column's x and y rows
 
 
-def probe_phase(config: HeuristicConfig, timer: jax.Array):
-    """(probe index, ring cycle, fraction of the probe done) `timer` steps into an exploration."""
-    per_probe = max(config.explore_steps // config.probes, 1)
+def probe_phase(config: HeuristicConfig, timer: jax.Array, explore_steps: jax.Array | int | None = None):
+    """(probe index, ring cycle, fraction of the probe done) `timer` steps into an exploration of
+    `explore_steps` (default: the config's; a state's own, traced, in `act`)."""
+    explore_steps = config.explore_steps if explore_steps is None else explore_steps
+    per_probe = jnp.maximum(explore_steps // config.probes, 1)
     return (timer // per_probe) % config.probes, timer // (per_probe * config.probes), (timer % per_probe) / per_probe
 
 
@@ -319,7 +354,7 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
 
     # Steps since the cloud last grew, while exploring (from the exploration's start).
     stall = state.stall
-    if config.stall_steps > 0:
+    if config.history >= 2:  # counted whether or not state.stall_steps ends explorations (0: off)
         stall = jnp.where(start | (phase != EXPLORE) | cloud_grew(config, policy_obs), 0, stall + 1)
 
     # Sweep target: the current waypoint; advance when reached.
@@ -330,7 +365,7 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
 
     # Explore target: probe i on a ring around the object, descending within each probe; the ring
     # is cycled (each cycle turned by half a probe and alternately at 0.6 of the radius).
-    probe, cycle, frac = probe_phase(config, timer)
+    probe, cycle, frac = probe_phase(config, timer, state.explore_steps)
     ang = 2 * jnp.pi * (probe + 0.5 * (cycle % 2)) / config.probes
     radius = config.probe_radius_m * jnp.where((cycle // 2) % 2 == 1, 0.6, 1.0)
     heights = jnp.asarray(config.probe_heights_m)
@@ -362,7 +397,7 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
         target = target.at[:2].set(jnp.where(below_top, kept, target[:2]))
     step = (target - ee) / config.max_translation_m
     low = ee[2] < config.wall_height_m + config.tip_offset_m
-    speed = jnp.where(touching, config.touch_speed, jnp.where(low, config.low_speed, 1.0))
+    speed = jnp.where(touching, config.touch_speed, jnp.where(low, state.low_speed, 1.0))
     # Rising, nothing is in the way (the hand came down through that space): full speed unless
     # touching. The one-way rows' climbs out of the bin and back took ~110 of each row's ~250 steps.
     up_speed = jnp.where(touching, config.touch_speed, 1.0)
@@ -390,7 +425,7 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
         held = jnp.any(link_touch[:, None] & moves, axis=0)  # [6] angles whose links touch
         hand_explore = jnp.where(held & (hand_explore > 0), 0.0, hand_explore)
     hand = jnp.where(phase == EXPLORE, jnp.where(near_wall, -1.0, hand_explore), hand_sweep)
-    hand = jnp.where((phase == EXPLORE) & (hand < 0), config.open_speed * hand, hand)
+    hand = jnp.where((phase == EXPLORE) & (hand < 0), state.open_speed * hand, hand)
     wrist = jnp.where((phase == EXPLORE) & (probe % 2 == 1), jnp.sin(2 * jnp.pi * frac), 0.0)
     # Aim: turn about world z so that the palm faces the object (a grasp from the ring then closes
     # the fingers onto it, not onto air), with the wrist motion of odd probes on top once aimed.
@@ -406,9 +441,8 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     action = jnp.concatenate([translate, rotate, hand])
 
     timer = jnp.where(phase == EXPLORE, timer + 1, 0)
-    finished = (phase == EXPLORE) & (timer >= config.explore_steps)
-    if config.stall_steps > 0:
-        finished = finished | ((phase == EXPLORE) & (stall >= config.stall_steps))
+    finished = (phase == EXPLORE) & (timer >= state.explore_steps)
+    finished = finished | ((phase == EXPLORE) & (state.stall_steps > 0) & (stall >= state.stall_steps))
     if config.max_objects > 0:
         finished = finished & (objects < config.max_objects)
     slot = jnp.argmin(state.explored_mask)  # first free slot (or 0 when full: overwrite oldest)
@@ -417,8 +451,10 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     explored_mask = jnp.where(finished, state.explored_mask.at[slot].set(True), state.explored_mask)
     explored_mask = explored_mask & ~forget
     phase = jnp.where(finished, SWEEP, phase)
-    new = HeuristicState(phase.astype(jnp.int32), waypoint.astype(jnp.int32), timer.astype(jnp.int32), contact,
-                         centre, touches, stall.astype(jnp.int32), objects, explored, explored_mask)  # fmt: skip
+    new = state.replace(phase=phase.astype(jnp.int32), waypoint=waypoint.astype(jnp.int32),
+                        timer=timer.astype(jnp.int32), contact=contact, centre=centre, touches=touches,
+                        stall=stall.astype(jnp.int32), objects=objects, explored=explored,
+                        explored_mask=explored_mask)  # fmt: skip
     return jnp.clip(action, -1.0, 1.0), new
 
 
@@ -435,7 +471,7 @@ def memory_features(config: HeuristicConfig, state: HeuristicState) -> jax.Array
     radius); the ring's centre x, y and the sweep's waypoint x, y, z (workspace box to [-1, 1]);
     the fractions of explored slots used and of explorations started (out of max_explored)."""
     t = state.timer
-    probe, cycle, frac = probe_phase(config, t)
+    probe, cycle, frac = probe_phase(config, t, state.explore_steps)
     ang = 2 * jnp.pi * probe / config.probes
     lo, hi = jnp.asarray(config.workspace_lower), jnp.asarray(config.workspace_upper)
     box = lambda p, d: 2 * (p - lo[:d]) / (hi[:d] - lo[:d]) - 1  # noqa: E731
@@ -444,7 +480,7 @@ def memory_features(config: HeuristicConfig, state: HeuristicState) -> jax.Array
     return jnp.concatenate([
         jnp.stack([
             (state.phase == EXPLORE).astype(jnp.float32),
-            jnp.minimum(t / config.explore_steps, 1.0),
+            jnp.minimum(t / state.explore_steps, 1.0),
             jnp.sin(2 * jnp.pi * frac), jnp.cos(2 * jnp.pi * frac),
             (probe % 2).astype(jnp.float32), jnp.sin(ang), jnp.cos(ang),
             (cycle % 2).astype(jnp.float32), ((cycle // 2) % 2).astype(jnp.float32),
