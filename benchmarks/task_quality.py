@@ -4,6 +4,8 @@ method (the heuristic, a BC folder or a PPO run), from `tactful eval`.
   python benchmarks/task_quality.py --run heuristic --config experiment_paper --envs 768 --steps 2000 --out r.jsonl
   python benchmarks/task_quality.py --run heuristic --config experiment_smoke --envs 4 --steps 20      # CPU
   python benchmarks/task_quality.py --run heuristic --config experiment_paper --objects sphere bottle torus ...
+  python benchmarks/task_quality.py --run heuristic --config experiment_paper --envs 128 --steps 2000 \
+      --sweep '[{"explore_steps": 240}, {"stall_steps": 80}]' --out r.jsonl   # three tunings, the same scenes
 
 Rows name the bin's objects (`bin`), whether the target is a held-out object (`held_out`) and whether
 the policy acted through the contact guard (`guard`: the evaluated experiment's `guard.enabled`; rows
@@ -48,6 +50,8 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=0)
     ap.add_argument("--seed", type=int, default=123)
     ap.add_argument("--objects", nargs="+", default=None, help="the bin's objects (default: the run's task's)")
+    ap.add_argument("--sweep", default="", help="heuristic tunings besides the experiment's, on the same scenes in "
+                    "one rollout (tactful eval --sweep): a JSON list of heuristic overrides")  # fmt: skip
     ap.add_argument("--eval-out", default="", help="keep eval's tables and plots here (default: a temporary folder)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -61,17 +65,26 @@ def main() -> None:
         cmd += ["--set", args.set]
     if args.objects:
         cmd += ["--objects", *args.objects]
+    if args.sweep:
+        cmd += ["--sweep", args.sweep]
     t0 = time.perf_counter()
     if tactful(cmd) != 0:
         raise SystemExit("eval failed")
     minutes = round((time.perf_counter() - t0) / 60, 2)
-    (path,) = [p for p in os.listdir(folder) if p.startswith("eval_") and p.endswith(".json")]
+    paths = sorted(p for p in os.listdir(folder) if p.startswith("eval_") and p.endswith(".json"))
+    want = 1 + (len(json.loads(args.sweep)) if args.sweep else 0)
+    if len(paths) != want:
+        raise SystemExit(f"{folder} holds {len(paths)} evaluation tables ({paths}), this evaluation made {want}: "
+                         "give --eval-out a fresh folder")  # fmt: skip
     exp, task = _experiment(args)
     scoring = "per_object" if task.per_object else "whole_cloud"
-    for r in json.load(open(os.path.join(folder, path))):
+    # a sweep's methods were evaluated together: each row names them all (the same scenes, one rollout)
+    sweep = {"sweep": [p[len("eval_") : -len(".json")] for p in paths]} if args.sweep else {}
+    for r in [r for p in paths for r in json.load(open(os.path.join(folder, p)))]:
         fields = dict(method=r["method"], object=r["object"], batch=r["episodes"], config=args.config,
                       steps=args.steps or None, seed=args.seed, eval_minutes=minutes, set=args.set or None,
-                      scoring=scoring, bin=r["bin"], held_out=r["held_out"], guard=bool(exp.guard.enabled))  # fmt: skip
+                      scoring=scoring, bin=r["bin"], held_out=r["held_out"], guard=bool(exp.guard.enabled),
+                      **sweep)  # fmt: skip
         emit("task_quality", "success_rate", r["success_rate"], "fraction", args.out, **fields)
         emit("task_quality", "chamfer_m", r["chamfer_m"], "m", args.out, std=r["chamfer_std_m"], **fields)
         emit("task_quality", "init_distance_m", r["init_distance_m"], "m", args.out, **fields)

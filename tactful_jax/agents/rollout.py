@@ -244,12 +244,15 @@ def chunked(one: Callable, many: Callable, carry, keys: jax.Array, chunk: int, f
 
 def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.Array, record: bool = False,
                  mesh=None, on_step=None, chunk: int = 50, on_progress=None, label=None,
-                 batched_state: bool = False):  # fmt: skip
+                 batched_state: bool = False, scene_repeats: int = 1):  # fmt: skip
     """(EpisodeResults, Demos | None). `policy_state` is one scene's (broadcast to the batch), or with
     `batched_state` the batch's own ([num_envs, ...] leaves: scenes that differ, as DAgger's mixture).
     `label(policy_state) -> [num_envs, A]`, when given, is what the demonstrations record as each step's
     action in place of the action taken, read from the policy's state after the step (DAgger: the
     expert's action where the learner acts, `agents.dagger`).
+    `scene_repeats`: the batch is that many groups of the same num_envs / scene_repeats scenes (the
+    same reset keys, so the same bins, targets and sensor draws): with a batched state that differs
+    between the groups, policies compared on the same scenes in one rollout (`heuristic.sweep`).
     `mesh` (`agents.sharding.data_mesh()`): split the scenes over its devices.
     `on_step(t, state, policy_state, action, done)`, when given, is called on the host after each step t
     (from 0) with the batch's env state and policy state after it, the actions taken and which episodes
@@ -260,9 +263,11 @@ def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.
     a chunk's steps come together)."""
     sim.check_batch(getattr(env, "scene", None), num_envs)
     chunk_sizes(steps, chunk)  # a bad chunk fails before the reset compiles
+    if scene_repeats < 1 or num_envs % scene_repeats:
+        raise ValueError(f"scene_repeats {scene_repeats} must be >= 1 and divide the {num_envs} scenes")
     k_reset, k_run = jax.random.split(key)
     reset = jax.jit(jax.vmap(env.reset))
-    state = reset(jax.random.split(k_reset, num_envs))
+    state = reset(jnp.tile(jax.random.split(k_reset, num_envs // scene_repeats), (scene_repeats, 1)))
     pstate = policy_state if batched_state else broadcast_batch(policy_state, num_envs)
     if batched_state:
         bad = [jnp.shape(x) for x in jax.tree.leaves(pstate) if jnp.ndim(x) < 1 or jnp.shape(x)[0] != num_envs]

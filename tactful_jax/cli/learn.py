@@ -523,28 +523,94 @@ def evaluate(run: str, args, envs: int, steps: int, seed: int):
     return env, results, exp, kind
 
 
+def sweep_tunings(base, sweep: str) -> list:
+    """The heuristic tunings of `eval --sweep`: the experiment's own (`base`), then each of the JSON
+    list's objects applied over it (`HeuristicTuning` fields, validated as the experiment's are)."""
+    import dataclasses
+
+    from tactful_jax.agents import heuristic
+
+    try:
+        variants = json.loads(sweep)
+    except json.JSONDecodeError as e:
+        raise ValueError(f"--sweep must be a JSON list of heuristic overrides, got {sweep!r}: {e}") from None
+    if not isinstance(variants, list) or not variants or not all(isinstance(v, dict) for v in variants):
+        raise ValueError(f"--sweep must be a non-empty JSON list of objects (heuristic overrides), got {sweep!r}")
+    names = {f.name for f in dataclasses.fields(heuristic.HeuristicTuning)}
+    tunings = [base]
+    for v in variants:
+        unknown = sorted(set(v) - names)
+        if unknown:
+            raise ValueError(f"--sweep: unknown heuristic field(s) {unknown} (known: {sorted(names)})")
+        tunings.append(dataclasses.replace(base, **v))
+    labels = [heuristic.label(t) for t in tunings]
+    if len(set(labels)) < len(labels):
+        raise ValueError(f"--sweep: tunings repeat ({labels}): each variant must differ from the experiment's and "
+                         "from the others")  # fmt: skip
+    return tunings
+
+
+def evaluate_sweep(args, envs: int, steps: int, seed: int) -> tuple:
+    """(env, [(method, episode results)], experiment): the experiment's heuristic and each tuning of
+    `args.sweep` on the same `envs` scenes each, in one compiled rollout (`heuristic.sweep`: they may
+    differ only in its SWEEP_KNOBS)."""
+    import jax
+    import jax.numpy as jnp
+
+    from tactful_jax.agents import heuristic
+    from tactful_jax.agents.rollout import run_episodes
+
+    if envs < 0 or steps < 0:
+        raise ValueError("--envs and --steps must be >= 0 (0: the config's)")
+    if args.run != HEURISTIC:
+        raise ValueError(f"--sweep evaluates tunings of the heuristic (--run heuristic), not {args.run!r}")
+    tunings = sweep_tunings(run_experiment(HEURISTIC, args)[0].heuristic, args.sweep)  # refused before any env
+    exp, env, *_ = load_policy(HEURISTIC, args)
+    hcfg, states = heuristic.sweep([heuristic.make_heuristic(env, t) for t in tunings])
+    n, steps = envs or exp.eval_envs, steps or exp.eval_steps
+    pstate = jax.tree.map(lambda x: jnp.repeat(x, n, axis=0), states)  # scenes [i*n, (i+1)*n): tuning i
+    with progress(total=steps, desc="evaluation", unit="step") as bar:
+        results, _ = run_episodes(env, lambda s, obs, key: heuristic.act(hcfg, s, obs), pstate, n * len(tunings),
+                                  steps, jax.random.PRNGKey(seed), mesh=_mesh(args), on_progress=_advance(bar),
+                                  batched_state=True, scene_repeats=len(tunings))  # fmt: skip
+    part = lambda i: jax.tree.map(lambda x: x[i * n : (i + 1) * n], results)  # noqa: E731
+    return env, [(heuristic.label(t), part(i)) for i, t in enumerate(tunings)], exp
+
+
 def cmd_eval(args) -> int:
-    from tactful_jax.agents import heuristic, rollout
+    from tactful_jax.agents import heuristic
 
-    env, results, exp, kind = evaluate(args.run, args, args.envs, args.steps, args.seed)
-    method = heuristic.label(exp.heuristic) if kind == HEURISTIC else args.method
-    rows = evaluation_table(env, results, method)
+    if getattr(args, "sweep", None):
+        env, evaluated, _ = evaluate_sweep(args, args.envs, args.steps, args.seed)
+    else:
+        env, results, exp, kind = evaluate(args.run, args, args.envs, args.steps, args.seed)
+        evaluated = [(heuristic.label(exp.heuristic) if kind == HEURISTIC else args.method, results)]
     out = Path(args.out) if args.out else None
-    if out:
-        import numpy as np
-
-        from tactful_jax.viz import plots
-
-        out.mkdir(parents=True, exist_ok=True)
-        (out / f"eval_{method}.json").write_text(json.dumps(rows, indent=2))
-        episodes = rollout.episode_rows(results, tuple(env.config.scene.objects))
-        (out / f"episodes_{method}.jsonl").write_text("".join(json.dumps(r) + "\n" for r in episodes))
-        np.save(out / f"chamfer_{method}.npy", results.chamfer_curve)
-        plots.chamfer_bands({method: results.chamfer_curve}, out / f"chamfer_{method}.png",
-                            env.config.scene.control_dt_s)  # fmt: skip
-        plots.results_table(rows, out / f"eval_{method}.png", plots.TABLE_COLUMNS)
-    print(json.dumps(rows, indent=2))
+    tables = []
+    for method, results in evaluated:
+        rows = evaluation_table(env, results, method)
+        tables += rows
+        if out:
+            _write_evaluation(out, env, results, method, rows)
+    print(json.dumps(tables, indent=2))
     return 0
+
+
+def _write_evaluation(out: Path, env, results, method: str, rows: list[dict]) -> None:
+    """eval_<method>.json (the table), episodes_<method>.jsonl, chamfer_<method>.npy and the plots."""
+    import numpy as np
+
+    from tactful_jax.agents import rollout
+    from tactful_jax.viz import plots
+
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"eval_{method}.json").write_text(json.dumps(rows, indent=2))
+    episodes = rollout.episode_rows(results, tuple(env.config.scene.objects))
+    (out / f"episodes_{method}.jsonl").write_text("".join(json.dumps(r) + "\n" for r in episodes))
+    np.save(out / f"chamfer_{method}.npy", results.chamfer_curve)
+    plots.chamfer_bands({method: results.chamfer_curve}, out / f"chamfer_{method}.png",
+                        env.config.scene.control_dt_s)  # fmt: skip
+    plots.results_table(rows, out / f"eval_{method}.png", plots.TABLE_COLUMNS)
 
 
 def evaluation_table(env, results, method: str) -> list[dict]:
@@ -595,4 +661,8 @@ def add_parsers(sub, cache_arg) -> None:
     e.add_argument("--objects", nargs="+", default=None, metavar="NAME",
                    help="the bin's objects for this evaluation (default: the run's task's), e.g. the held-out "
                         "sphere bottle torus; any library object")  # fmt: skip
+    e.add_argument("--sweep", default="", metavar="JSON",
+                   help="with --run heuristic: also these tunings (a JSON list of heuristic overrides, e.g. "
+                        "'[{\"explore_steps\": 240}, {\"stall_steps\": 80}]'), each on the same --envs scenes, "
+                        "in one compiled rollout (they may differ only in heuristic.SWEEP_KNOBS)")  # fmt: skip
     e.set_defaults(fn=cmd_eval)

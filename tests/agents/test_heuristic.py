@@ -706,3 +706,43 @@ def test_guarded_grasp_holds_each_finger_once_it_touches(hand_kinematics):
     np.testing.assert_allclose(hand_action(["index_dist"], 0.6, blind), np.ones(6))
     with pytest.raises(ValueError, match="guarded_grasp needs kinematics"):
         dataclasses.replace(cfg, kinematics=None)
+
+
+def test_a_sweep_state_makes_one_config_act_as_each_tuning_and_refuses_other_differences():
+    """`heuristic.sweep`: the first config acting on the i-th state equals configs[i] acting on its
+    own, step by step, through an exploration with contact (the probe timing of explore_steps, the
+    stall ending of stall_steps, low_speed, open_speed); a config differing elsewhere is refused."""
+    import dataclasses
+
+    import jax
+
+    base = dataclasses.replace(CFG, low_speed=0.25, open_speed=1.0)
+    tuned = [base, dataclasses.replace(base, explore_steps=100, stall_steps=7, low_speed=0.6, open_speed=0.3),
+             dataclasses.replace(base, explore_steps=60)]  # fmt: skip
+    cfg, states = h.sweep(tuned)
+    assert cfg is base and states.explore_steps.tolist() == [120, 100, 60] and states.stall_steps.tolist() == [0, 7, 0]
+    swept = jax.jit(lambda s, o: h.act(cfg, s, o))
+    own = [jax.jit(lambda s, o, c=c: h.act(c, s, o)) for c in tuned]
+    rng = np.random.default_rng(0)
+    for i, c in enumerate(tuned):
+        s_sweep = jax.tree.map(lambda x, i=i: x[i], states)
+        s_own = h.init_state(c)
+        ee, ended = np.array([0.6, 0.0, 0.05]), None
+        for t in range(130):
+            touch = 0.5 if t < 20 or t % 9 == 0 else 0.0  # touching at first, then now and then
+            obs = np.array(_obs(ee + rng.normal(0, 0.003, 3), touch=touch))
+            # c_t (the newest observation's, and the one before's): the cloud grows every 5th step up to
+            # step 40, then no more
+            c = CFG.taxel_offset + CFG.num_taxels
+            obs[c], obs[OBS_SIZE + c], obs[-2:] = min(t - 1, 40) // 5, min(t, 40) // 5, [t > 0, 1]
+            a, s_sweep = swept(s_sweep, jnp.asarray(obs))
+            b, s_own = own[i](s_own, jnp.asarray(obs))
+            np.testing.assert_array_equal(a, b, err_msg=f"tuning {i}, step {t}")
+            if ended is None and int(s_own.phase) == h.SWEEP:
+                ended = t
+        for name in ("phase", "timer", "stall", "objects", "explored_mask"):
+            np.testing.assert_array_equal(getattr(s_sweep, name), getattr(s_own, name), err_msg=name)
+        # the exploration ended after explore_steps (120, 60), or 7 steps after the cloud last grew (at step 40)
+        assert ended == [119, 47, 59][i], ended
+    with pytest.raises(ValueError, match=r"differs from the first in \['probes'\]"):
+        h.sweep([base, dataclasses.replace(base, probes=4)])
