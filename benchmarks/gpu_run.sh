@@ -66,10 +66,13 @@ for what in "$@"; do
     # 128 scenes did not finish their 2000 steps in HEURISTIC_S=165 on an H200 (b37b641, twice, the
     # compile cold after a distill call): give 128 or 256 scenes at least 280 s.
     # HEURISTIC_OBJECTS="sphere bottle torus": in a bin of held-out objects; HEURISTIC_SET: experiment
-    # overrides, e.g. '{"heuristic": {"stall_steps": 160}}' (eval names the method heuristic_stall_steps_160)
+    # overrides, e.g. '{"heuristic": {"stall_steps": 160}}' (eval names the method heuristic_stall_steps_160);
+    # HEURISTIC_SWEEP='[{"explore_steps": 240}, {"stall_steps": 80}]': those tunings too, each on the same
+    # HEURISTIC_ENVS scenes, in one compiled rollout of HEURISTIC_ENVS x (1 + tunings) scenes
     heuristic) E=$(mktemp -d /tmp/eval_XXXX)
         timeout ${HEURISTIC_S:-420} python3 benchmarks/task_quality.py --run heuristic --config experiment_paper --envs ${HEURISTIC_ENVS:-768} \
         --steps 2000 ${HEURISTIC_OBJECTS:+--objects $HEURISTIC_OBJECTS} ${HEURISTIC_SET:+--set "$HEURISTIC_SET"} \
+        ${HEURISTIC_SWEEP:+--sweep "$HEURISTIC_SWEEP"} \
         --eval-out "$E" --out "$OUT/task_quality.jsonl"
         cp "$E"/eval_heuristic*.json "$E"/episodes_heuristic*.jsonl "$E"/chamfer_heuristic*.png "$OUT/" ;;
     # Ours end to end (benchmarks/learn_pipeline.sh: configs/experiment_paper.json with LEARN_SET; demos,

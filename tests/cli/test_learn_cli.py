@@ -99,6 +99,20 @@ def test_demos_bc_ppo_resume_eval(tmp_path, capsys):
         assert [e["episode"] for e in episodes] == [0, 1] and all(e["target"] in PAPER_OBJECTS for e in episodes)
         assert sorted(e["target"] for e in episodes) == sorted(r["object"] for r in rows for _ in range(r["episodes"]))
         assert all(1 <= e["steps"] <= 6 and math.isfinite(e["link_force_max_n"]) for e in episodes)
+    # The heuristic and a tuning of it on the same 2 scenes, in one rollout (eval --sweep): the experiment's own
+    # part is the plain evaluation above, episode by episode, and the tuning's episodes are of the same scenes.
+    assert main(["eval", "--run", "heuristic", "--set", SMALL, "--sweep", '[{"low_speed": 0.5}]',
+                 "--out", f"{out}/sweep"]) == 0  # fmt: skip
+    assert {r["method"] for r in json.loads(capsys.readouterr().out)} == {"heuristic", "heuristic_low_speed_0.5"}
+    plain = [json.loads(x) for x in open(f"{out}/episodes_heuristic.jsonl")]
+    for method in ("heuristic", "heuristic_low_speed_0.5"):
+        swept = [json.loads(x) for x in open(f"{out}/sweep/episodes_{method}.jsonl")]
+        assert [e["target"] for e in swept] == [e["target"] for e in plain], method
+        assert [e["init_distance_m"] for e in swept] == pytest.approx([e["init_distance_m"] for e in plain], abs=1e-6)
+    outcome = lambda rows: [(e["steps"], e["points"], e["ended"]) for e in rows]  # noqa: E731
+    assert outcome(json.loads(x) for x in open(f"{out}/sweep/episodes_heuristic.jsonl")) == outcome(plain)
+    np.testing.assert_allclose(np.load(f"{out}/sweep/chamfer_heuristic.npy"), np.load(f"{out}/chamfer_heuristic.npy"),
+                               rtol=1e-5, equal_nan=True)  # fmt: skip
     # The trained run in a bin of held-out objects (its own task otherwise): the rows name them.
     assert main(["eval", "--run", run, "--objects", "sphere", "torus", "--out", f"{out}/held_out"]) == 0
     rows = json.loads(capsys.readouterr().out)
