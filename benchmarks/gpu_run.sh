@@ -68,13 +68,16 @@ for what in "$@"; do
     # HEURISTIC_OBJECTS="sphere bottle torus": in a bin of held-out objects; HEURISTIC_SET: experiment
     # overrides, e.g. '{"heuristic": {"stall_steps": 160}}' (eval names the method heuristic_stall_steps_160);
     # HEURISTIC_SWEEP='[{"explore_steps": 240}, {"stall_steps": 80}]': those tunings too, each on the same
-    # HEURISTIC_ENVS scenes, in one compiled rollout of HEURISTIC_ENVS x (1 + tunings) scenes
+    # HEURISTIC_ENVS scenes, in one compiled rollout of HEURISTIC_ENVS x (1 + tunings) scenes (ae67612, H200:
+    # 5 x 128 scenes in 6.4 min with the compile). Back: $OUT/task_quality.jsonl and $OUT/heuristic_eval.tar.
+    # HEURISTIC_SEED: the scenes (default 123). Set TACTFUL_COMMIT from this machine's git (the device's copy of .git names an older commit)
     heuristic) E=$(mktemp -d /tmp/eval_XXXX)
         timeout ${HEURISTIC_S:-420} python3 benchmarks/task_quality.py --run heuristic --config experiment_paper --envs ${HEURISTIC_ENVS:-768} \
         --steps 2000 ${HEURISTIC_OBJECTS:+--objects $HEURISTIC_OBJECTS} ${HEURISTIC_SET:+--set "$HEURISTIC_SET"} \
-        ${HEURISTIC_SWEEP:+--sweep "$HEURISTIC_SWEEP"} \
+        ${HEURISTIC_SWEEP:+--sweep "$HEURISTIC_SWEEP"} --seed ${HEURISTIC_SEED:-123} \
         --eval-out "$E" --out "$OUT/task_quality.jsonl"
-        cp "$E"/eval_heuristic*.json "$E"/episodes_heuristic*.jsonl "$E"/chamfer_heuristic*.png "$OUT/" ;;
+        # one tar (a call returns at most 8 files: ae67612's sweep of five methods lost its task_quality.jsonl)
+        (cd "$E" && tar -cf "$OUT/heuristic_eval.tar" eval_heuristic*.json episodes_heuristic*.jsonl chamfer_heuristic*.png) ;;
     # Ours end to end (benchmarks/learn_pipeline.sh: configs/experiment_paper.json with LEARN_SET; demos,
     # BC, PPO from the BC actor, Table I's rows) in /tmp/learn_run over calls on one warm machine, LEARN_S
     # a call: PPO stops at the call's end, its checkpoint saved (train --max-minutes), and the next call
