@@ -71,6 +71,19 @@ def episode_results(m: dict, target, chamfer_curve: np.ndarray | None = None) ->
 ENDINGS = ("success", "misidentified", "safety", "timeout", "unstable")
 
 
+def target_reach(curve: np.ndarray):
+    """From the per-step target Chamfer [B, T] (NaN: no target point yet, or the episode over):
+    whether each episode stored a point on the target [B] bool, the steps taken when the first came
+    [B] (0 where none did) and its lowest Chamfer [B] (NaN where none did)."""
+    seen = np.isfinite(curve)
+    touched = seen.any(axis=1)
+    if curve.shape[1] == 0:
+        return touched, np.zeros(len(curve), int), np.full(len(curve), np.nan)
+    first = np.where(touched, np.argmax(seen, axis=1) + 1, 0)
+    low = np.where(touched, np.min(np.where(seen, curve, np.inf), axis=1), np.nan)
+    return touched, first, low
+
+
 def episode_rows(results: EpisodeResults, objects: tuple[str, ...]) -> list[dict]:
     """One row per episode (scene): its target object, how it ended (`ended`: the outcomes that
     held at its last step, usually one; none for an episode cut off by the caller's steps), the
@@ -81,15 +94,15 @@ def episode_rows(results: EpisodeResults, objects: tuple[str, ...]) -> list[dict
     held for 10 steps, it came), which tell a time-out that never touched the target from one that
     touched it late or did not cover it."""
     flag = lambda name, i: bool(np.asarray(getattr(results, name))[i] > 0)  # noqa: E731
-    curve = results.chamfer_curve
+    reach = None if results.chamfer_curve is None else target_reach(results.chamfer_curve)
     rows = []
     for i, t in enumerate(np.asarray(results.target).astype(int)):
         chamfer = float(results.chamfer_m[i])
         extra = {}
-        if curve is not None:
-            seen = np.flatnonzero(np.isfinite(curve[i]))
-            extra = {"first_target_point_step": int(seen[0]) + 1 if len(seen) else None,
-                     "chamfer_min_m": float(np.min(curve[i, seen])) if len(seen) else None}  # fmt: skip
+        if reach is not None:
+            touched, first, low = (r[i] for r in reach)
+            extra = {"first_target_point_step": int(first) if touched else None,
+                     "chamfer_min_m": float(low) if touched else None}  # fmt: skip
         rows.append({
             "episode": i, "target": objects[t], "ended": [e for e in ENDINGS if flag(e, i)],
             "safety_rules": [k for k in SAFETY_RULES if flag(f"safety_{k}", i)], "steps": int(results.steps[i]),
@@ -114,12 +127,9 @@ def summarise(results: EpisodeResults, sel: np.ndarray) -> dict:
     ch = ch[ch >= 0]
     rate = lambda x: float(np.mean(x[sel] > 0))  # noqa: E731
     reached = {}
-    curve = results.chamfer_curve
-    if curve is not None and curve.shape[1] > 0:
-        seen = np.isfinite(curve[sel])
-        touched = seen.any(axis=1)
-        first = np.argmax(seen, axis=1)[touched] + 1  # the steps taken when its first point was stored
-        low = np.min(np.where(seen, curve[sel], np.inf), axis=1)[touched]
+    if results.chamfer_curve is not None and results.chamfer_curve.shape[1] > 0:
+        touched, first, low = target_reach(results.chamfer_curve[sel])
+        first, low = first[touched], low[touched]
         reached = {
             "target_touched_rate": float(touched.mean()),
             "timeout_untouched_rate": float(np.mean((results.timeout[sel] > 0) & ~touched)),
