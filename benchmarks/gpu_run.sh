@@ -67,7 +67,7 @@ for what in "$@"; do
     # compile cold after a distill call): give 128 or 256 scenes at least 280 s.
     # HEURISTIC_OBJECTS="sphere bottle torus": in a bin of held-out objects; HEURISTIC_SET: experiment
     # overrides, e.g. '{"heuristic": {"stall_steps": 160}}' (eval names the method heuristic_stall_steps_160);
-    # HEURISTIC_SWEEP='[{"explore_steps": 240}, {"stall_steps": 80}]': those tunings too, each on the same
+    # HEURISTIC_SWEEP='[{"explore_steps": 480}, {"stall_steps": 80}]': those tunings too, each on the same
     # HEURISTIC_ENVS scenes, in one compiled rollout of HEURISTIC_ENVS x (1 + tunings) scenes (ae67612, H200:
     # 5 x 128 scenes in 6.4 min with the compile). Back: $OUT/task_quality.jsonl and $OUT/heuristic_eval.tar.
     # HEURISTIC_SEED: the scenes (default 123). Set TACTFUL_COMMIT from this machine's git (the device's copy of .git names an older commit)

@@ -5,7 +5,7 @@ method (the heuristic, a BC folder or a PPO run), from `tactful eval`.
   python benchmarks/task_quality.py --run heuristic --config experiment_smoke --envs 4 --steps 20      # CPU
   python benchmarks/task_quality.py --run heuristic --config experiment_paper --objects sphere bottle torus ...
   python benchmarks/task_quality.py --run heuristic --config experiment_paper --envs 128 --steps 2000 \
-      --sweep '[{"explore_steps": 240}, {"stall_steps": 80}]' --out r.jsonl   # three tunings, the same scenes
+      --sweep '[{"explore_steps": 480}, {"stall_steps": 80}]' --out r.jsonl   # three tunings, the same scenes
 
 Rows name the bin's objects (`bin`), whether the target is a held-out object (`held_out`) and whether
 the policy acted through the contact guard (`guard`: the evaluated experiment's `guard.enabled`; rows

@@ -496,8 +496,12 @@ class HeuristicTuning:
     """The heuristic's knobs an experiment sets (`ExperimentConfig.heuristic`, e.g. `--set
     '{"heuristic": {"stall_steps": 160}}'`); `make_heuristic` derives the rest from the env."""
 
-    explore_steps: int | None = None
-    """Steps of one exploration (None: 480 scored per object, 240 as a whole cloud)."""
+    explore_steps: int | None = 240
+    """Steps of one exploration. 240 since the GPU sweeps of ae67612 and 4f87e34 (paired scenes, 2000
+    steps, scored per object): 22.2 % success against 480's 15.9 % over 320 scenes, 47 won / 27 lost,
+    exact McNemar p 0.027 (`benchmarks/results/raw_heuristic_h200_*_sweep*`). None: the default before
+    that (480 scored per object, 240 as a whole cloud), what run folders of earlier commits recorded
+    as null, so that they rebuild the teacher they had."""
     stall_steps: int = 0
     """`HeuristicConfig.stall_steps`: end an exploration once the cloud has not grown for this many
     steps (0: off; a probe of the ring is explore_steps / probes steps)."""
@@ -519,7 +523,8 @@ class HeuristicTuning:
         if not isinstance(self.sweep_height_m, (int, float)) or not self.sweep_height_m > 0:
             raise ValueError(f"heuristic.sweep_height_m must be a height > 0 (m), got {self.sweep_height_m!r}")
         if self.explore_steps is not None and self.explore_steps < 1:
-            raise ValueError(f"heuristic.explore_steps must be >= 1 (or null: the default), got {self.explore_steps}")
+            raise ValueError(f"heuristic.explore_steps must be >= 1 (or null: the default before 240), got "
+                             f"{self.explore_steps}")
         if self.stall_steps < 0:
             raise ValueError(f"heuristic.stall_steps must be >= 0 (0: off), got {self.stall_steps}")
 

@@ -47,10 +47,10 @@ def compare(exp, student, params, teacher, tstate, dcfg, seed: int = 7, parts: P
     from tactful_jax.agents.heuristic import HeuristicTuning
     from tactful_jax.provenance import code_revision, device_name
 
-    # a heuristic teacher's knobs change its episodes (the default's are left out of the tag, so
-    # parts kept before the knobs existed still count)
+    # a heuristic teacher's knobs change its episodes, the default's too (explore_steps' default went
+    # from 480 to 240): parts kept without them in their tag are from an older default, evaluated again
     tuning = getattr(exp, "heuristic", None)
-    tuned = {"heuristic": dataclasses.asdict(tuning)} if tuning not in (None, HeuristicTuning()) else {}
+    tuned = {"heuristic": dataclasses.asdict(tuning)} if isinstance(tuning, HeuristicTuning) else {}
     measured = {"measured_commit": code_revision(), "measured_device": device_name()}
     rows = []
     for randomised in (False, True):

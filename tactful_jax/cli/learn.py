@@ -663,6 +663,6 @@ def add_parsers(sub, cache_arg) -> None:
                         "sphere bottle torus; any library object")  # fmt: skip
     e.add_argument("--sweep", default="", metavar="JSON",
                    help="with --run heuristic: also these tunings (a JSON list of heuristic overrides, e.g. "
-                        "'[{\"explore_steps\": 240}, {\"stall_steps\": 80}]'), each on the same --envs scenes, "
+                        "'[{\"explore_steps\": 480}, {\"stall_steps\": 80}]'), each on the same --envs scenes, "
                         "in one compiled rollout (they may differ only in heuristic.SWEEP_KNOBS)")  # fmt: skip
     e.set_defaults(fn=cmd_eval)

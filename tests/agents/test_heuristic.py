@@ -517,7 +517,13 @@ def test_make_heuristic_explores_every_object_when_scored_per_object():
     per = h.make_heuristic(SimpleNamespace(config=dataclasses.replace(cfg, per_object=True), scene=scene,
                                            workspace_lower=lo, workspace_upper=hi))  # fmt: skip
     assert (whole.max_objects, whole.revisit) == (1, False)
-    assert (per.max_objects, per.revisit) == (0, True) and per.explore_steps > whole.explore_steps
+    assert (per.max_objects, per.revisit) == (0, True)
+    assert per.explore_steps == whole.explore_steps == h.HeuristicTuning().explore_steps == 240
+    # null (run folders of earlier commits): the default they had, 480 steps per object, 240 whole
+    legacy = h.HeuristicTuning(explore_steps=None)
+    envs = [SimpleNamespace(config=c, scene=scene, workspace_lower=lo, workspace_upper=hi)
+            for c in (cfg, dataclasses.replace(cfg, per_object=True))]  # fmt: skip
+    assert [h.make_heuristic(e, legacy).explore_steps for e in envs] == [240, 480]
     # an experiment's tuning reaches the heuristic: `--set '{"heuristic": {...}}'`; unknown knobs are refused
     from tactful_jax.agents.experiment import ExperimentConfig
 

@@ -1164,17 +1164,18 @@ def test_distill_cli_reuses_kept_evaluations_and_refuses_another_experiment(tmp_
         (parts / "sensor_randomisation_true_teacher.json").unlink()
         deploy.compare(None, None, None, None, None, dataclasses.replace(dcfg, rounds=3), parts=parts)
         assert evaluated == [(True, "teacher")]
-        # A tuned heuristic teacher is another teacher: both are evaluated again; the default tuning
-        # is the parts' own (kept before the tuning existed)
+        # A heuristic teacher's tuning is in its parts' tag, the default's too: the parts above (kept
+        # without one, as an older default's were) are evaluated again, a tuned teacher is another
+        # teacher, and the default's parts, now kept, count for it
         from types import SimpleNamespace
 
         from tactful_jax.agents.heuristic import HeuristicTuning
 
         evaluated.clear()
-        for tuning in (HeuristicTuning(), HeuristicTuning(stall_steps=160)):
+        for tuning in (HeuristicTuning(), HeuristicTuning(stall_steps=160), HeuristicTuning()):
             deploy.compare(SimpleNamespace(heuristic=tuning), None, None, None, None,
                            dataclasses.replace(dcfg, rounds=3), parts=parts)  # fmt: skip
-        assert len(evaluated) == 4
+        assert len(evaluated) == 8
 
     run = tmp_path / "run"
     checkpoints.save(run / "checkpoint", 1, {"params": [{"b": np.zeros(2)}]}, dcfg)
