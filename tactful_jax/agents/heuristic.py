@@ -523,8 +523,9 @@ class HeuristicTuning:
         if not isinstance(self.sweep_height_m, (int, float)) or not self.sweep_height_m > 0:
             raise ValueError(f"heuristic.sweep_height_m must be a height > 0 (m), got {self.sweep_height_m!r}")
         if self.explore_steps is not None and self.explore_steps < 1:
-            raise ValueError(f"heuristic.explore_steps must be >= 1 (or null: the default before 240), got "
-                             f"{self.explore_steps}")
+            raise ValueError(
+                f"heuristic.explore_steps must be >= 1 (or null: the default before 240), got {self.explore_steps}"
+            )
         if self.stall_steps < 0:
             raise ValueError(f"heuristic.stall_steps must be >= 0 (0: off), got {self.stall_steps}")
 
