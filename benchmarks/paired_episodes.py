@@ -1,0 +1,113 @@
+"""Paired comparison of methods evaluated on the same scenes (`tactful eval --sweep`, or evaluations
+with the same seed and --envs): per method against a baseline, the scenes it won and lost, the exact
+McNemar p (two-sided binomial on the discordant pairs) and both success rates; with several folders
+(other seeds), the same pooled over them too. Episode i of every `episodes_<method>.jsonl` in a folder
+must be the same scene: its target and initial distance are checked, and a folder whose episodes
+differ is refused.
+
+    python benchmarks/paired_episodes.py --dir benchmarks/results/raw_heuristic_h200_ae67612_sweep \\
+        --dir benchmarks/results/raw_heuristic_h200_4f87e34_sweep_seed7 --device "gpu:NVIDIA H200" \\
+        --commit ae67612 4f87e34 --out benchmarks/results/paired_episodes.jsonl
+
+The episodes were measured elsewhere (the device and code that ran them: --device, --commit, one for
+all folders or one each); the rows carry those, and `analysed_commit` names this script's code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+from pathlib import Path
+
+BENCH = "paired_episodes"
+
+
+def mcnemar_exact(won: int, lost: int) -> float:
+    """Two-sided exact McNemar p: the chance, under no difference, of a split of the won + lost
+    discordant scenes at least as uneven as this one (binomial, p = 1/2)."""
+    n = won + lost
+    if n == 0:
+        return 1.0
+    k = min(won, lost)
+    return min(1.0, 2 * sum(math.comb(n, i) for i in range(k + 1)) / 2**n)
+
+
+def load_folder(folder: Path) -> dict[str, list[dict]]:
+    """{method: episodes} of an evaluation folder, checked to be the same scenes in the same order."""
+    files = sorted(folder.glob("episodes_*.jsonl"))
+    if not files:
+        raise ValueError(f"{folder}: no episodes_<method>.jsonl (an evaluation folder: tactful eval --eval-out)")
+    out = {f.name[len("episodes_") : -len(".jsonl")]: [json.loads(line) for line in f.open()] for f in files}
+    first, ref = next(iter(out.items()))
+    for method, eps in out.items():
+        if len(eps) != len(ref):
+            raise ValueError(f"{folder}: {method} has {len(eps)} episodes, {first} {len(ref)}: not the same scenes")
+        for i, (a, b) in enumerate(zip(eps, ref, strict=True)):
+            if a["target"] != b["target"] or not math.isclose(a["init_distance_m"], b["init_distance_m"], abs_tol=1e-6):
+                raise ValueError(f"{folder}: episode {i} of {method} is another scene than {first}'s "
+                                 f"(target {a['target']} vs {b['target']}): not a paired evaluation")  # fmt: skip
+    return out
+
+
+def compare(base: list[dict], other: list[dict]) -> dict:
+    s0 = [("success" in e["ended"]) for e in base]
+    s1 = [("success" in e["ended"]) for e in other]
+    won = sum(b and not a for a, b in zip(s0, s1, strict=True))
+    lost = sum(a and not b for a, b in zip(s0, s1, strict=True))
+    return {"won": won, "lost": lost, "p": mcnemar_exact(won, lost), "success": sum(s1) / len(s1),
+            "baseline_success": sum(s0) / len(s0), "scenes": len(s1)}  # fmt: skip
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--dir", action="append", required=True, help="an evaluation folder (repeat: pooled too)")
+    p.add_argument("--baseline", default="heuristic", help="the method the others are compared with")
+    p.add_argument("--device", nargs="+", required=True, help="the device that ran the episodes (one, or one a folder)")
+    p.add_argument("--commit", nargs="+", required=True, help="the code that ran them (one, or one a folder)")
+    p.add_argument("--out", help="append the rows to this JSON-lines file")
+    args = p.parse_args(argv)
+    for name in ("device", "commit"):
+        if len(getattr(args, name)) not in (1, len(args.dir)):
+            p.error(f"--{name}: give one for all folders or one for each of the {len(args.dir)}")
+    folders = [load_folder(Path(d)) for d in args.dir]
+    for d, f in zip(args.dir, folders, strict=True):
+        if args.baseline not in f:
+            p.error(f"{d}: no episodes of the baseline {args.baseline!r} (methods: {sorted(f)})")
+    import os
+    import sys
+
+    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+    from _common import commit as analysed
+
+    def emit(cmp: dict, method: str, device: str, commit: str, where: str):
+        for metric, unit in (("won", "scenes"), ("lost", "scenes"), ("mcnemar_p", "probability"),
+                             ("success_rate", "fraction"), ("baseline_success_rate", "fraction")):  # fmt: skip
+            value = {"mcnemar_p": cmp["p"], "success_rate": cmp["success"],
+                     "baseline_success_rate": cmp["baseline_success"]}.get(metric, cmp.get(metric))  # fmt: skip
+            row = {"benchmark": BENCH, "metric": metric, "value": value, "unit": unit, "device": device,
+                   "batch": cmp["scenes"], "commit": commit, "analysed_commit": analysed(), "method": method,
+                   "baseline": args.baseline, "episodes": where}  # fmt: skip
+            line = json.dumps(row)
+            print(line, flush=True)
+            if args.out:
+                with open(args.out, "a") as fh:
+                    fh.write(line + "\n")
+
+    each = lambda xs, i: xs[0] if len(xs) == 1 else xs[i]  # noqa: E731
+    for i, (d, f) in enumerate(zip(args.dir, folders, strict=True)):
+        for method in sorted(f):
+            if method != args.baseline:
+                emit(compare(f[args.baseline], f[method]), method, each(args.device, i), each(args.commit, i), d)
+    if len(folders) > 1:
+        shared = set.intersection(*(set(f) for f in folders)) - {args.baseline}
+        for method in sorted(shared):
+            base = [e for f in folders for e in f[args.baseline]]
+            other = [e for f in folders for e in f[method]]
+            emit(compare(base, other), method, ",".join(sorted(set(args.device))), ",".join(args.commit),
+                 " + ".join(args.dir))  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
