@@ -1165,14 +1165,14 @@ def test_distill_cli_reuses_kept_evaluations_and_refuses_another_experiment(tmp_
         deploy.compare(None, None, None, None, None, dataclasses.replace(dcfg, rounds=3), parts=parts)
         assert evaluated == [(True, "teacher")]
         # A heuristic teacher's tuning is in its parts' tag, the default's too: the parts above (kept
-        # without one, as an older default's were) are evaluated again, a tuned teacher is another
-        # teacher, and the default's parts, now kept, count for it
+        # without one, as an older default's were) are evaluated again, then count for it; a tuned
+        # teacher is another teacher
         from types import SimpleNamespace
 
         from tactful_jax.agents.heuristic import HeuristicTuning
 
         evaluated.clear()
-        for tuning in (HeuristicTuning(), HeuristicTuning(stall_steps=160), HeuristicTuning()):
+        for tuning in (HeuristicTuning(), HeuristicTuning(), HeuristicTuning(stall_steps=160)):
             deploy.compare(SimpleNamespace(heuristic=tuning), None, None, None, None,
                            dataclasses.replace(dcfg, rounds=3), parts=parts)  # fmt: skip
         assert len(evaluated) == 8
