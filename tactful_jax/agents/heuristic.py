@@ -499,7 +499,8 @@ class HeuristicTuning:
     explore_steps: int | None = 240
     """Steps of one exploration. 240 since the GPU sweeps of ae67612 and 4f87e34 (paired scenes, 2000
     steps, scored per object): 22.2 % success against 480's 15.9 % over 320 scenes, 47 won / 27 lost,
-    exact McNemar p 0.027 (`benchmarks/results/raw_heuristic_h200_*_sweep*`). None: the default before
+    exact McNemar p 0.027, the confirming sweep's new scenes alone 26 / 16, p 0.16
+    (`benchmarks/results/paired_episodes.jsonl`). None: the default before
     that (480 scored per object, 240 as a whole cloud), what run folders of earlier commits recorded
     as null, so that they rebuild the teacher they had."""
     stall_steps: int = 0
