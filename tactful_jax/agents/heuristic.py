@@ -163,6 +163,8 @@ class HeuristicConfig:
                              f"(it compares the two newest clouds), got {self.history}")  # fmt: skip
         if self.explore_steps < 1:
             raise ValueError(f"HeuristicConfig.explore_steps must be >= 1, got {self.explore_steps}")
+        if self.probes < 1:
+            raise ValueError(f"HeuristicConfig.probes must be >= 1, got {self.probes}")
         if not 0 < self.sweep_height_m < self.wall_height_m:
             raise ValueError(f"HeuristicConfig.sweep_height_m {self.sweep_height_m} must lie between the floor (0) and "
                              f"the walls' top ({self.wall_height_m} m): the sweep searches inside the bin")  # fmt: skip
@@ -197,9 +199,10 @@ class HeuristicState:
     stall_steps: jax.Array  # [] int32 (0: off)
     low_speed: jax.Array  # [] float32
     open_speed: jax.Array  # [] float32
+    probes: jax.Array  # [] int32
 
 
-SWEEP_KNOBS = ("explore_steps", "stall_steps", "low_speed", "open_speed")
+SWEEP_KNOBS = ("explore_steps", "stall_steps", "low_speed", "open_speed", "probes")
 """The config's fields its state carries, and act reads from the state: tunings that differ only in
 these run as one compiled policy (`sweep`)."""
 
@@ -251,6 +254,7 @@ def init_state(config: HeuristicConfig) -> HeuristicState:
         stall_steps=jnp.int32(config.stall_steps),
         low_speed=jnp.float32(config.low_speed),
         open_speed=jnp.float32(config.open_speed),
+        probes=jnp.int32(config.probes),
     )
 
 
@@ -321,12 +325,14 @@ def palm_direction(sin_cos: jax.Array) -> jax.Array:
     return euler_matrix(sin_cos)[:2, 1]  # the second column's x and y rows
 
 
-def probe_phase(config: HeuristicConfig, timer: jax.Array, explore_steps: jax.Array | int | None = None):
+def probe_phase(config: HeuristicConfig, timer: jax.Array, explore_steps: jax.Array | int | None = None,
+                probes: jax.Array | int | None = None):  # fmt: skip
     """(probe index, ring cycle, fraction of the probe done) `timer` steps into an exploration of
-    `explore_steps` (default: the config's; a state's own, traced, in `act`)."""
+    `explore_steps` with `probes` a ring (default: the config's; a state's own, traced, in `act`)."""
     explore_steps = config.explore_steps if explore_steps is None else explore_steps
-    per_probe = jnp.maximum(explore_steps // config.probes, 1)
-    return (timer // per_probe) % config.probes, timer // (per_probe * config.probes), (timer % per_probe) / per_probe
+    probes = config.probes if probes is None else probes
+    per_probe = jnp.maximum(explore_steps // probes, 1)
+    return (timer // per_probe) % probes, timer // (per_probe * probes), (timer % per_probe) / per_probe
 
 
 def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
@@ -365,8 +371,8 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
 
     # Explore target: probe i on a ring around the object, descending within each probe; the ring
     # is cycled (each cycle turned by half a probe and alternately at 0.6 of the radius).
-    probe, cycle, frac = probe_phase(config, timer, state.explore_steps)
-    ang = 2 * jnp.pi * (probe + 0.5 * (cycle % 2)) / config.probes
+    probe, cycle, frac = probe_phase(config, timer, state.explore_steps, state.probes)
+    ang = 2 * jnp.pi * (probe + 0.5 * (cycle % 2)) / state.probes
     radius = config.probe_radius_m * jnp.where((cycle // 2) % 2 == 1, 0.6, 1.0)
     heights = jnp.asarray(config.probe_heights_m)
     high = heights[probe % 2] + config.tip_offset_m
@@ -471,8 +477,8 @@ def memory_features(config: HeuristicConfig, state: HeuristicState) -> jax.Array
     radius); the ring's centre x, y and the sweep's waypoint x, y, z (workspace box to [-1, 1]);
     the fractions of explored slots used and of explorations started (out of max_explored)."""
     t = state.timer
-    probe, cycle, frac = probe_phase(config, t, state.explore_steps)
-    ang = 2 * jnp.pi * probe / config.probes
+    probe, cycle, frac = probe_phase(config, t, state.explore_steps, state.probes)
+    ang = 2 * jnp.pi * probe / state.probes
     lo, hi = jnp.asarray(config.workspace_lower), jnp.asarray(config.workspace_upper)
     box = lambda p, d: 2 * (p - lo[:d]) / (hi[:d] - lo[:d]) - 1  # noqa: E731
     waypoints = jnp.asarray(raster(config))
@@ -515,6 +521,10 @@ class HeuristicTuning:
     with 42.8 N in one step from none (`benchmarks/safety_stops.py`, seed 7, episode 2)."""
     open_speed: float = 1.0
     """`HeuristicConfig.open_speed`: the fraction of the largest opening step while exploring."""
+    probes: int = 6
+    """`HeuristicConfig.probes`: poses on the ring an exploration visits in turn, explore_steps /
+    probes steps each (a descent and a grasp). Halving explore_steps at 6 probes halved each probe
+    and nearly doubled the force stops (`raw_heuristic_h200_*_sweep*`); fewer probes keep a probe's length."""
 
     def __post_init__(self):  # refused when the experiment is loaded, before anything runs
         for name in ("low_speed", "open_speed"):
@@ -529,6 +539,8 @@ class HeuristicTuning:
             )
         if self.stall_steps < 0:
             raise ValueError(f"heuristic.stall_steps must be >= 0 (0: off), got {self.stall_steps}")
+        if not isinstance(self.probes, int) or self.probes < 1:
+            raise ValueError(f"heuristic.probes must be a whole number of ring poses >= 1, got {self.probes!r}")
 
 
 def label(tuning: HeuristicTuning) -> str:
@@ -579,5 +591,6 @@ def make_heuristic(env, tuning: HeuristicTuning | None = None) -> HeuristicConfi
         max_rotation_rad=float(cfg.scene.max_rotation_rad),
         explore_steps=explore_steps,
         stall_steps=tuning.stall_steps,
+        probes=tuning.probes,
         kinematics=make_hand_kinematics(env.scene.mj_model),
     )

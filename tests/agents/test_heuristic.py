@@ -552,6 +552,8 @@ def test_make_heuristic_explores_every_object_when_scored_per_object():
         load_config("experiment_smoke", {"heuristic": {"stall": 1}}, cls=ExperimentConfig)
     for bad, why in (({"stall_steps": -5}, "heuristic.stall_steps must be >= 0"),
                      ({"explore_steps": 0}, "heuristic.explore_steps must be >= 1"),
+                     ({"probes": 0}, "heuristic.probes must be a whole number"),
+                     ({"probes": 2.5}, "heuristic.probes must be a whole number"),
                      ({"sweep_height_m": 0}, "heuristic.sweep_height_m must be a height > 0"),
                      ({"sweep_height_m": None}, "heuristic.sweep_height_m must be a height > 0")):  # fmt: skip
         with pytest.raises(ValueError, match=why):
@@ -615,7 +617,8 @@ def test_a_stalled_exploration_ends_early():
     assert _steps_to_end_exploration(cfg, grows=(25, 50, 75, 100)) == 119  # 100 + 30 is past explore_steps
     assert _steps_to_end_exploration(dataclasses.replace(cfg, stall_steps=0)) == 119
     for bad, why in (({"stall_steps": -1}, "stall_steps must be >= 0"), ({"history": 1}, "history of at least 2"),
-                     ({"explore_steps": 0}, "explore_steps must be >= 1")):  # fmt: skip
+                     ({"explore_steps": 0}, "explore_steps must be >= 1"),
+                     ({"probes": 0}, "probes must be >= 1")):  # fmt: skip
         with pytest.raises(ValueError, match=why):
             dataclasses.replace(cfg, **bad)
 
@@ -716,17 +719,22 @@ def test_guarded_grasp_holds_each_finger_once_it_touches(hand_kinematics):
 
 def test_a_sweep_state_makes_one_config_act_as_each_tuning_and_refuses_other_differences():
     """`heuristic.sweep`: the first config acting on the i-th state equals configs[i] acting on its
-    own, step by step, through an exploration with contact (the probe timing of explore_steps, the
-    stall ending of stall_steps, low_speed, open_speed); a config differing elsewhere is refused."""
+    own, step by step, through an exploration with contact (the probe timing of explore_steps and
+    probes, the stall ending of stall_steps, low_speed, open_speed); a config differing elsewhere is
+    refused."""
     import dataclasses
 
     import jax
 
     base = dataclasses.replace(CFG, low_speed=0.25, open_speed=1.0)
-    tuned = [base, dataclasses.replace(base, explore_steps=100, stall_steps=7, low_speed=0.6, open_speed=0.3),
-             dataclasses.replace(base, explore_steps=60)]  # fmt: skip
+    tuned = [
+        base,
+        dataclasses.replace(base, explore_steps=100, stall_steps=7, low_speed=0.6, open_speed=0.3),
+        dataclasses.replace(base, explore_steps=60, probes=3),
+    ]  # 20 steps a probe as the first, 3 a ring
     cfg, states = h.sweep(tuned)
     assert cfg is base and states.explore_steps.tolist() == [120, 100, 60] and states.stall_steps.tolist() == [0, 7, 0]
+    assert states.probes.tolist() == [6, 6, 3]
     swept = jax.jit(lambda s, o: h.act(cfg, s, o))
     own = [jax.jit(lambda s, o, c=c: h.act(c, s, o)) for c in tuned]
     rng = np.random.default_rng(0)
@@ -750,5 +758,5 @@ def test_a_sweep_state_makes_one_config_act_as_each_tuning_and_refuses_other_dif
             np.testing.assert_array_equal(getattr(s_sweep, name), getattr(s_own, name), err_msg=name)
         # the exploration ended after explore_steps (120, 60), or 7 steps after the cloud last grew (at step 40)
         assert ended == [119, 47, 59][i], ended
-    with pytest.raises(ValueError, match=r"differs from the first in \['probes'\]"):
-        h.sweep([base, dataclasses.replace(base, probes=4)])
+    with pytest.raises(ValueError, match=r"differs from the first in \['probe_radius_m'\]"):
+        h.sweep([base, dataclasses.replace(base, probe_radius_m=0.04)])
