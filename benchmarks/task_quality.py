@@ -98,6 +98,8 @@ def main() -> None:
             emit("task_quality", "target_touched_rate", r["target_touched_rate"], "fraction", args.out,
                  first_point_step_median=r["first_target_point_step_median"], **fields)  # fmt: skip
             emit("task_quality", "chamfer_min_m", r["chamfer_min_m"], "m", args.out, **fields)
+        if r.get("target_moved_m_median") is not None:  # how far the target was pushed, rolled or tipped
+            emit("task_quality", "target_moved_m", r["target_moved_m_median"], "m", args.out, stat="median", **fields)
 
 
 if __name__ == "__main__":

@@ -46,6 +46,9 @@ class EpisodeResults:
     safety_arm_bin: jax.Array | None = None
     safety_force: jax.Array | None = None
     link_force_max_n: jax.Array | None = None  # the largest hand-link force at the episode's last step (N)
+    # how far the target's frame (its footprint centre) moved from its reset pose by the episode's end
+    # (m; `run_episodes`): a pushed, rolled or tipped target leaves its earlier points off it
+    target_moved_m: np.ndarray | None = None
 
 
 def episode_results(m: dict, target, chamfer_curve: np.ndarray | None = None) -> EpisodeResults:
@@ -92,7 +95,8 @@ def episode_rows(results: EpisodeResults, objects: tuple[str, ...]) -> list[dict
     target's first point was stored (`first_target_point_step`: the steps taken by then, None if
     never) and the lowest target Chamfer of the episode (`chamfer_min_m`: how near success, < 0.02 m
     held for 10 steps, it came), which tell a time-out that never touched the target from one that
-    touched it late or did not cover it."""
+    touched it late or did not cover it. From `run_episodes` also how far the target moved from its
+    reset pose by the episode's end (`target_moved_m`)."""
     flag = lambda name, i: bool(np.asarray(getattr(results, name))[i] > 0)  # noqa: E731
     reach = None if results.chamfer_curve is None else target_reach(results.chamfer_curve)
     rows = []
@@ -109,6 +113,7 @@ def episode_rows(results: EpisodeResults, objects: tuple[str, ...]) -> list[dict
             "chamfer_m": chamfer if chamfer >= 0 else None, "points": int(results.points[i]),
             "init_distance_m": float(results.init_distance_m[i]),
             "link_force_max_n": float(results.link_force_max_n[i]), **extra,
+            **({} if results.target_moved_m is None else {"target_moved_m": float(results.target_moved_m[i])}),
         })  # fmt: skip
     return rows
 
@@ -122,7 +127,8 @@ def summarise(results: EpisodeResults, sel: np.ndarray) -> dict:
     also how the target was reached: the share of episodes that stored a point on it
     (`target_touched_rate`), of those that timed out without one (`timeout_untouched_rate`), the
     median step of the target's first point over the episodes that touched it and the mean of their
-    lowest target Chamfer (`chamfer_min_m`; None where none touched it)."""
+    lowest target Chamfer (`chamfer_min_m`; None where none touched it). From `run_episodes` also the
+    median distance the target moved from its reset pose (`target_moved_m_median`)."""
     ch = results.chamfer_m[sel]
     ch = ch[ch >= 0]
     rate = lambda x: float(np.mean(x[sel] > 0))  # noqa: E731
@@ -144,6 +150,8 @@ def summarise(results: EpisodeResults, sel: np.ndarray) -> dict:
         "timeout_rate": rate(results.timeout), "unstable_rate": rate(results.unstable),
         "steps_mean": float(results.steps[sel].mean()),
         **{f"safety_{k}_rate": rate(getattr(results, f"safety_{k}")) for k in SAFETY_RULES}, **reached,
+        **({} if results.target_moved_m is None else
+           {"target_moved_m_median": float(np.median(results.target_moved_m[sel])) if sel.any() else None}),
     }  # fmt: skip
 
 
@@ -338,6 +346,12 @@ def run_episodes(env, policy, policy_state, num_envs: int, steps: int, key: jax.
             break
     results = episode_results(carry[3], carry[0].pipeline_state.target,
                               np.stack(curve, axis=1) if curve else np.zeros((num_envs, 0)))  # fmt: skip
+    scene = getattr(env, "scene", None)
+    if scene is not None:  # the target's frame at the episode's end (a finished scene's state is held) and reset
+        end, begin, target = carry[0].pipeline_state.sim, start[0].pipeline_state.sim, carry[0].pipeline_state.target
+        pick = lambda s: np.take_along_axis(np.asarray(sim.object_positions(scene, s)),  # noqa: E731
+                                            np.asarray(target).astype(int)[:, None, None], axis=1)[:, 0]  # fmt: skip
+        results = results.replace(target_moved_m=np.linalg.norm(pick(end) - pick(begin), axis=-1))
     if not record:
         return results, None
     active = np.stack([r["active"] for r in records], axis=1)  # [B, T]

@@ -590,6 +590,13 @@ def test_an_evaluation_says_how_its_episodes_ended_overall_and_per_target_object
     assert never["target_touched_rate"] == 0
     assert never["chamfer_min_m"] is None and never["first_target_point_step_median"] is None
     assert "target_touched_rate" not in rollout.summarise(rollout.episode_results(metrics, target), target >= 0)
+    # how far each target moved (run_episodes fills it): in each row, and the median of those selected
+    moved = res.replace(target_moved_m=np.array([0.001, 0.0, 0.03, 0.002, 0.05, 0.01]))
+    assert [r["target_moved_m"] for r in rollout.episode_rows(moved, objects)] == pytest.approx(moved.target_moved_m)
+    assert [
+        rollout.summarise(moved, sel)["target_moved_m_median"] for sel in (target >= 0, target == 1)
+    ] == pytest.approx([0.006, 0.02])
+    assert "target_moved_m" not in ep[0] and "target_moved_m_median" not in rollout.summarise(res, target >= 0)
     # no episode gathered points: no Chamfer (None), not -1
     assert ds.episode_summary({**metrics, "chamfer_m": f(-1, -1, -1, -1, -1, -1)}, ("a", "b", "c"))["chamfer_m"] is None
     with pytest.raises(ValueError, match=r"targets \[0, 1, 2\] do not index the bin's 2 objects"):
