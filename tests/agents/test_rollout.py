@@ -36,11 +36,8 @@ def test_chunked_episodes_equal_stepping_one_at_a_time_and_stop_where_the_last_e
     key = jax.random.PRNGKey(4)
     assert chunk_sizes(7, 5) == [5, 2]
     done = {5: [], 1: []}  # on_progress: steps done after each, up to the last episode's end
-    last = {}  # on_step (stepping one at a time): the batch's state after the last step
     got = {size: run_episodes(env, policy, jnp.zeros(()), 2, 7, key, record=True, chunk=size,
-                              on_progress=done[size].append,
-                              on_step=(lambda t, s, *_: last.update(state=s)) if size == 1 else None)
-           for size in (5, 1)}  # fmt: skip
+                              on_progress=done[size].append) for size in (5, 1)}  # fmt: skip
     assert done[5] == done[1] == [1, 2, 3, 4, 5, 6]
     (res, demos), (want, want_demos) = got[5], got[1]
     np.testing.assert_array_equal(np.asarray(res.steps), [6, 6])
@@ -50,16 +47,8 @@ def test_chunked_episodes_equal_stepping_one_at_a_time_and_stop_where_the_last_e
     for name in ("success", "failure", "chamfer_m", "init_distance_m", "target", "timeout"):
         np.testing.assert_allclose(np.asarray(getattr(res, name)), np.asarray(getattr(want, name)), rtol=1e-5,
                                    err_msg=name)  # fmt: skip
-    # how far each target moved by its episode's end: its frame's position in the final state (what
-    # on_step saw last; the episodes end together) against the reset's, the same scenes' reset again
-    begin = jax.vmap(env.reset)(jax.random.split(jax.random.split(key)[0], 2))
-    adr = np.asarray(env.scene.object_qpos_adr)[np.asarray(res.target).astype(int)]
-    frame = lambda st: np.stack([np.asarray(st.pipeline_state.sim.data.qpos)[b, a : a + 3]  # noqa: E731
-                                 for b, a in enumerate(adr)])  # fmt: skip
-    moved = np.linalg.norm(frame(last["state"]) - frame(begin), axis=-1)
-    assert (moved > 0).all()  # the objects settle: nothing here holds them still
-    np.testing.assert_allclose(res.target_moved_m, moved, rtol=1e-4, atol=1e-7)
-    np.testing.assert_allclose(want.target_moved_m, moved, rtol=1e-4, atol=1e-7)
+    # how far each target moved (against the states themselves: tests/sharding, whose rollout has on_step)
+    np.testing.assert_allclose(res.target_moved_m, want.target_moved_m, rtol=1e-4, atol=1e-7)
     assert len(demos.obs) == len(want_demos.obs) == 12
     np.testing.assert_allclose(demos.obs, want_demos.obs, rtol=1e-5, atol=1e-6)
     np.testing.assert_array_equal(demos.action, want_demos.action)

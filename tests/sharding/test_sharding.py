@@ -65,21 +65,29 @@ from tactful_jax.envs.bin_search import OBS_SIZE
 
 env = BinSearchEnv(load_config("smoke"))
 policy = lambda s, obs, key: (jnp.zeros(12).at[2].set(-1.0).at[6:].set(0.5), s)
-out, seen = {}, []
+out, seen, last = {}, [], {}
 k = env.config.history
 def on_step(t, state, pstate, action, done):
+    last["state"] = state  # after the last step: the episodes' end (all 4 run 4 steps)
     newest = np.asarray(state.obs["state"][:, (k - 1) * OBS_SIZE : k * OBS_SIZE])
     seen.append({"t": t, "done": np.asarray(done).tolist(), "action": np.asarray(action).tolist(), "obs": newest})
 for name, mesh in (("one", None), ("four", data_mesh())):
     res, demos = run_episodes(env, policy, jnp.zeros(()), 4, 4, jax.random.PRNGKey(3), record=True, mesh=mesh,
                               on_step=on_step if mesh is None else None)
     out[name] = {"steps": res.steps.tolist(), "init": res.init_distance_m.tolist(),
-                 "obs": float(np.abs(demos.obs).sum()), "target": res.target.tolist()}
+                 "obs": float(np.abs(demos.obs).sum()), "target": res.target.tolist(),
+                 "moved": res.target_moved_m.tolist()}
     if mesh is None:  # on_step saw each step's state after it: the next step's recorded observation
         obs = demos.obs.reshape(4, 4, -1)  # [scene, step, D]: every scene active all 4 steps
         out["hook"] = {"t": [x["t"] for x in seen], "done": [x["done"] for x in seen],
                        "action": seen[0]["action"][0],
                        "obs_err": max(float(np.abs(seen[t]["obs"] - obs[:, t + 1]).max()) for t in range(3))}
+        # how far each target moved: its frame in the last state on_step saw against the same scenes' reset
+        begin = jax.vmap(env.reset)(jax.random.split(jax.random.split(jax.random.PRNGKey(3))[0], 4))
+        adr = np.asarray(env.scene.object_qpos_adr)[res.target.astype(int)]
+        frame = lambda st: np.stack([np.asarray(st.pipeline_state.sim.data.qpos)[b, a : a + 3]
+                                     for b, a in enumerate(adr)])
+        out["moved"] = np.linalg.norm(frame(last["state"]) - frame(begin), axis=-1).tolist()
 print(json.dumps(out))
 """
 
@@ -99,3 +107,8 @@ def test_sharded_evaluation_matches_one_device():
     assert all(not a or b for t in range(3) for a, b in zip(hook["done"][t], hook["done"][t + 1], strict=True))
     assert hook["action"] == [0.0, 0.0, -1.0, 0.0, 0.0, 0.0] + [0.5] * 6
     assert hook["obs_err"] == 0.0
+    # target_moved_m: the target's frame at the episode's end against its reset pose, from the states
+    # themselves (the objects settle: nothing here holds them still), on one device and four
+    assert all(m > 0 for m in out["moved"])
+    np.testing.assert_allclose(out["one"]["moved"], out["moved"], rtol=1e-4, atol=1e-7)
+    np.testing.assert_allclose(out["four"]["moved"], out["moved"], rtol=1e-4, atol=1e-7)
