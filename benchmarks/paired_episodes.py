@@ -20,6 +20,8 @@ import json
 import math
 from pathlib import Path
 
+from _common import commit as analysed
+
 BENCH = "paired_episodes"
 
 
@@ -74,11 +76,6 @@ def main(argv=None) -> int:
     for d, f in zip(args.dir, folders, strict=True):
         if args.baseline not in f:
             p.error(f"{d}: no episodes of the baseline {args.baseline!r} (methods: {sorted(f)})")
-    import os
-    import sys
-
-    sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-    from _common import commit as analysed
 
     def emit(cmp: dict, method: str, device: str, commit: str, where: str):
         for metric, unit in (("won", "scenes"), ("lost", "scenes"), ("mcnemar_p", "probability"),
