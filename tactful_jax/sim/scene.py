@@ -106,6 +106,13 @@ class SceneConfig:
     sensing and scoring use the objects' full surfaces and SDF grids. Measured on the CPU
     (`step_profile.py`, 8 scenes) it did not pay: convex collision took 15 % longer (8.9-9.7 vs
     7.6-8.4 ms); on a GPU it is `gpu_run.sh variants`."""
+    object_mass_scale: float = 1.0
+    """Scales every object's mass and inertia (1: hollow 3D-printed parts, `objects.DENSITY_KG_M3`).
+    The paper's experiments are on static objects; 1000 makes them so in effect (`configs/paper_static.json`):
+    the cube (86 kg) slides only under 400-680 N (the randomised friction) and the cup (52 kg) tips
+    only past ~200 N pushed at its rim, against the hand's 40 N safety limit (tested: 40 N at the
+    top for 1 s moves each under 0.5 mm, where the default's are swept away). At 1 the heuristic's targets moved a median 6.7 cm by the end of its touched
+    time-outs (H200, bdd5384, `raw_heuristic_h200_bdd5384_sweep_seed11/`)."""
     impl: str = "jax"
     """MJX implementation of the physics: "jax" (MJX-JAX) or "warp" (MuJoCo Warp through MJX: needs
     the `warp-lang` package; ~4x MJX-JAX's physics steps/s on a GPU, `benchmarks/scene_speed.py`)."""
@@ -137,6 +144,8 @@ class SceneConfig:
             raise ValueError(f"unknown warp_graph_mode {self.warp_graph_mode!r}: one of {WARP_GRAPH_MODES} or None")
         if self.warp_graph_mode is not None and self.impl != "warp":
             raise ValueError("warp_graph_mode applies to impl='warp' only")
+        if not (np.isfinite(self.object_mass_scale) and self.object_mass_scale > 0):
+            raise ValueError(f"object_mass_scale must be a positive number, got {self.object_mass_scale}")
         if self.max_hull_vertices is not None and self.max_hull_vertices < 4:
             raise ValueError(f"max_hull_vertices must be None or >= 4 (a hull in 3-D), got {self.max_hull_vertices}")
 
@@ -226,17 +235,18 @@ def _placement_cells(config: SceneConfig, footprints: np.ndarray):
     return centres.reshape(-1, 2), size / 2
 
 
-def _keep_full_inertia(body, name: str) -> None:
+def _keep_full_inertia(body, name: str, scale: float = 1.0) -> None:
     """Fix an object body's mass, centre of mass and inertia to those of its full-hull model (MuJoCo
-    derives a mesh's inertia from its hull, so capping the hull would otherwise lighten the object)."""
+    derives a mesh's inertia from its hull, so capping the hull would otherwise lighten the object),
+    mass and inertia times `scale`."""
     m = mujoco.MjSpec.from_file(str(mjcf_path("objects", f"{name}.xml"))).compile()
     i = m.body(name).id
     body.explicitinertial = True
     body.mass, body.ipos, body.iquat, body.inertia = (
-        float(m.body_mass[i]),
+        float(m.body_mass[i]) * scale,
         m.body_ipos[i].copy(),
         m.body_iquat[i].copy(),
-        m.body_inertia[i].copy(),
+        m.body_inertia[i] * scale,
     )
 
 
@@ -258,8 +268,9 @@ def build_spec(config: SceneConfig) -> tuple[mujoco.MjSpec, list[str]]:
         frame = spec.worldbody.add_frame()
         prefix = f"obj{i}_"
         geoms = [g.name for g in child.body(name).geoms]
+        if config.max_hull_vertices is not None or config.object_mass_scale != 1.0:
+            _keep_full_inertia(child.body(name), name, config.object_mass_scale)
         if config.max_hull_vertices is not None:
-            _keep_full_inertia(child.body(name), name)
             for mesh in child.meshes:
                 mesh.maxhullvert = config.max_hull_vertices
         frame.attach_body(child.body(name), prefix, "")

@@ -158,6 +158,9 @@ def test_bad_scene_configs_raise_clear_errors():
         sim.BinSpec(inner_half_m=(0.2, -0.1))
     with pytest.raises(ValueError, match="max_hull_vertices"):
         sim.SceneConfig(max_hull_vertices=3)
+    for bad in (0.0, -1.0, float("nan")):
+        with pytest.raises(ValueError, match="object_mass_scale must be a positive number"):
+            sim.SceneConfig(object_mass_scale=bad)
 
 
 def _quat_mat(q) -> np.ndarray:
@@ -211,3 +214,41 @@ def test_coarse_collision_hulls_lie_inside_the_full_ones_and_settle(scene, start
     bin_spec = scene.config.bin
     assert np.isfinite(d.qpos).all() and np.abs(d.qvel).max() < 0.05
     assert np.all(np.abs(pos[:, :2] - np.asarray(bin_spec.center_m[:2])) < np.asarray(bin_spec.inner_half_m)), pos
+
+
+def test_object_mass_scale_holds_objects_against_the_safety_limit_force(scene, start):
+    """MuJoCo C, from a reset: each object pushed sideways with the 40 N safety limit at its top,
+    for 1 s. At the default mass (86-104 g) it is swept away; at object_mass_scale 1000 it stays
+    put (under 2 mm, no tipping), and only the objects' mass and inertia changed."""
+    from tactful_jax.sim.scene import build_spec
+
+    light = build_spec(sim.SceneConfig())[0].compile()
+    heavy = build_spec(sim.SceneConfig(object_mass_scale=1000.0))[0].compile()
+    ids = scene.object_body_ids
+    np.testing.assert_allclose(heavy.body_mass[ids], 1000 * light.body_mass[ids], rtol=1e-6)
+    np.testing.assert_allclose(heavy.body_inertia[ids], 1000 * light.body_inertia[ids], rtol=1e-6)
+    np.testing.assert_allclose(heavy.body_ipos, light.body_ipos, atol=1e-9)
+    others = np.setdiff1d(np.arange(light.nbody), ids)
+    np.testing.assert_array_equal(heavy.body_mass[others], light.body_mass[others])
+    adr = scene.object_qpos_adr
+    moved = {}
+    for label, m in (("light", light), ("heavy", heavy)):
+        d = mujoco.MjData(m)
+        for field in ("qpos", "ctrl", "mocap_pos", "mocap_quat"):
+            getattr(d, field)[:] = np.asarray(getattr(start.data, field)[0])
+        for _ in range(200):  # settle 1 s
+            mujoco.mj_step(m, d)
+        before = d.qpos[adr[:, None] + np.arange(7)].copy()
+        for _ in range(200):  # 1 s pushed in +x at the top: the force at the centre of mass plus its moment
+            mujoco.mj_forward(m, d)
+            for b in ids:
+                lever = np.array([0.0, 0.0, 0.04])  # from the centre of mass up to near the top
+                d.xfrc_applied[b, :3] = [40.0, 0.0, 0.0]
+                d.xfrc_applied[b, 3:] = np.cross(lever, [40.0, 0.0, 0.0])
+            mujoco.mj_step(m, d)
+        after = d.qpos[adr[:, None] + np.arange(7)]
+        moved[label] = np.linalg.norm(after[:, :3] - before[:, :3], axis=1)
+        tilt = 2 * np.arccos(np.clip(np.abs(np.sum(after[:, 3:] * before[:, 3:], axis=1)), 0, 1))
+        moved[label + "_tilt"] = tilt
+    assert np.all(moved["light"] > 0.05), moved
+    assert np.all(moved["heavy"] < 0.002) and np.all(moved["heavy_tilt"] < 0.01), moved
