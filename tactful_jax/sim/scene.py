@@ -111,8 +111,9 @@ class SceneConfig:
     The paper's experiments are on static objects; 1000 makes them so in effect (`configs/paper_static.json`):
     the cube (86 kg) slides only under 400-680 N (the randomised friction) and the cup (52 kg) tips
     only past ~200 N pushed at its rim, against the hand's 40 N safety limit (tested: 40 N at the
-    top for 1 s moves each under 0.5 mm, where the default's are swept away). At 1 the heuristic's targets moved a median 6.7 cm by the end of its touched
-    time-outs (H200, bdd5384, `raw_heuristic_h200_bdd5384_sweep_seed11/`)."""
+    top for 1 s moves each under 0.5 mm, where the default's are swept away). At 1 the heuristic's
+    targets moved a median 6.7 cm by the end of its touched time-outs (H200, bdd5384,
+    `raw_heuristic_h200_bdd5384_sweep_seed11/`)."""
     impl: str = "jax"
     """MJX implementation of the physics: "jax" (MJX-JAX) or "warp" (MuJoCo Warp through MJX: needs
     the `warp-lang` package; ~4x MJX-JAX's physics steps/s on a GPU, `benchmarks/scene_speed.py`)."""
