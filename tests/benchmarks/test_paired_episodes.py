@@ -61,3 +61,28 @@ def test_episodes_of_other_scenes_are_refused(tmp_path):
         paired_episodes.main(["--dir", str(a), "--device", "gpu:X", "--commit", "c"])
     with pytest.raises(SystemExit):  # two commits for one folder
         paired_episodes.main(["--dir", str(a), "--device", "gpu:X", "--commit", "c", "d"])
+
+
+def test_against_pairs_a_smaller_evaluation_with_the_first_scenes_of_another(tmp_path):
+    s, t = "success", "timeout"
+    # the baseline's evaluation: 5 scenes of two methods; the other: the first 3 scenes, one method named alike
+    ref = _folder(tmp_path / "ref", {"heuristic": [t, s, t, s, s], "heuristic_x": [s, s, s, s, s]})
+    new = _folder(tmp_path / "new", {"heuristic": [s, t, s]})
+    out = tmp_path / "rows.jsonl"
+    args = ["--dir", str(new), "--device", "gpu:A", "--commit", "c2", "--against", str(ref),
+            "--against-device", "gpu:B", "--against-commit", "c1"]  # fmt: skip
+    assert paired_episodes.main([*args, "--out", str(out)]) == 0
+    got = {r["metric"]: r for r in (json.loads(line) for line in out.open())}
+    # on scenes 0-2: won 0 and 2, lost 1; the baseline's scenes 3 and 4 are not counted
+    assert (got["won"]["value"], got["lost"]["value"], got["won"]["batch"]) == (2, 1, 3)
+    np.testing.assert_allclose(got["success_rate"]["value"], 2 / 3)
+    np.testing.assert_allclose(got["baseline_success_rate"]["value"], 1 / 3)
+    r = got["won"]
+    assert (r["device"], r["commit"], r["baseline_device"], r["baseline_commit"]) == ("gpu:A", "c2", "gpu:B", "c1")
+    assert (r["episodes"], r["baseline_episodes"], r["method"]) == (str(new), str(ref), "heuristic")
+    other = _folder(tmp_path / "other", {"heuristic": [s, t]}, targets=["deformed_cup", "cube"])
+    with pytest.raises(ValueError, match="episode 0 of heuristic is another scene"):
+        paired_episodes.main(["--dir", str(other), "--device", "gpu:A", "--commit", "c2", "--against", str(ref),
+                              "--against-device", "gpu:B", "--against-commit", "c1"])  # fmt: skip
+    with pytest.raises(SystemExit):  # the baseline's device and commit are required
+        paired_episodes.main(["--dir", str(new), "--device", "gpu:A", "--commit", "c2", "--against", str(ref)])
