@@ -505,10 +505,11 @@ class HeuristicTuning:
     explore_steps: int | None = 240
     """Steps of one exploration. 240 since the GPU sweeps of ae67612 and 4f87e34 (paired scenes, 2000
     steps, scored per object): 22.2 % success against 480's 15.9 % over 320 scenes, 47 won / 27 lost,
-    exact McNemar p 0.027, the confirming sweep's new scenes alone 26 / 16, p 0.16
-    (`benchmarks/results/paired_episodes.jsonl`). None: the default before
-    that (480 scored per object, 240 as a whole cloud), what run folders of earlier commits recorded
-    as null, so that they rebuild the teacher they had."""
+    exact McNemar p 0.027, the confirming sweep's new scenes alone 26 / 16, p 0.16; on 384 more scenes
+    (bdd5384, seeds 11 and 13) even, 47 / 45 for 480, so over all 704 scenes 92 / 74, p 0.19, with
+    fewer never-touched targets at 240 in all four (`benchmarks/results/paired_episodes.jsonl`). None:
+    the default before that (480 scored per object, 240 as a whole cloud), what run folders of earlier
+    commits recorded as null, so that they rebuild the teacher they had."""
     stall_steps: int = 0
     """`HeuristicConfig.stall_steps`: end an exploration once the cloud has not grown for this many
     steps (0: off; a probe of the ring is explore_steps / probes steps)."""
