@@ -39,12 +39,14 @@ from _common import emit  # noqa: E402
 
 def probe_fn(env):
     """state -> per scene: link forces [L], per-link taxel sum and peak [L], EE [3], each contact's
-    normal force [N], geoms [N, 2] and hand links [N, 2] (MJX's JAX contacts; not MuJoCo Warp)."""
+    normal force [N], geoms [N, 2] and hand links [N, 2] (MJX's JAX contacts; not MuJoCo Warp), and
+    how far the hand is pushed off its commanded pose (`heuristic.weld_deflection`, m)."""
     import jax
     import jax.numpy as jnp
     from mujoco import mjx
 
     from tactful_jax import sim
+    from tactful_jax.agents import heuristic
     from tactful_jax.envs.bin_search import OBS_SIZE, TAXEL_OFFSET
     from tactful_jax.sim import hand as hand_lib
     from tactful_jax.sim import taxels as tx
@@ -54,6 +56,9 @@ def probe_fn(env):
     n_links = len(model.hand_body_ids)
     geom_link = jnp.asarray(model.geom_hand_link)
     k = env.config.history
+    box = lambda x: tuple(float(v) for v in x)  # noqa: E731
+    hcfg = heuristic.HeuristicConfig(workspace_lower=box(env.workspace_lower), workspace_upper=box(env.workspace_upper),
+                                     history=k)  # fmt: skip
 
     def one(state):
         data = state.pipeline_state.sim.data
@@ -70,14 +75,17 @@ def probe_fn(env):
             "contact_force": tx.contact_normal_forces(data),
             "contact_geom": geoms,
             "contact_link": geom_link[geoms],
+            "deflection": heuristic.weld_deflection(hcfg, state.obs["state"]),
         }
 
     return jax.jit(jax.vmap(one))
 
 
-def make_tracer(env, window: int, emit_row):
+def make_tracer(env, window: int, emit_row, samples: list | None = None):
     """on_step(t, state, heuristic_state, action [B, 12], done [B], label [B, 12] | None): keeps the
-    last `window` steps of each running episode and calls `emit_row(row)` when a safety stop ends one."""
+    last `window` steps of each running episode and calls `emit_row(row)` when a safety stop ends one.
+    `samples`, when given, gets (the hand's deflection m, its largest link force N) of every running
+    scene at every step."""
     import jax
     import numpy as np
 
@@ -99,8 +107,11 @@ def make_tracer(env, window: int, emit_row):
             if reported.get(i):
                 continue
             h = history.setdefault(i, collections.deque(maxlen=window))
-            h.append({"step": t + 1, "link_force": p["link_force"][i], "taxel_sum": p["taxel_sum"][i],
-                      "taxel_max": p["taxel_max"][i], "ee_z": float(p["ee"][i, 2]), "phase": int(phase[i]),
+            if samples is not None:
+                samples.append((float(p["deflection"][i]), float(np.max(p["link_force"][i]))))
+            h.append({"step": t + 1, "link_force": p["link_force"][i], "deflection": float(p["deflection"][i]),
+                      "taxel_sum": p["taxel_sum"][i], "taxel_max": p["taxel_max"][i], "ee_z": float(p["ee"][i, 2]),
+                      "phase": int(phase[i]),
                       "timer": int(timer[i]), "hand": act[i, 6:].round(2).tolist(),
                       "translate": act[i, :3].round(2).tolist(),
                       "label": None if lab is None else lab[i, :12].round(2).tolist()})  # fmt: skip
@@ -122,6 +133,7 @@ def make_tracer(env, window: int, emit_row):
                    "taxel_sum": [round(float(s["taxel_sum"][link]), 3) for s in h],
                    "taxel_max": [round(float(s["taxel_max"][link]), 3) for s in h],
                    "ee_z": [round(s["ee_z"], 3) for s in h], "phase": [s["phase"] for s in h],
+                   "deflection_mm": [round(1e3 * s["deflection"], 2) for s in h],
                    "timer": [s["timer"] for s in h], "hand": h[-1]["hand"], "translate": h[-1]["translate"],
                    "hand_before": [s["hand"][0] for s in h]}  # fmt: skip
             if lab is not None:  # what the teacher would have done on the same steps
@@ -187,7 +199,8 @@ def main() -> None:
         emit("safety_stops", "link_force_n", row["force_n"][-1], "N", args.out, batch=envs, seed=args.seed,
              steps=steps, **fields, **row)  # fmt: skip
 
-    on_step = make_tracer(env, args.window, emit_row)
+    samples = []
+    on_step = make_tracer(env, args.window, emit_row, samples)
     if args.student:
 
         def hook(t, carry, rec):  # carry: (env state, teacher state, ..., finished, ...) after step t
@@ -199,6 +212,16 @@ def main() -> None:
     # the run's count, once it has ended (a run cut short has only its stops' rows)
     emit("safety_stops", "stopped_episodes", len(rows), "episodes", args.out, batch=envs, seed=args.seed, steps=steps,
          **fields)  # fmt: skip
+    # How far the hand is pushed off its commanded pose (what `heuristic.deflect_backoff_m` reads),
+    # by the largest link force of the step: free (under 1 N), in contact, pressing (over 20 N).
+    import numpy as np
+
+    d, f = np.asarray(samples).reshape(-1, 2).T
+    for name, sel in (("free", f < 1.0), ("contact", (f >= 1.0) & (f <= 20.0)), ("pressing", f > 20.0)):
+        for stat, q in (("median", 50), ("p99", 99), ("max", 100)):
+            value = float(np.percentile(d[sel], q)) * 1e3 if sel.any() else None
+            emit("safety_stops", "deflection_mm", value, "mm", args.out, batch=envs, seed=args.seed, steps=steps,
+                 link_force=name, stat=stat, scene_steps=int(sel.sum()), **fields)  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -33,8 +33,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from tactful_jax.geometry.transforms import mat_to_quat
+from tactful_jax.geometry.transforms import mat_to_quat, quat_to_mat
 from tactful_jax.sim import hand as hand_lib
+from tactful_jax.sim import ur10e
 from tactful_jax.sim.kinematics import (
     HandKinematics,
     link_actuators,
@@ -146,6 +147,13 @@ class HeuristicConfig:
     lifted), mostly while explored, and their earlier points no longer lay on them: the target's
     Chamfer rose from 0.022-0.033 m to 0.06-0.11 m in 4 of 12 CPU eval scenes (an ad-hoc trace of
     3 of them, no benchmark line). `make_heuristic` sets it."""
+    deflect_backoff_m: float = 0.0
+    """The hand pushed off its commanded pose by more than this (m) also means pressing too hard
+    (0: off): `weld_deflection`, where the observed end-effector centre (p_t) is against where the
+    arm's joints (j_t) put it, the wrist force sensor's reading in effect. Taxels cover the pads, not
+    the backs and sides of the links: a ring finger's proximal link swept into a static cylinder
+    rose from 13 to 40 N in 15 steps with its taxels reading nothing (`benchmarks/safety_stops.py`,
+    static objects, seed 13, CPU). `HeuristicTuning.deflect_backoff_m`."""
     open_hand_max: float = 0.1
     """The hand counts as open while every observed actuated angle is below this fraction of its range."""
     kinematics: HandKinematics | None = None
@@ -165,6 +173,8 @@ class HeuristicConfig:
             raise ValueError(f"HeuristicConfig.explore_steps must be >= 1, got {self.explore_steps}")
         if self.probes < 1:
             raise ValueError(f"HeuristicConfig.probes must be >= 1, got {self.probes}")
+        if not self.deflect_backoff_m >= 0:
+            raise ValueError(f"HeuristicConfig.deflect_backoff_m must be >= 0 (0: off), got {self.deflect_backoff_m}")
         if not 0 < self.sweep_height_m < self.wall_height_m:
             raise ValueError(f"HeuristicConfig.sweep_height_m {self.sweep_height_m} must lie between the floor (0) and "
                              f"the walls' top ({self.wall_height_m} m): the sweep searches inside the bin")  # fmt: skip
@@ -200,9 +210,10 @@ class HeuristicState:
     low_speed: jax.Array  # [] float32
     open_speed: jax.Array  # [] float32
     probes: jax.Array  # [] int32
+    deflect_backoff_m: jax.Array  # [] float32 (0: off)
 
 
-SWEEP_KNOBS = ("explore_steps", "stall_steps", "low_speed", "open_speed", "probes")
+SWEEP_KNOBS = ("explore_steps", "stall_steps", "low_speed", "open_speed", "probes", "deflect_backoff_m")
 """The config's fields its state carries, and act reads from the state: tunings that differ only in
 these run as one compiled policy (`sweep`)."""
 
@@ -255,6 +266,7 @@ def init_state(config: HeuristicConfig) -> HeuristicState:
         low_speed=jnp.float32(config.low_speed),
         open_speed=jnp.float32(config.open_speed),
         probes=jnp.int32(config.probes),
+        deflect_backoff_m=jnp.float32(config.deflect_backoff_m),
     )
 
 
@@ -283,6 +295,18 @@ def _newest(config: HeuristicConfig, policy_obs: jax.Array):
     taxels = o[config.taxel_offset : config.taxel_offset + config.num_taxels]
     hand = o[config.taxel_offset - len(config.hand_ranges) : config.taxel_offset]  # h_t, just before f_t
     return ee, taxels, palm_direction(o[3:9]), _contact_point(config, o, ee, taxels, hand), hand
+
+
+def weld_deflection(config: HeuristicConfig, policy_obs: jax.Array) -> jax.Array:
+    """[] metres the hand is pushed off its commanded pose, from the newest observation: the
+    observed end-effector centre (p_t) against the arm's flange pose (forward kinematics of j_t)
+    carrying the end-effector offset. The simulated hand follows the flange through a soft weld, so
+    a force on it shows as this offset, as a wrist force sensor would read it on the robot."""
+    o = policy_obs[(config.history - 1) * config.obs_size : config.history * config.obs_size]
+    lo, hi = jnp.asarray(config.workspace_lower), jnp.asarray(config.workspace_upper)
+    ee = lo + (o[:3] + 1.0) * 0.5 * (hi - lo)
+    pos, quat = ur10e.flange_pose(o[9:15] * (2 * jnp.pi))
+    return jnp.linalg.norm(ee - (pos + quat_to_mat(quat) @ jnp.asarray(EE_OFFSET_M, jnp.float32)))
 
 
 def cloud_grew(config: HeuristicConfig, policy_obs: jax.Array) -> jax.Array:
@@ -413,6 +437,8 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     if config.link_backoff > 0:
         per_link = jax.ops.segment_sum(taxels, link, num_segments=len(config.kinematics.parent))
         pressing = pressing | (jnp.max(per_link) > config.link_backoff)
+    pushed = weld_deflection(config, policy_obs) > state.deflect_backoff_m
+    pressing = pressing | ((state.deflect_backoff_m > 0) & pushed)
     # Only below the walls' top: above them nothing is pressed on but an object the hand carries
     # (a cup hooked on a finger read 3.6 N all the way up, and the retreat drove the hand out of
     # the workspace: CPU diagnosis, no benchmark line); the hand goes on to its target instead.
@@ -527,6 +553,10 @@ class HeuristicTuning:
     probes steps each (a descent and a grasp). Halving explore_steps at 6 probes halved each probe
     and nearly doubled the force stops (`raw_heuristic_h200_*_sweep*`); fewer probes keep a probe's length."""
 
+    deflect_backoff_m: float = 0.0
+    """`HeuristicConfig.deflect_backoff_m`: back off once the hand is pushed this far (m) off its
+    commanded pose (0: off)."""
+
     def __post_init__(self):  # refused when the experiment is loaded, before anything runs
         for name in ("low_speed", "open_speed"):
             v = getattr(self, name)
@@ -542,6 +572,9 @@ class HeuristicTuning:
             raise ValueError(f"heuristic.stall_steps must be >= 0 (0: off), got {self.stall_steps}")
         if not isinstance(self.probes, int) or self.probes < 1:
             raise ValueError(f"heuristic.probes must be a whole number of ring poses >= 1, got {self.probes!r}")
+        if not isinstance(self.deflect_backoff_m, (int, float)) or not self.deflect_backoff_m >= 0:
+            raise ValueError(f"heuristic.deflect_backoff_m must be a distance >= 0 (m; 0: off), got "
+                             f"{self.deflect_backoff_m!r}")  # fmt: skip
 
 
 def label(tuning: HeuristicTuning) -> str:
@@ -593,5 +626,6 @@ def make_heuristic(env, tuning: HeuristicTuning | None = None) -> HeuristicConfi
         explore_steps=explore_steps,
         stall_steps=tuning.stall_steps,
         probes=tuning.probes,
+        deflect_backoff_m=float(tuning.deflect_backoff_m),
         kinematics=make_hand_kinematics(env.scene.mj_model),
     )
