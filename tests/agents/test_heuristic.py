@@ -760,3 +760,51 @@ def test_a_sweep_state_makes_one_config_act_as_each_tuning_and_refuses_other_dif
         assert ended == [119, 47, 59][i], ended
     with pytest.raises(ValueError, match=r"differs from the first in \['probe_radius_m'\]"):
         h.sweep([base, dataclasses.replace(base, probe_radius_m=0.04)])
+
+
+def test_backs_off_when_the_hand_is_pushed_off_its_commanded_pose():
+    """MuJoCo C places the hand where the arm's joints put the flange (as the env's reset does):
+    the heuristic reads no deflection there from p_t and j_t, and the hand's free joint shifted by
+    (3, 0, 4) mm reads 5 mm; past deflect_backoff_m it retreats straight up, below it (or off) not."""
+    import dataclasses
+
+    import mujoco
+
+    from tactful_jax import sim
+    from tactful_jax.sim import ur10e
+
+    scene = sim.make_scene(sim.SceneConfig())
+    m = scene.mj_model
+    d = mujoco.MjData(m)
+    q = ur10e.HOME_Q_RAD + np.array([0.1, 0.2, -0.3, 0.1, 0.05, 0.4])  # some pose, not the seed
+    pos, quat = (np.asarray(x, np.float64) for x in ur10e.flange_pose(jnp.asarray(q, jnp.float32)))
+
+    def observed(shift):
+        a = scene.hand_qpos_adr
+        d.qpos[a : a + 3], d.qpos[a + 3 : a + 7] = pos + shift, quat
+        mujoco.mj_forward(m, d)
+        ee = d.site_xpos[scene.ee_site_id].copy()
+        obs = np.array(_obs(ee))
+        obs[OBS_SIZE + 9 : OBS_SIZE + 15] = q / (2 * np.pi)
+        return ee, jnp.asarray(obs)
+
+    ee, obs0 = observed(np.zeros(3))
+    _, obs5 = observed(np.array([0.003, 0.0, 0.004]))
+    np.testing.assert_allclose(float(h.weld_deflection(CFG, obs0)), 0.0, atol=2e-5)
+    np.testing.assert_allclose(float(h.weld_deflection(CFG, obs5)), 0.005, atol=2e-5)
+    # a bin around that pose, its walls above it: the hand sweeps low there
+    cfg = dataclasses.replace(CFG, bin_lower_m=tuple(ee[:2] - 0.3), bin_upper_m=tuple(ee[:2] + 0.3),
+                              wall_height_m=float(ee[2]) + 0.1, sweep_height_m=float(ee[2]) - 0.05)  # fmt: skip
+
+    def move(obs, backoff):
+        c = dataclasses.replace(cfg, deflect_backoff_m=backoff)
+        return np.asarray(h.act(c, h.init_state(c), obs)[0][:3])
+
+    np.testing.assert_allclose(move(obs5, 0.004), [0.0, 0.0, 1.0])  # pushed 5 mm off, past 4: straight up
+    assert not np.allclose(move(obs5, 0.006), [0.0, 0.0, 1.0])  # within 6 mm: on to the waypoint
+    assert not np.allclose(move(obs5, 0.0), [0.0, 0.0, 1.0])  # off
+    assert not np.allclose(move(obs0, 0.004), [0.0, 0.0, 1.0])
+    with pytest.raises(ValueError, match="deflect_backoff_m"):
+        h.HeuristicTuning(deflect_backoff_m=-0.001)
+    with pytest.raises(ValueError, match="deflect_backoff_m"):
+        dataclasses.replace(cfg, deflect_backoff_m=-0.001)
