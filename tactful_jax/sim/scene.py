@@ -110,8 +110,8 @@ class SceneConfig:
     """Scales every object's mass and inertia (1: hollow 3D-printed parts, `objects.DENSITY_KG_M3`).
     The paper's experiments are on static objects; 1000 makes them so in effect (`configs/paper_static.json`):
     the cube (86 kg) slides only under 400-680 N (the randomised friction) and the cup (52 kg) tips
-    only past ~200 N pushed at its rim, against the hand's 40 N safety limit (tested: 40 N at the
-    top for 1 s moves each under 0.5 mm, where the default's are swept away). At 1 the heuristic's
+    only past ~200 N pushed at its rim, against the hand's 40 N safety limit (tested: 40 N 4 cm above
+    the centre of mass for 1 s moves each under 0.5 mm, where the default's are swept away). At 1 the heuristic's
     targets moved a median 6.7 cm by the end of its touched time-outs (H200, bdd5384,
     `raw_heuristic_h200_bdd5384_sweep_seed11/`)."""
     impl: str = "jax"
@@ -145,7 +145,8 @@ class SceneConfig:
             raise ValueError(f"unknown warp_graph_mode {self.warp_graph_mode!r}: one of {WARP_GRAPH_MODES} or None")
         if self.warp_graph_mode is not None and self.impl != "warp":
             raise ValueError("warp_graph_mode applies to impl='warp' only")
-        if not (np.isfinite(self.object_mass_scale) and self.object_mass_scale > 0):
+        scale = self.object_mass_scale
+        if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not (np.isfinite(scale) and scale > 0):
             raise ValueError(f"object_mass_scale must be a positive number, got {self.object_mass_scale}")
         if self.max_hull_vertices is not None and self.max_hull_vertices < 4:
             raise ValueError(f"max_hull_vertices must be None or >= 4 (a hull in 3-D), got {self.max_hull_vertices}")

@@ -158,7 +158,7 @@ def test_bad_scene_configs_raise_clear_errors():
         sim.BinSpec(inner_half_m=(0.2, -0.1))
     with pytest.raises(ValueError, match="max_hull_vertices"):
         sim.SceneConfig(max_hull_vertices=3)
-    for bad in (0.0, -1.0, float("nan")):
+    for bad in (0.0, -1.0, float("nan"), "1000"):
         with pytest.raises(ValueError, match="object_mass_scale must be a positive number"):
             sim.SceneConfig(object_mass_scale=bad)
 
