@@ -288,10 +288,15 @@ def sweep(configs) -> tuple[HeuristicConfig, HeuristicState]:
     return base, jax.tree.map(lambda *x: jnp.stack(x), *[init_state(c) for c in configs])
 
 
-def _newest(config: HeuristicConfig, policy_obs: jax.Array):
+def _newest_ee(config: HeuristicConfig, policy_obs: jax.Array):
+    """(the newest observation [obs_size], its end-effector centre [3] m: p_t's box mapping undone)."""
     o = policy_obs[(config.history - 1) * config.obs_size : config.history * config.obs_size]
     lo, hi = jnp.asarray(config.workspace_lower), jnp.asarray(config.workspace_upper)
-    ee = lo + (o[:3] + 1.0) * 0.5 * (hi - lo)
+    return o, lo + (o[:3] + 1.0) * 0.5 * (hi - lo)
+
+
+def _newest(config: HeuristicConfig, policy_obs: jax.Array):
+    o, ee = _newest_ee(config, policy_obs)
     taxels = o[config.taxel_offset : config.taxel_offset + config.num_taxels]
     hand = o[config.taxel_offset - len(config.hand_ranges) : config.taxel_offset]  # h_t, just before f_t
     return ee, taxels, palm_direction(o[3:9]), _contact_point(config, o, ee, taxels, hand), hand
@@ -302,9 +307,7 @@ def weld_deflection(config: HeuristicConfig, policy_obs: jax.Array) -> jax.Array
     observed end-effector centre (p_t) against the arm's flange pose (forward kinematics of j_t)
     carrying the end-effector offset. The simulated hand follows the flange through a soft weld, so
     a force on it shows as this offset, as a wrist force sensor would read it on the robot."""
-    o = policy_obs[(config.history - 1) * config.obs_size : config.history * config.obs_size]
-    lo, hi = jnp.asarray(config.workspace_lower), jnp.asarray(config.workspace_upper)
-    ee = lo + (o[:3] + 1.0) * 0.5 * (hi - lo)
+    o, ee = _newest_ee(config, policy_obs)
     pos, quat = ur10e.flange_pose(o[9:15] * (2 * jnp.pi))
     return jnp.linalg.norm(ee - (pos + quat_to_mat(quat) @ jnp.asarray(EE_OFFSET_M, jnp.float32)))
 

@@ -109,9 +109,10 @@ class SceneConfig:
     object_mass_scale: float = 1.0
     """Scales every object's mass and inertia (1: hollow 3D-printed parts, `objects.DENSITY_KG_M3`).
     The paper's experiments are on static objects; 1000 makes them so in effect (`configs/paper_static.json`):
-    the cube (86 kg) slides only under 400-680 N (the randomised friction) and the cup (52 kg) tips
-    only past ~200 N pushed at its rim, against the hand's 40 N safety limit (tested: 40 N 4 cm above
-    the centre of mass for 1 s moves each under 0.5 mm, where the default's are swept away). At 1 the heuristic's
+    by weight and friction (estimated, not measured) the cube (86 kg) slides only under 400-680 N and
+    the cup (52 kg) tips only past ~200 N pushed at its rim, against the hand's 40 N safety limit
+    (tested in MuJoCo C: 40 N 4 cm above the centre of mass for 1 s moves each under 1 mm, 0.2-0.4 mm
+    on this CPU, where the default's are swept away). At 1 the heuristic's
     targets moved a median 6.7 cm by the end of its touched time-outs (H200, bdd5384,
     `raw_heuristic_h200_bdd5384_sweep_seed11/`)."""
     impl: str = "jax"

@@ -217,9 +217,9 @@ def test_coarse_collision_hulls_lie_inside_the_full_ones_and_settle(scene, start
 
 
 def test_object_mass_scale_holds_objects_against_the_safety_limit_force(scene, start):
-    """MuJoCo C, from a reset: each object pushed sideways with the 40 N safety limit at its top,
-    for 1 s. At the default mass (86-104 g) it is swept away; at object_mass_scale 1000 it stays
-    put (under 2 mm, no tipping), and only the objects' mass and inertia changed."""
+    """MuJoCo C, from a reset: each object pushed sideways with the 40 N safety limit, 4 cm above its
+    centre of mass, for 1 s. At the default mass (52-104 g) it is swept away; at object_mass_scale
+    1000 it stays put (under 1 mm, no tipping), and only the objects' mass and inertia changed."""
     from tactful_jax.sim.scene import build_spec
 
     light = build_spec(sim.SceneConfig())[0].compile()
@@ -239,16 +239,13 @@ def test_object_mass_scale_holds_objects_against_the_safety_limit_force(scene, s
         for _ in range(200):  # settle 1 s
             mujoco.mj_step(m, d)
         before = d.qpos[adr[:, None] + np.arange(7)].copy()
-        for _ in range(200):  # 1 s pushed in +x at the top: the force at the centre of mass plus its moment
-            mujoco.mj_forward(m, d)
-            for b in ids:
-                lever = np.array([0.0, 0.0, 0.04])  # from the centre of mass up to near the top
-                d.xfrc_applied[b, :3] = [40.0, 0.0, 0.0]
-                d.xfrc_applied[b, 3:] = np.cross(lever, [40.0, 0.0, 0.0])
+        push = np.array([40.0, 0.0, 0.0])  # in +x, 4 cm above the centre of mass: the force there plus its moment
+        d.xfrc_applied[ids] = np.concatenate([push, np.cross([0.0, 0.0, 0.04], push)])
+        for _ in range(200):  # 1 s
             mujoco.mj_step(m, d)
         after = d.qpos[adr[:, None] + np.arange(7)]
         moved[label] = np.linalg.norm(after[:, :3] - before[:, :3], axis=1)
         tilt = 2 * np.arccos(np.clip(np.abs(np.sum(after[:, 3:] * before[:, 3:], axis=1)), 0, 1))
         moved[label + "_tilt"] = tilt
     assert np.all(moved["light"] > 0.05), moved
-    assert np.all(moved["heavy"] < 0.002) and np.all(moved["heavy_tilt"] < 0.01), moved
+    assert np.all(moved["heavy"] < 0.001) and np.all(moved["heavy_tilt"] < 0.01), moved
