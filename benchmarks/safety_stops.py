@@ -81,11 +81,15 @@ def probe_fn(env):
     return jax.jit(jax.vmap(one))
 
 
-def make_tracer(env, window: int, emit_row, samples: list | None = None):
+ENDINGS = ("success", "failure_misidentified", "failure_safety", "timeout", "unstable")
+
+
+def make_tracer(env, window: int, emit_row, samples: list | None = None, endings: dict | None = None):
     """on_step(t, state, heuristic_state, action [B, 12], done [B], label [B, 12] | None): keeps the
     last `window` steps of each running episode and calls `emit_row(row)` when a safety stop ends one.
     `samples`, when given, gets (the hand's deflection m, its largest link force N) of every running
-    scene at every step."""
+    scene at every step; `endings`, when given, gets {episode: (its last step, how it ended: one of
+    ENDINGS, the env's outcome metrics)} of every episode that ends."""
     import jax
     import numpy as np
 
@@ -102,7 +106,7 @@ def make_tracer(env, window: int, emit_row, samples: list | None = None):
         phase, timer = jax.device_get((hstate.phase, hstate.timer))
         act, done = np.asarray(action), np.asarray(done)
         lab = None if label is None else np.asarray(label)
-        m = jax.device_get({k: state.metrics[k] for k in ("failure_safety", *(f"safety_{r}" for r in SAFETY_RULES))})
+        m = jax.device_get({k: state.metrics[k] for k in (*ENDINGS, *(f"safety_{r}" for r in SAFETY_RULES))})
         for i in range(len(done)):
             if reported.get(i):
                 continue
@@ -118,6 +122,8 @@ def make_tracer(env, window: int, emit_row, samples: list | None = None):
             if not done[i]:
                 continue
             reported[i] = True
+            if endings is not None:
+                endings[i] = (t + 1, next((k for k in ENDINGS if m[k][i] > 0), "none"))
             if m["failure_safety"][i] <= 0:
                 continue
             link = int(np.argmax(p["link_force"][i]))
@@ -199,8 +205,8 @@ def main() -> None:
         emit("safety_stops", "link_force_n", row["force_n"][-1], "N", args.out, batch=envs, seed=args.seed,
              steps=steps, **fields, **row)  # fmt: skip
 
-    samples = []
-    on_step = make_tracer(env, args.window, emit_row, samples)
+    samples, endings = [], {}
+    on_step = make_tracer(env, args.window, emit_row, samples, endings)
     if args.student:
 
         def hook(t, carry, rec):  # carry: (env state, teacher state, ..., finished, ...) after step t
@@ -212,6 +218,12 @@ def main() -> None:
     # the run's count, once it has ended (a run cut short has only its stops' rows)
     emit("safety_stops", "stopped_episodes", len(rows), "episodes", args.out, batch=envs, seed=args.seed, steps=steps,
          **fields)  # fmt: skip
+    # how the episodes that ended did (the rest ran all `steps`)
+    for name in (*ENDINGS, "none"):
+        ended = sorted(t for t, how in endings.values() if how == name)
+        if ended:
+            emit("safety_stops", "ended_episodes", len(ended), "episodes", args.out, batch=envs, seed=args.seed,
+                 steps=steps, outcome=name, end_steps=ended, **fields)  # fmt: skip
     # How far the hand is pushed off its commanded pose (what `heuristic.deflect_backoff_m` reads),
     # by the largest link force of the step: free (under 1 N), in contact, pressing (over 20 N).
     import numpy as np
