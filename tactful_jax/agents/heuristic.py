@@ -558,7 +558,10 @@ class HeuristicTuning:
 
     deflect_backoff_m: float = 0.0
     """`HeuristicConfig.deflect_backoff_m`: back off once the hand is pushed this far (m) off its
-    commanded pose (0: off)."""
+    commanded pose (0: off). Off by default: on 144 static-object scenes (seed 17, H200, 289a414,
+    `raw_heuristic_h200_289a414_static_sweep_seed17/`) 0.8, 1.2 and 2 mm cut the force stops from
+    45 % to 32-41 % but the saved scenes timed out, and success fell from 29.9 % to 26-28 % (none
+    significant: won/lost 16/21, 13/16, 13/16)."""
 
     def __post_init__(self):  # refused when the experiment is loaded, before anything runs
         for name in ("low_speed", "open_speed"):
