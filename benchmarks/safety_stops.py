@@ -82,6 +82,13 @@ def probe_fn(env):
 
 
 ENDINGS = ("success", "failure_misidentified", "failure_safety", "timeout", "unstable")
+"""The env's outcome metrics (`BinSearchEnv.step`), in the order `how_ended` reads them."""
+
+
+def how_ended(metrics: dict, i: int) -> str:
+    """How episode i ended, from its last step's metrics ({name: [B]}): the first of ENDINGS that
+    is set (a step that succeeded and stopped at once counts as a success), else "none"."""
+    return next((k for k in ENDINGS if metrics[k][i] > 0), "none")
 
 
 def make_tracer(env, window: int, emit_row, samples: list | None = None, endings: dict | None = None):
@@ -123,7 +130,7 @@ def make_tracer(env, window: int, emit_row, samples: list | None = None, endings
                 continue
             reported[i] = True
             if endings is not None:
-                endings[i] = (t + 1, next((k for k in ENDINGS if m[k][i] > 0), "none"))
+                endings[i] = (t + 1, how_ended(m, i))
             if m["failure_safety"][i] <= 0:
                 continue
             link = int(np.argmax(p["link_force"][i]))
