@@ -78,6 +78,12 @@ for what in "$@"; do
         --eval-out "$E" --out "$OUT/task_quality.jsonl"
         # one tar (a call returns at most 8 files: ae67612's sweep of five methods lost its task_quality.jsonl)
         (cd "$E" && tar -cf "$OUT/heuristic_eval.tar" eval_heuristic*.json episodes_heuristic*.jsonl chamfer_heuristic*.png) ;;
+    # the heuristic's safety stops traced (benchmarks/safety_stops.py: the evaluation's scenes one step at a
+    # time, the steps before each stop and where on the link its force came): SAFETY_SET overrides
+    # (e.g. '{"task": "paper_static"}'); rows written as they happen, so a run cut short keeps its stops
+    safety) timeout ${SAFETY_S:-480} python3 benchmarks/safety_stops.py --config experiment_paper --envs ${SAFETY_ENVS:-144} \
+        --steps ${SAFETY_STEPS:-2000} --seed ${SAFETY_SEED:-17} ${SAFETY_SET:+--set "$SAFETY_SET"} --window 40 \
+        --out "$OUT/safety_stops.jsonl" ;;
     # Ours end to end (benchmarks/learn_pipeline.sh: configs/experiment_paper.json with LEARN_SET; demos,
     # BC, PPO from the BC actor, Table I's rows) in /tmp/learn_run over calls on one warm machine, LEARN_S
     # a call: PPO stops at the call's end, its checkpoint saved (train --max-minutes), and the next call

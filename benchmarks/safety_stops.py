@@ -8,7 +8,15 @@ may amplify) and, for every episode a safety stop
 ends, writes one row: the rules it broke, the step, and for the `--window` steps before it the largest
 hand link's simulator force, what its taxels read (sum and peak, fractions of full scale: what the
 heuristic's link backoff sees), the heuristic's phase, timer and hand action, the end-effector height,
-and the contacts loading that link at the stop (the other geom's name and the normal force).
+and the contacts loading that link at the stop (the other geom's name and the normal force). Each
+of those contacts also says where it is on the link (`taxel_cover`): how far its point is from the
+nearest of the link's taxels that faces it (a taxel's normal within 60 degrees of the link's outward
+contact normal) and from the nearest taxel at all, how deep it is, and the cosine between that
+outward normal and the commanded translation (`travel_cos`: near 1, the arm drove the link into
+it; None while the hand is not translated). A force the taxels can feel
+has a facing taxel within a few mm (their pitch is 3-5 mm); a contact on a side without taxels (a
+finger's back or flank) has none. At the end, `stop_causes` rows count the stops by the heuristic's
+motion at the stop (`motion`), the side of the link that took the force and what it met.
 
   python benchmarks/safety_stops.py --config experiment_paper --envs 12 --steps 2000 --seed 7 --out s.jsonl
 
@@ -36,11 +44,64 @@ sys.path.insert(0, os.path.dirname(__file__))
 
 from _common import emit  # noqa: E402
 
+FACING_COS = 0.5
+"""A taxel faces a contact when its outward normal is within 60 degrees of the link's outward contact
+normal (`taxel_cover`)."""
+TAXELLED_MM = 6.0
+"""A stop's contact is on the taxelled side of its link when a facing taxel lies within this of its
+point (`stop_causes`): about 1.5 taxel pitches, since MuJoCo puts the point midway into the overlap."""
+WHERE_KEYS = ("contact_pos", "contact_normal", "contact_dist", "taxel_pos", "taxel_normal")
+"""The probe's per-contact and per-taxel geometry, fetched only on a step that ends an episode."""
+
+
+def taxel_cover(contact_pos, outward, taxel_pos, taxel_normal, cos_min: float = FACING_COS):
+    """For contacts at `contact_pos` [C, 3] with the link's outward normals `outward` [C, 3] (unit)
+    and the link's taxels at `taxel_pos` [T, 3] with outward normals `taxel_normal` [T, 3]:
+    ([C] distance (m) to the nearest taxel that faces each contact, inf where none does; [C] distance
+    to the nearest taxel)."""
+    import numpy as np
+
+    d = np.linalg.norm(np.asarray(taxel_pos)[None] - np.asarray(contact_pos)[:, None], axis=-1)  # [C, T]
+    facing = np.asarray(outward) @ np.asarray(taxel_normal).T > cos_min
+    return np.where(facing, d, np.inf).min(axis=1, initial=np.inf), d.min(axis=1, initial=np.inf)
+
+
+def motion(phase: int, timer: int, explore_steps: int, probes: int) -> str:
+    """The heuristic's motion on the step that left it in `phase` with `timer` (its state after the
+    step; `heuristic.act`): "sweep", or within an exploration's probe (its fraction done, as `act`
+    reads it) "approach" (< 0.4: to the ring pose 5 cm above the probe's height, hand opening),
+    "descend" (< 0.45: down to that height, hand opening), "grasp" (< 0.8: closing, the descent
+    going on where the hand has not reached the height) or "release" (opening), with "_turn" on odd
+    probes (a partial grasp and a wrist turn)."""
+    from tactful_jax.agents import heuristic
+
+    if phase == heuristic.SWEEP:
+        return "sweep"
+    per = max(explore_steps // probes, 1)
+    t = max(timer - 1, 0)  # the timer the step acted on
+    frac = (t % per) / per
+    name = "approach" if frac < 0.4 else "descend" if frac < 0.45 else "grasp" if frac < 0.8 else "release"
+    return name + ("_turn" if (t // per) % probes % 2 == 1 else "")
+
+
+def met(geom: str, objects: list, target: int) -> str:
+    """What a contact's other geom is: "target", "distractor" (another object's piece or hull), "wall"
+    or "floor" (the bin's)."""
+    if geom.startswith("obj"):
+        return "target" if int(geom[3 : geom.index("_")]) == target else "distractor"
+    if geom.startswith("bin_wall") or geom.startswith("bin_plane"):
+        return "wall"
+    if geom == "bin_floor":
+        return "floor"
+    raise ValueError(f"a hand contact with an unexpected geom {geom!r} (objects {objects})")
+
 
 def probe_fn(env):
     """state -> per scene: link forces [L], per-link taxel sum and peak [L], EE [3], each contact's
     normal force [N], geoms [N, 2] and hand links [N, 2] (MJX's JAX contacts; not MuJoCo Warp), and
-    how far the hand is pushed off its commanded pose (`heuristic.weld_deflection`, m)."""
+    how far the hand is pushed off its commanded pose (`heuristic.weld_deflection`, m); and
+    (WHERE_KEYS) each contact's point [N, 3], normal [N, 3] (from geom 0 to geom 1) and distance [N]
+    (negative: overlap), each taxel's world position and outward normal [T, 3]."""
     import jax
     import jax.numpy as jnp
     from mujoco import mjx
@@ -67,6 +128,7 @@ def probe_fn(env):
         newest = state.obs["state"][(k - 1) * OBS_SIZE : k * OBS_SIZE]
         f = newest[TAXEL_OFFSET : TAXEL_OFFSET + hand_lib.NUM_TAXELS]
         geoms = data._impl.contact.geom
+        taxel_pos, taxel_normal = tx.taxel_frames(model, data)
         return {
             "link_force": tx.link_normal_forces(model, data),
             "taxel_sum": jax.ops.segment_sum(f, link_of_taxel, num_segments=n_links),
@@ -76,6 +138,11 @@ def probe_fn(env):
             "contact_geom": geoms,
             "contact_link": geom_link[geoms],
             "deflection": heuristic.weld_deflection(hcfg, state.obs["state"]),
+            "contact_pos": data._impl.contact.pos,
+            "contact_normal": data._impl.contact.frame[:, 0],
+            "contact_dist": data._impl.contact.dist,
+            "taxel_pos": taxel_pos,
+            "taxel_normal": taxel_normal,
         }
 
     return jax.jit(jax.vmap(one))
@@ -106,14 +173,19 @@ def make_tracer(env, window: int, emit_row, samples: list | None = None, endings
     probe = probe_fn(env)
     geom_names = [env.scene.mj_model.geom(i).name or f"geom{i}" for i in range(env.scene.mj_model.ngeom)]
     objects = list(env.config.scene.objects)
+    link_of_taxel = np.asarray(env.taxel_model.link_index)
     history, reported = {}, {}
 
     def on_step(t, state, hstate, action, done, label=None):
-        p = jax.device_get(probe(state))
-        phase, timer = jax.device_get((hstate.phase, hstate.timer))
+        out = probe(state)
+        p = jax.device_get({k: v for k, v in out.items() if k not in WHERE_KEYS})
+        phase, timer, explore_steps, probes = jax.device_get((hstate.phase, hstate.timer, hstate.explore_steps,
+                                                              hstate.probes))  # fmt: skip
         act, done = np.asarray(action), np.asarray(done)
         lab = None if label is None else np.asarray(label)
         m = jax.device_get({k: state.metrics[k] for k in (*ENDINGS, *(f"safety_{r}" for r in SAFETY_RULES))})
+        if np.any(done & (m["failure_safety"] > 0)):
+            p |= jax.device_get({k: out[k] for k in WHERE_KEYS})
         for i in range(len(done)):
             if reported.get(i):
                 continue
@@ -122,8 +194,10 @@ def make_tracer(env, window: int, emit_row, samples: list | None = None, endings
                 samples.append((float(p["deflection"][i]), float(np.max(p["link_force"][i]))))
             h.append({"step": t + 1, "link_force": p["link_force"][i], "deflection": float(p["deflection"][i]),
                       "taxel_sum": p["taxel_sum"][i], "taxel_max": p["taxel_max"][i], "ee_z": float(p["ee"][i, 2]),
-                      "phase": int(phase[i]),
+                      "phase": int(phase[i]), "motion": motion(int(phase[i]), int(timer[i]), int(explore_steps[i]),
+                                                               int(probes[i])),
                       "timer": int(timer[i]), "hand": act[i, 6:].round(2).tolist(),
+                      "rotate": act[i, 3:6].round(2).tolist(),
                       "translate": act[i, :3].round(2).tolist(),
                       "label": None if lab is None else lab[i, :12].round(2).tolist()})  # fmt: skip
             if not done[i]:
@@ -135,13 +209,32 @@ def make_tracer(env, window: int, emit_row, samples: list | None = None, endings
                 continue
             link = int(np.argmax(p["link_force"][i]))
             on_link = (p["contact_link"][i] == link).any(axis=1) & (p["contact_force"][i] > 0)
-            others = [(geom_names[int(g[1] if lk[0] == link else g[0])], float(f))
-                      for g, lk, f in zip(p["contact_geom"][i][on_link], p["contact_link"][i][on_link],
-                                          p["contact_force"][i][on_link], strict=True)]  # fmt: skip
+            first = p["contact_link"][i][on_link][:, 0] == link  # the link is the contact's geom 0
+            outward = np.where(first[:, None], 1.0, -1.0) * p["contact_normal"][i][on_link]
+            mine = link_of_taxel == link
+            facing, nearest = taxel_cover(p["contact_pos"][i][on_link], outward, p["taxel_pos"][i][mine],
+                                          p["taxel_normal"][i][mine])  # fmt: skip
+            target = int(state.pipeline_state.target[i])
+            speed = float(np.linalg.norm(act[i, :3]))  # the commanded translation, its direction below
+            into = outward @ (act[i, :3] / speed) if speed > 1e-3 else np.full(len(outward), np.nan)
+            columns = (p["contact_geom"][i][on_link], first, p["contact_force"][i][on_link], facing, nearest,
+                       p["contact_dist"][i][on_link], into)  # fmt: skip
+            others = [{"geom": geom_names[int(g[1] if f0 else g[0])], "force_n": round(float(f), 1),
+                       "facing_taxel_mm": round(1e3 * float(a), 1) if np.isfinite(a) else None,
+                       "nearest_taxel_mm": round(1e3 * float(b), 1), "depth_mm": round(-1e3 * float(dd), 2),
+                       "travel_cos": round(float(c), 2) if np.isfinite(c) else None}
+                      for g, f0, f, a, b, dd, c in zip(*columns, strict=True)]  # fmt: skip
+            others = sorted(others, key=lambda c: -c["force_n"])[:6]
+            top = others[0] if others else None
+            side = None if top is None else (
+                "taxelled" if top["facing_taxel_mm"] is not None and top["facing_taxel_mm"] <= TAXELLED_MM
+                else "untaxelled")  # fmt: skip
             h = list(h)
-            row = {"episode": int(i), "target": objects[int(state.pipeline_state.target[i])], "step": t + 1,
+            row = {"episode": int(i), "target": objects[target], "step": t + 1,
                    "rules": [r for r in SAFETY_RULES if m[f"safety_{r}"][i] > 0],
-                   "link": hand_lib.HAND_BODIES[link], "contacts": sorted(others, key=lambda x: -x[1])[:6],
+                   "link": hand_lib.HAND_BODIES[link], "contacts": others, "side": side,
+                   "met": None if top is None else met(top["geom"], objects, target),
+                   "motion": [s["motion"] for s in h], "rotate": h[-1]["rotate"],
                    "force_n": [round(float(s["link_force"][link]), 1) for s in h],
                    "taxel_sum": [round(float(s["taxel_sum"][link]), 3) for s in h],
                    "taxel_max": [round(float(s["taxel_max"][link]), 3) for s in h],
@@ -225,6 +318,12 @@ def main() -> None:
     # the run's count, once it has ended (a run cut short has only its stops' rows)
     emit("safety_stops", "stopped_episodes", len(rows), "episodes", args.out, batch=envs, seed=args.seed, steps=steps,
          **fields)  # fmt: skip
+    # what the force stops were: the motion at the stop, the side of the link the force came on (its largest
+    # contact's), what that contact met
+    causes = collections.Counter((r["motion"][-1], r["side"], r["met"]) for r in rows if "force" in r["rules"])
+    for (how, side, what), n in sorted(causes.items(), key=lambda kv: (-kv[1], str(kv[0]))):
+        emit("safety_stops", "stop_causes", n, "episodes", args.out, batch=envs, seed=args.seed, steps=steps,
+             motion=how, side=side, met=what, taxelled_mm=TAXELLED_MM, **fields)  # fmt: skip
     # how the episodes that ended did (the rest ran all `steps`)
     for name in (*ENDINGS, "none"):
         ended = sorted(t for t, how in endings.values() if how == name)
