@@ -97,7 +97,15 @@ class SceneConfig:
     max_contact_points: int = 64
     """MJX keeps this many deepest contacts per step (bounds the constraint solver's size)."""
     max_geom_pairs: int = 24
-    """MJX narrow-phase tests at most this many nearest pairs per geom-type group (planes exempt)."""
+    """MJX narrow-phase tests at most this many nearest pairs per geom-type group (planes exempt); -1:
+    every pair. The cap culls by bounding-sphere distance, and the bin walls' spheres (radius 0.22-0.27 m)
+    outrank a finger touching an object: in the capsule-box group (187 pairs: 11 finger links against the
+    4 walls, the cube and the cup's 12 wall pieces) a penetrating finger-object pair is dropped, and comes
+    back some steps later 4-22 mm deep as a one-step force spike. On 144 static-object scenes (seed 17,
+    one H100, 2247382, `benchmarks/results/safety_stops.jsonl`) 38 of the heuristic's 73 force stops
+    were such spikes from 0 N, 13 of 62 with -1 (the stops' median contact depth 4.9 against 2.4 mm);
+    -1 cost 8 % of the physics steps/s (296 k against 273 k, 4096 scenes, the same H100). The default
+    stays 24 for the free-object tables measured with it; `configs/paper_static.json` sets -1."""
     max_hull_vertices: int | None = None
     """Cap on the vertices of each object mesh's collision hull (MuJoCo's `maxhullvert`; None: the
     full hull). MJX's convex-convex test checks every pair of the two hulls' edges; 24 gives the
@@ -149,6 +157,9 @@ class SceneConfig:
         scale = self.object_mass_scale
         if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not (np.isfinite(scale) and scale > 0):
             raise ValueError(f"object_mass_scale must be a positive number, got {self.object_mass_scale}")
+        pairs = self.max_geom_pairs
+        if isinstance(pairs, bool) or not isinstance(pairs, int) or not (pairs == -1 or pairs >= 1):
+            raise ValueError(f"max_geom_pairs must be -1 (every pair) or a whole number >= 1, got {pairs!r}")
         if self.max_hull_vertices is not None and self.max_hull_vertices < 4:
             raise ValueError(f"max_hull_vertices must be None or >= 4 (a hull in 3-D), got {self.max_hull_vertices}")
 
