@@ -161,6 +161,48 @@ def test_bad_scene_configs_raise_clear_errors():
     for bad in (0.0, -1.0, float("nan"), "1000"):
         with pytest.raises(ValueError, match="object_mass_scale must be a positive number"):
             sim.SceneConfig(object_mass_scale=bad)
+    for bad in (0, -2, 1.5, True):
+        with pytest.raises(ValueError, match="max_geom_pairs must be -1"):
+            sim.SceneConfig(max_geom_pairs=bad)
+
+
+def test_static_objects_scene_keeps_a_fingers_contact_the_walls_crowd_out_of_24_pairs():
+    """The hand in the middle of the bin, the cube 2 mm into the index fingertip: MuJoCo C has the
+    contact. MJX ranks each geom-type group's pairs by bounding-sphere distance and, capped at 24, the
+    bin walls' pairs (their spheres 0.22-0.27 m) outrank it, so it is culled; `configs/paper_static.json`
+    (every pair, -1) keeps it, as deep as C has it."""
+    import dataclasses
+
+    from mujoco import mjx
+    from mujoco.mjx._src import collision_driver
+
+    from tactful_jax.cli.config import load_config
+
+    task = load_config("paper_static")
+    assert task.scene.max_geom_pairs == -1
+    found = {}
+    for pairs in (-1, 24):
+        m = sim.make_scene(dataclasses.replace(task.scene, max_geom_pairs=pairs)).mj_model
+        d = mujoco.MjData(m)
+        hand_adr = m.jnt_qposadr[m.joint("hand_free").id]
+        d.qpos[hand_adr : hand_adr + 3] = [0.70, 0.0, 0.0]  # the bin's centre (x, y)
+        mujoco.mj_forward(m, d)
+        finger, cube = m.geom("index_dist_g").id, m.geom("obj0_cube_g0").id
+        adr = m.jnt_qposadr[m.body_jntadr[m.geom_bodyid[cube]]]
+        side = d.geom_xmat[finger].reshape(3, 3)[:, 0]
+        d.qpos[adr : adr + 3] += (
+            d.geom_xpos[finger] - side * (m.geom_size[finger][0] + 0.03 - 0.002) - d.geom_xpos[cube]
+        )
+        mujoco.mj_forward(m, d)
+        c_depth = [d.contact.dist[i] for i in range(d.ncon) if {*d.contact.geom[i]} == {finger, cube}]
+        assert len(c_depth) >= 1  # the capsule's side on the face: MuJoCo C gives its two ends
+        np.testing.assert_allclose(c_depth, -0.002, atol=1e-6)
+        contact = jax.jit(collision_driver.collision)(mjx.put_model(m), mjx.put_data(m, d))._impl.contact
+        geom, dist = np.asarray(contact.geom), np.asarray(contact.dist)
+        found[pairs] = dist[(np.sort(geom, axis=1) == sorted((finger, cube))).all(axis=1) & (dist < 0)]
+    assert found[-1].size >= 1
+    np.testing.assert_allclose(found[-1], -0.002, atol=1e-4)
+    assert found[24].size == 0
 
 
 def _quat_mat(q) -> np.ndarray:
