@@ -16,7 +16,10 @@ outward normal and the commanded translation (`travel_cos`: near 1, the arm drov
 it; None while the hand is not translated). A force the taxels can feel
 has a facing taxel within a few mm (their pitch is 3-5 mm); a contact on a side without taxels (a
 finger's back or flank) has none. At the end, `stop_causes` rows count the stops by the heuristic's
-motion at the stop (`motion`), the side of the link that took the force and what it met.
+motion at the stop (`motion`), the side of the link that took the force and what it met, and a
+`stop_summary` row counts the spikes, the driven and descending ones (`stop_summary`); `--summarise
+FILE` writes that row for the stops of a committed rows file instead (one per run: commit, set, seed,
+batch, steps), for runs made before it existed.
 
   python benchmarks/safety_stops.py --config experiment_paper --envs 12 --steps 2000 --seed 7 --out s.jsonl
 
@@ -94,6 +97,29 @@ def met(geom: str, objects: list, target: int) -> str:
     if geom == "bin_floor":
         return "floor"
     raise ValueError(f"a hand contact with an unexpected geom {geom!r} (objects {objects})")
+
+
+def stop_summary(rows: list) -> dict:
+    """What a run's force stops (`link_force_n` rows whose rules include "force") were, counted:
+    `force_stops`; `spikes` (from under 1 N on the step before: a force no reflex sees coming);
+    `driven` (the largest contact's `travel_cos` > 0.5: the arm drove the link into it); `descending`
+    (the commanded translation's z below -0.05 of the largest step); `untaxelled` (no facing taxel
+    within TAXELLED_MM); the largest contact's median depth (mm) and the peaks' median and p90 (N)."""
+    import numpy as np
+
+    stops = [r for r in rows if "force" in r["rules"]]
+    top = [r["contacts"][0] for r in stops if r["contacts"]]
+    peaks = [r["force_n"][-1] for r in stops]
+    return {
+        "force_stops": len(stops),
+        "spikes": sum(len(r["force_n"]) < 2 or r["force_n"][-2] < 1.0 for r in stops),
+        "driven": sum(c["travel_cos"] is not None and c["travel_cos"] > 0.5 for c in top),
+        "descending": sum(r["translate"][2] < -0.05 for r in stops),
+        "untaxelled": sum(r["side"] == "untaxelled" for r in stops),
+        "median_depth_mm": float(np.median([c["depth_mm"] for c in top])) if top else None,
+        "median_peak_n": float(np.median(peaks)) if peaks else None,
+        "p90_peak_n": float(np.percentile(peaks, 90)) if peaks else None,
+    }
 
 
 def probe_fn(env):
@@ -252,6 +278,32 @@ def make_tracer(env, window: int, emit_row, samples: list | None = None, endings
     return on_step
 
 
+def summarise(path: str, out: str | None) -> None:
+    """One `stop_summary` row per run of a rows file (the runs told apart by commit, set, seed, batch,
+    steps, student, guard_set), for the force stops it traced. The row carries the run's device and
+    commit (where the episodes were measured) and `analysed_commit`, this code's."""
+    from _common import commit
+
+    analysed = commit()
+    runs = collections.defaultdict(list)
+    with open(path) as f:
+        for line in f:
+            r = json.loads(line)
+            if r.get("metric") != "link_force_n" or "side" not in r:  # rows before taxel_cover cannot be read
+                continue
+            run = ("commit", "set", "seed", "batch", "steps", "student", "guard_set")
+            key = tuple(json.dumps(r.get(k)) for k in run)
+            runs[key].append(r)
+    if not runs:
+        raise SystemExit(f"{path}: no safety stop rows with where they came (`side`) to summarise")
+    for rows in runs.values():
+        first = rows[0]
+        keep = {k: first[k] for k in ("seed", "steps", "config", "set", "student", "guard_set") if k in first}
+        measured = dict(device=first["device"], commit=first["commit"], analysed_commit=analysed)
+        emit("safety_stops", "stop_summary", len(rows), "episodes", out, batch=first["batch"], **keep, **measured,
+             **stop_summary(rows))  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--config", default="experiment_smoke")
@@ -265,7 +317,11 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=123)
     ap.add_argument("--window", type=int, default=30, help="steps before a stop to keep")
     ap.add_argument("--out", default=None)
+    ap.add_argument("--summarise", default="", help="a rows file: write each run's stop_summary row, run nothing")
     args = ap.parse_args()
+    if args.summarise:
+        summarise(args.summarise, args.out)
+        return
     if args.window < 1:
         raise SystemExit("--window must be >= 1")
     if (args.randomised or args.guard or args.guard_set) and not args.student:
@@ -318,6 +374,8 @@ def main() -> None:
     # the run's count, once it has ended (a run cut short has only its stops' rows)
     emit("safety_stops", "stopped_episodes", len(rows), "episodes", args.out, batch=envs, seed=args.seed, steps=steps,
          **fields)  # fmt: skip
+    emit("safety_stops", "stop_summary", len(rows), "episodes", args.out, batch=envs, seed=args.seed, steps=steps,
+         **stop_summary(rows), **fields)  # fmt: skip
     # what the force stops were: the motion at the stop, the side of the link the force came on (its largest
     # contact's), what that contact met
     causes = collections.Counter((r["motion"][-1], r["side"], r["met"]) for r in rows if "force" in r["rules"])

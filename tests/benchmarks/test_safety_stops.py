@@ -82,3 +82,20 @@ def test_met_names_what_a_stops_contact_touched():
     assert safety_stops.met("bin_floor", objects, 0) == "floor"
     with pytest.raises(ValueError, match="unexpected geom 'palm_g'"):
         safety_stops.met("palm_g", objects, 0)
+
+
+def _stop(force_n, travel_cos, z, side, depth, rules=("force",)):
+    contacts = [{"travel_cos": travel_cos, "depth_mm": depth}] if depth is not None else []
+    return {"rules": list(rules), "force_n": force_n, "contacts": contacts, "translate": [0.0, 0.0, z], "side": side}
+
+
+def test_stop_summary_counts_spikes_driven_and_descending_stops_by_hand():
+    rows = [
+        _stop([0.0, 0.4, 55.0], 0.9, -0.25, "taxelled", 6.0),  # a spike, driven, descending
+        _stop([20.0, 38.0, 41.0], 0.2, -0.25, "untaxelled", 2.0),  # a ramp, descending
+        _stop([30.0, 42.0], None, 0.0, "untaxelled", 3.0),  # the hand not translated
+        _stop([0.0, 0.0], 0.8, 1.0, None, None, rules=("workspace",)),  # not a force stop
+    ]
+    s = safety_stops.stop_summary(rows)
+    assert s == {"force_stops": 3, "spikes": 1, "driven": 1, "descending": 2, "untaxelled": 2,
+                 "median_depth_mm": 3.0, "median_peak_n": 42.0, "p90_peak_n": pytest.approx(52.4)}  # fmt: skip
