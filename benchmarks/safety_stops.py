@@ -299,7 +299,7 @@ def summarise(path: str, out: str | None) -> None:
     for rows in runs.values():
         first = rows[0]
         keep = {k: first[k] for k in ("seed", "steps", "config", "set", "student", "guard_set") if k in first}
-        measured = dict(device=first["device"], commit=first["commit"], analysed_commit=analysed)
+        measured = dict(device=first["device"], commit=first["commit"], jax=first["jax"], analysed_commit=analysed)
         emit("safety_stops", "stop_summary", len(rows), "episodes", out, batch=first["batch"], **keep, **measured,
              **stop_summary(rows))  # fmt: skip
 
