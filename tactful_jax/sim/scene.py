@@ -101,7 +101,7 @@ class SceneConfig:
     every pair. The cap culls by bounding-sphere distance, and the bin walls' spheres (radius 0.22-0.27 m)
     outrank a finger touching an object: in the capsule-box group (187 pairs: 11 finger links against the
     4 walls, the cube and the cup's 12 wall pieces) a penetrating finger-object pair is dropped (with the
-    hand in the middle of the bin the y-walls alone fill 22 of the 24 places; tests/sim/test_scene.py),
+    hand in the middle of the bin the walls fill 22 of the 24 places; tests/sim/test_scene.py),
     and comes back steps later 2-22 mm deep (median 7) as a one-step force spike. On 144 static-object scenes (seed 17,
     one H100, 2247382, `benchmarks/results/safety_stops.jsonl`) 38 of the heuristic's 73 force stops
     were such spikes from 0 N, 13 of 62 with -1 (the stops' median contact depth 4.9 against 2.4 mm);
