@@ -561,7 +561,11 @@ class HeuristicTuning:
     commanded pose (0: off). Off by default: on 144 static-object scenes (seed 17, H200, 289a414,
     `raw_heuristic_h200_289a414_static_sweep_seed17/`) 0.8, 1.2 and 2 mm cut the force stops from
     45 % to 32-41 % but the saved scenes timed out, and success fell from 29.9 % to 26-28 % (none
-    significant: won/lost 16/21, 13/16, 13/16)."""
+    significant: won/lost 16/21, 13/16, 13/16). Half of those stops were contacts MJX's 24-pair cap had
+    culled, no reflex's to catch; with every pair (`configs/paper_static.json` since 6559ce1; H100,
+    `raw_heuristic_h100_6559ce1_static_allpairs_sweep_seed17/`) 1.2 mm raised success from 25.0 % to
+    30.6 % (15 won / 7 lost, p 0.13) and cut the force stops from 40 % to 26 %: off until a new seed
+    confirms it."""
 
     def __post_init__(self):  # refused when the experiment is loaded, before anything runs
         for name in ("low_speed", "open_speed"):
