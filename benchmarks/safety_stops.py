@@ -54,7 +54,8 @@ TAXELLED_MM = 6.0
 """A stop's contact is on the taxelled side of its link when a facing taxel lies within this of its
 point (`stop_causes`): about 1.5 taxel pitches, since MuJoCo puts the point midway into the overlap."""
 WHERE_KEYS = ("contact_pos", "contact_normal", "contact_dist", "taxel_pos", "taxel_normal")
-"""The probe's per-contact and per-taxel geometry, fetched only on a step that ends an episode."""
+"""The probe's per-contact and per-taxel geometry, fetched only on a step where a safety stop ends an
+episode."""
 
 
 def taxel_cover(contact_pos, outward, taxel_pos, taxel_normal, cos_min: float = FACING_COS):
@@ -210,7 +211,8 @@ def make_tracer(env, window: int, emit_row, samples: list | None = None, endings
         act, done = np.asarray(action), np.asarray(done)
         lab = None if label is None else np.asarray(label)
         m = jax.device_get({k: state.metrics[k] for k in (*ENDINGS, *(f"safety_{r}" for r in SAFETY_RULES))})
-        if np.any(done & (m["failure_safety"] > 0)):
+        new = np.array([not reported.get(i) for i in range(len(done))])  # a finished episode holds its metrics
+        if np.any(new & (done > 0) & (m["failure_safety"] > 0)):
             p |= jax.device_get({k: out[k] for k in WHERE_KEYS})
         for i in range(len(done)):
             if reported.get(i):
