@@ -105,7 +105,7 @@ class SceneConfig:
     and comes back steps later 2-22 mm deep (median 7) as a one-step force spike. On 144 static-object scenes (seed 17,
     one H100, 2247382, `benchmarks/results/safety_stops.jsonl`) 38 of the heuristic's 73 force stops
     were such spikes from 0 N, 13 of 62 with -1 (the stops' median contact depth 4.9 against 2.4 mm);
-    -1 cost 8 % of the physics steps/s (296 k against 273 k, 4096 scenes, the same H100). The default
+    -1 cost 8 % of the physics steps/s (273 k against 296 k at 24, 4096 scenes, the same H100). The default
     stays 24 for the free-object tables measured with it; `configs/paper_static.json` sets -1."""
     max_hull_vertices: int | None = None
     """Cap on the vertices of each object mesh's collision hull (MuJoCo's `maxhullvert`; None: the
