@@ -105,21 +105,26 @@ def stop_summary(rows: list) -> dict:
     `force_stops`; `spikes` (from under 1 N on the step before: a force no reflex sees coming);
     `driven` (the largest contact's `travel_cos` > 0.5: the arm drove the link into it); `descending`
     (the commanded translation's z below -0.05 of the largest step); `untaxelled` (no facing taxel
-    within TAXELLED_MM); the largest contact's median depth (mm) and the peaks' median and p90 (N)."""
+    within TAXELLED_MM); the largest contact's median depth (mm), over all stops and over the spikes, and
+    the peaks' median, p90 and max (N)."""
     import numpy as np
 
     stops = [r for r in rows if "force" in r["rules"]]
     top = [r["contacts"][0] for r in stops if r["contacts"]]
     peaks = [r["force_n"][-1] for r in stops]
+    spikes = [r for r in stops if len(r["force_n"]) < 2 or r["force_n"][-2] < 1.0]
+    spike_depth = [r["contacts"][0]["depth_mm"] for r in spikes if r["contacts"]]
     return {
         "force_stops": len(stops),
-        "spikes": sum(len(r["force_n"]) < 2 or r["force_n"][-2] < 1.0 for r in stops),
+        "spikes": len(spikes),
         "driven": sum(c["travel_cos"] is not None and c["travel_cos"] > 0.5 for c in top),
         "descending": sum(r["translate"][2] < -0.05 for r in stops),
         "untaxelled": sum(r["side"] == "untaxelled" for r in stops),
         "median_depth_mm": float(np.median([c["depth_mm"] for c in top])) if top else None,
+        "spike_median_depth_mm": float(np.median(spike_depth)) if spike_depth else None,
         "median_peak_n": float(np.median(peaks)) if peaks else None,
         "p90_peak_n": float(np.percentile(peaks, 90)) if peaks else None,
+        "max_peak_n": float(max(peaks)) if peaks else None,
     }
 
 
@@ -206,8 +211,7 @@ def make_tracer(env, window: int, emit_row, samples: list | None = None, endings
     def on_step(t, state, hstate, action, done, label=None):
         out = probe(state)
         p = jax.device_get({k: v for k, v in out.items() if k not in WHERE_KEYS})
-        phase, timer, explore_steps, probes = jax.device_get((hstate.phase, hstate.timer, hstate.explore_steps,
-                                                              hstate.probes))  # fmt: skip
+        phase, timer = jax.device_get((hstate.phase, hstate.timer))
         act, done = np.asarray(action), np.asarray(done)
         lab = None if label is None else np.asarray(label)
         m = jax.device_get({k: state.metrics[k] for k in (*ENDINGS, *(f"safety_{r}" for r in SAFETY_RULES))})
@@ -222,8 +226,7 @@ def make_tracer(env, window: int, emit_row, samples: list | None = None, endings
                 samples.append((float(p["deflection"][i]), float(np.max(p["link_force"][i]))))
             h.append({"step": t + 1, "link_force": p["link_force"][i], "deflection": float(p["deflection"][i]),
                       "taxel_sum": p["taxel_sum"][i], "taxel_max": p["taxel_max"][i], "ee_z": float(p["ee"][i, 2]),
-                      "phase": int(phase[i]), "motion": motion(int(phase[i]), int(timer[i]), int(explore_steps[i]),
-                                                               int(probes[i])),
+                      "phase": int(phase[i]),
                       "timer": int(timer[i]), "hand": act[i, 6:].round(2).tolist(),
                       "rotate": act[i, 3:6].round(2).tolist(),
                       "translate": act[i, :3].round(2).tolist(),
@@ -258,11 +261,12 @@ def make_tracer(env, window: int, emit_row, samples: list | None = None, endings
                 "taxelled" if top["facing_taxel_mm"] is not None and top["facing_taxel_mm"] <= TAXELLED_MM
                 else "untaxelled")  # fmt: skip
             h = list(h)
+            per_probe = [int(x) for x in jax.device_get((hstate.explore_steps[i], hstate.probes[i]))]
             row = {"episode": int(i), "target": objects[target], "step": t + 1,
                    "rules": [r for r in SAFETY_RULES if m[f"safety_{r}"][i] > 0],
                    "link": hand_lib.HAND_BODIES[link], "contacts": others, "side": side,
                    "met": None if top is None else met(top["geom"], objects, target),
-                   "motion": [s["motion"] for s in h], "rotate": h[-1]["rotate"],
+                   "motion": [motion(s["phase"], s["timer"], *per_probe) for s in h], "rotate": h[-1]["rotate"],
                    "force_n": [round(float(s["link_force"][link]), 1) for s in h],
                    "taxel_sum": [round(float(s["taxel_sum"][link]), 3) for s in h],
                    "taxel_max": [round(float(s["taxel_max"][link]), 3) for s in h],
@@ -287,15 +291,14 @@ def summarise(path: str, out: str | None) -> None:
     from _common import commit
 
     analysed = commit()
+    run = ("commit", "set", "seed", "batch", "steps", "student", "guard_set")
     runs = collections.defaultdict(list)
     with open(path) as f:
         for line in f:
             r = json.loads(line)
             if r.get("metric") != "link_force_n" or "side" not in r:  # rows before taxel_cover cannot be read
                 continue
-            run = ("commit", "set", "seed", "batch", "steps", "student", "guard_set")
-            key = tuple(json.dumps(r.get(k)) for k in run)
-            runs[key].append(r)
+            runs[tuple(json.dumps(r.get(k)) for k in run)].append(r)
     if not runs:
         raise SystemExit(f"{path}: no safety stop rows with where they came (`side`) to summarise")
     for rows in runs.values():

@@ -98,4 +98,5 @@ def test_stop_summary_counts_spikes_driven_and_descending_stops_by_hand():
     ]
     s = safety_stops.stop_summary(rows)
     assert s == {"force_stops": 3, "spikes": 1, "driven": 1, "descending": 2, "untaxelled": 2,
-                 "median_depth_mm": 3.0, "median_peak_n": 42.0, "p90_peak_n": pytest.approx(52.4)}  # fmt: skip
+                 "median_depth_mm": 3.0, "spike_median_depth_mm": 6.0, "median_peak_n": 42.0,
+                 "p90_peak_n": pytest.approx(52.4), "max_peak_n": 55.0}  # fmt: skip

@@ -200,6 +200,13 @@ def test_static_objects_scene_keeps_a_fingers_contact_the_walls_crowd_out_of_24_
         contact = jax.jit(collision_driver.collision)(mjx.put_model(m), mjx.put_data(m, d))._impl.contact
         geom, dist = np.asarray(contact.geom), np.asarray(contact.dist)
         found[pairs] = dist[(np.sort(geom, axis=1) == sorted((finger, cube))).all(axis=1) & (dist < 0)]
+        if pairs == 24:  # what crowds it out: the 24 capsule-box pairs nearest by bounding sphere
+            group = next(v for k, v in collision_driver._geom_groups(m).items() if tuple(map(int, k.types)) == (3, 6))
+            g = np.array([(a, b) for a, b, _ in group])
+            sphere = np.linalg.norm(d.geom_xpos[g[:, 1]] - d.geom_xpos[g[:, 0]], axis=1) - m.geom_rbound[g].sum(axis=1)
+            kept = g[np.argsort(sphere)[:24]]
+            assert sum("wall" in m.geom(int(b)).name for _, b in kept) == 22
+            assert [finger, cube] not in kept.tolist()
     assert found[-1].size >= 1
     np.testing.assert_allclose(found[-1], -0.002, atol=1e-4)
     assert found[24].size == 0
