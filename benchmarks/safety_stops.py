@@ -261,12 +261,12 @@ def make_tracer(env, window: int, emit_row, samples: list | None = None, endings
                 "taxelled" if top["facing_taxel_mm"] is not None and top["facing_taxel_mm"] <= TAXELLED_MM
                 else "untaxelled")  # fmt: skip
             h = list(h)
-            per_probe = [int(x) for x in jax.device_get((hstate.explore_steps[i], hstate.probes[i]))]
+            knobs = [int(x) for x in jax.device_get((hstate.explore_steps[i], hstate.probes[i]))]
             row = {"episode": int(i), "target": objects[target], "step": t + 1,
                    "rules": [r for r in SAFETY_RULES if m[f"safety_{r}"][i] > 0],
                    "link": hand_lib.HAND_BODIES[link], "contacts": others, "side": side,
                    "met": None if top is None else met(top["geom"], objects, target),
-                   "motion": [motion(s["phase"], s["timer"], *per_probe) for s in h], "rotate": h[-1]["rotate"],
+                   "motion": [motion(s["phase"], s["timer"], *knobs) for s in h], "rotate": h[-1]["rotate"],
                    "force_n": [round(float(s["link_force"][link]), 1) for s in h],
                    "taxel_sum": [round(float(s["taxel_sum"][link]), 3) for s in h],
                    "taxel_max": [round(float(s["taxel_max"][link]), 3) for s in h],

@@ -46,6 +46,9 @@ from tactful_jax.sim.kinematics import (
 from tactful_jax.sim.scene import EE_OFFSET_M, FINGER_REACH_M
 
 SWEEP, EXPLORE = 0, 1
+DEFLECT_SKIP_STEPS = 10
+"""`HeuristicConfig.deflect_skip`: a probe is not skipped within this many steps of its start (the
+back-off of the skip before takes a few steps to free the hand)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -154,6 +157,16 @@ class HeuristicConfig:
     the backs and sides of the links: a ring finger's proximal link swept into a static cylinder
     rose from 13 to 40 N in 15 steps with its taxels reading nothing (`benchmarks/safety_stops.py`,
     static objects, seed 13, CPU). `HeuristicTuning.deflect_backoff_m`."""
+    deflect_explore: bool = False
+    """Sweeping, a deflection past `deflect_backoff_m` with no taxel reading also starts an
+    exploration, centred where the hand is: something stands in the way (a static object met with a
+    finger's back or flank, where no taxel reads), and the probe ring turns the pads to it. Without
+    it the hand backs off, comes down on the same spot and backs off again. Needs `deflect_backoff_m`."""
+    deflect_skip: bool = False
+    """Exploring, a deflection past `deflect_backoff_m` also ends the probe: the next pose of the ring
+    follows at once (at most one skip per probe: not within `DEFLECT_SKIP_STEPS` of a probe's start).
+    Without it the hand backs off and descends on the same blocked pose until the probe's time runs
+    out. Needs `deflect_backoff_m`."""
     open_hand_max: float = 0.1
     """The hand counts as open while every observed actuated angle is below this fraction of its range."""
     kinematics: HandKinematics | None = None
@@ -175,6 +188,10 @@ class HeuristicConfig:
             raise ValueError(f"HeuristicConfig.probes must be >= 1, got {self.probes}")
         if not self.deflect_backoff_m >= 0:
             raise ValueError(f"HeuristicConfig.deflect_backoff_m must be >= 0 (0: off), got {self.deflect_backoff_m}")
+        for name in ("deflect_explore", "deflect_skip"):
+            if getattr(self, name) and not self.deflect_backoff_m > 0:
+                raise ValueError(f"HeuristicConfig.{name} reads the deflection: it needs deflect_backoff_m > 0 "
+                                 f"(got {self.deflect_backoff_m})")  # fmt: skip
         if not 0 < self.sweep_height_m < self.wall_height_m:
             raise ValueError(f"HeuristicConfig.sweep_height_m {self.sweep_height_m} must lie between the floor (0) and "
                              f"the walls' top ({self.wall_height_m} m): the sweep searches inside the bin")  # fmt: skip
@@ -211,9 +228,12 @@ class HeuristicState:
     open_speed: jax.Array  # [] float32
     probes: jax.Array  # [] int32
     deflect_backoff_m: jax.Array  # [] float32 (0: off)
+    deflect_explore: jax.Array  # [] bool
+    deflect_skip: jax.Array  # [] bool
 
 
-SWEEP_KNOBS = ("explore_steps", "stall_steps", "low_speed", "open_speed", "probes", "deflect_backoff_m")
+SWEEP_KNOBS = ("explore_steps", "stall_steps", "low_speed", "open_speed", "probes", "deflect_backoff_m",
+               "deflect_explore", "deflect_skip")  # fmt: skip
 """The config's fields its state carries, and act reads from the state: tunings that differ only in
 these run as one compiled policy (`sweep`)."""
 
@@ -267,6 +287,8 @@ def init_state(config: HeuristicConfig) -> HeuristicState:
         open_speed=jnp.float32(config.open_speed),
         probes=jnp.int32(config.probes),
         deflect_backoff_m=jnp.float32(config.deflect_backoff_m),
+        deflect_explore=jnp.bool_(config.deflect_explore),
+        deflect_skip=jnp.bool_(config.deflect_skip),
     )
 
 
@@ -352,13 +374,18 @@ def palm_direction(sin_cos: jax.Array) -> jax.Array:
     return euler_matrix(sin_cos)[:2, 1]  # the second column's x and y rows
 
 
+def probe_steps(explore_steps, probes):
+    """Steps of one probe of the ring (at least 1): what `probe_phase` and `deflect_skip` count in."""
+    return jnp.maximum(explore_steps // probes, 1)
+
+
 def probe_phase(config: HeuristicConfig, timer: jax.Array, explore_steps: jax.Array | int | None = None,
                 probes: jax.Array | int | None = None):  # fmt: skip
     """(probe index, ring cycle, fraction of the probe done) `timer` steps into an exploration of
     `explore_steps` with `probes` a ring (default: the config's; a state's own, traced, in `act`)."""
     explore_steps = config.explore_steps if explore_steps is None else explore_steps
     probes = config.probes if probes is None else probes
-    per_probe = jnp.maximum(explore_steps // probes, 1)
+    per_probe = probe_steps(explore_steps, probes)
     return (timer // per_probe) % probes, timer // (per_probe * probes), (timer % per_probe) / per_probe
 
 
@@ -374,7 +401,10 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     )
     # With max_objects set, the exploration that reaches it is the last: it never ends.
     last = (config.max_objects > 0) & (state.objects >= config.max_objects)
-    start = (state.phase == SWEEP) & touching & ~near_explored & ~last
+    low = ee[2] < config.wall_height_m + config.tip_offset_m
+    pushed = (state.deflect_backoff_m > 0) & (weld_deflection(config, policy_obs) > state.deflect_backoff_m) & low
+    bumped = state.deflect_explore & pushed  # met, where a taxel reads or not: explore there too
+    start = (state.phase == SWEEP) & (touching | bumped) & ~near_explored & ~last
     phase = jnp.where(start, EXPLORE, state.phase)
     contact = jnp.where(start, touch, state.contact)
     timer = jnp.where(start, 0, state.timer)
@@ -429,7 +459,6 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
         kept = jnp.where(near_wall | open_sweep, open_xy, grasp_xy)
         target = target.at[:2].set(jnp.where(below_top, kept, target[:2]))
     step = (target - ee) / config.max_translation_m
-    low = ee[2] < config.wall_height_m + config.tip_offset_m
     speed = jnp.where(touching, config.touch_speed, jnp.where(low, state.low_speed, 1.0))
     # Rising, nothing is in the way (the hand came down through that space): full speed unless
     # touching. The one-way rows' climbs out of the bin and back took ~110 of each row's ~250 steps.
@@ -440,8 +469,7 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     if config.link_backoff > 0:
         per_link = jax.ops.segment_sum(taxels, link, num_segments=len(config.kinematics.parent))
         pressing = pressing | (jnp.max(per_link) > config.link_backoff)
-    pushed = weld_deflection(config, policy_obs) > state.deflect_backoff_m
-    pressing = pressing | ((state.deflect_backoff_m > 0) & pushed)
+    pressing = pressing | pushed
     # Only below the walls' top: above them nothing is pressed on but an object the hand carries
     # (a cup hooked on a finger read 3.6 N all the way up, and the retreat drove the hand out of
     # the workspace: CPU diagnosis, no benchmark line); the hand goes on to its target instead.
@@ -475,6 +503,10 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     rotate = jnp.array([0.0, 0.0, 1.0]) * jnp.where(aiming, aim, wrist)
     action = jnp.concatenate([translate, rotate, hand])
 
+    # Pushed off while exploring (deflect_skip): this probe's pose is blocked, on to the next one.
+    per_probe = probe_steps(state.explore_steps, state.probes)
+    skip = state.deflect_skip & pushed & (phase == EXPLORE) & ~start & (timer % per_probe >= DEFLECT_SKIP_STEPS)
+    timer = jnp.where(skip, (timer // per_probe + 1) * per_probe - 1, timer)
     timer = jnp.where(phase == EXPLORE, timer + 1, 0)
     finished = (phase == EXPLORE) & (timer >= state.explore_steps)
     finished = finished | ((phase == EXPLORE) & (state.stall_steps > 0) & (stall >= state.stall_steps))
@@ -564,8 +596,21 @@ class HeuristicTuning:
     significant: won/lost 16/21, 13/16, 13/16). Half of those stops were contacts MJX's 24-pair cap had
     culled, no reflex's to catch; with every pair (`configs/paper_static.json` since 6559ce1; H100,
     `raw_heuristic_h100_6559ce1_static_allpairs_sweep_seed17/`) 1.2 mm raised success from 25.0 % to
-    30.6 % (15 won / 7 lost, p 0.13) and cut the force stops from 40 % to 26 %: off until a new seed
-    confirms it."""
+    30.6 % (15 won / 7 lost, p 0.13) and cut the force stops from 40 % to 26 %; seeds 19 and 21 (H200,
+    4f8ca08, `raw_heuristic_h200_4f8ca08_static_sweep_seed*/`) 12 / 5 and 11 / 8, so over the three 38 / 20
+    (exact McNemar p 0.025): `configs/experiment_paper_static.json` sets 0.0012. On free objects
+    (`paper.json`, seed 17, H200, 4f8ca08) even, 12 / 10 (16.0 % against 14.6 %), so the default stays 0:
+    every committed run folder's `experiment.json` predates the knob and rebuilds its teacher with it off."""
+
+    deflect_explore: bool = False
+    """`HeuristicConfig.deflect_explore`: sweeping, a deflection with no taxel reading starts an
+    exploration there (needs deflect_backoff_m > 0). Off: on 144 static-object scenes (seed 21, H200,
+    4f8ca08) on top of the reflex it tied it (33 successes each)."""
+    deflect_skip: bool = False
+    """`HeuristicConfig.deflect_skip`: exploring, a deflection moves on to the ring's next probe
+    (needs deflect_backoff_m > 0). Off: on 144 static-object scenes (seed 21, H200, 4f8ca08) it cut the
+    force stops from 22 % to 19 % on top of the reflex but the saved scenes timed out (30 successes to
+    the reflex's 33); with `deflect_explore` too (seed 19) 34 to the reflex's 43."""
 
     def __post_init__(self):  # refused when the experiment is loaded, before anything runs
         for name in ("low_speed", "open_speed"):
@@ -585,6 +630,13 @@ class HeuristicTuning:
         if not isinstance(self.deflect_backoff_m, (int, float)) or not self.deflect_backoff_m >= 0:
             raise ValueError(f"heuristic.deflect_backoff_m must be a distance >= 0 (m; 0: off), got "
                              f"{self.deflect_backoff_m!r}")  # fmt: skip
+        for name in ("deflect_explore", "deflect_skip"):
+            v = getattr(self, name)
+            if not isinstance(v, bool):
+                raise ValueError(f"heuristic.{name} must be true or false, got {v!r}")
+            if v and not self.deflect_backoff_m > 0:
+                raise ValueError(f"heuristic.{name} reads the deflection: it needs deflect_backoff_m > 0, got "
+                                 f"{self.deflect_backoff_m!r}")  # fmt: skip
 
 
 def label(tuning: HeuristicTuning) -> str:
@@ -637,5 +689,7 @@ def make_heuristic(env, tuning: HeuristicTuning | None = None) -> HeuristicConfi
         stall_steps=tuning.stall_steps,
         probes=tuning.probes,
         deflect_backoff_m=float(tuning.deflect_backoff_m),
+        deflect_explore=tuning.deflect_explore,
+        deflect_skip=tuning.deflect_skip,
         kinematics=make_hand_kinematics(env.scene.mj_model),
     )

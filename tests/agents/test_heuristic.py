@@ -765,9 +765,11 @@ def test_a_sweep_state_makes_one_config_act_as_each_tuning_and_refuses_other_dif
 def test_backs_off_when_the_hand_is_pushed_off_its_commanded_pose():
     """MuJoCo C places the hand where the arm's joints put the flange (as the env's reset does):
     the heuristic reads no deflection there from p_t and j_t, and the hand's free joint shifted by
-    (3, 0, 4) mm reads 5 mm; past deflect_backoff_m it retreats straight up, below it (or off) not."""
+    (3, 0, 4) mm reads 5 mm; past deflect_backoff_m it retreats straight up, below it (or off) not.
+    deflect_explore and deflect_skip act on that reading, read from the state in a sweep."""
     import dataclasses
 
+    import jax
     import mujoco
 
     from tactful_jax import sim
@@ -808,3 +810,50 @@ def test_backs_off_when_the_hand_is_pushed_off_its_commanded_pose():
         h.HeuristicTuning(deflect_backoff_m=-0.001)
     with pytest.raises(ValueError, match="deflect_backoff_m"):
         dataclasses.replace(cfg, deflect_backoff_m=-0.001)
+
+    # deflect_explore: sweeping, pushed with no taxel reading starts an exploration centred where the hand is
+    def explore(obs, backoff, on, state=None):
+        c = dataclasses.replace(cfg, deflect_backoff_m=backoff, deflect_explore=on)
+        return h.act(c, state if state is not None else h.init_state(c), obs)[1]
+
+    s = explore(obs5, 0.004, True)
+    assert int(s.phase) == h.EXPLORE and int(s.objects) == 1
+    np.testing.assert_allclose(np.asarray(s.centre), ee[:2] + [0.003, 0.0], atol=2e-5)  # the observed EE
+    assert int(explore(obs5, 0.004, False).phase) == h.SWEEP  # off: only backs off
+    assert int(explore(obs5, 0.006, True).phase) == h.SWEEP  # within 6 mm: not met
+    assert int(explore(obs0, 0.004, True).phase) == h.SWEEP
+    c = dataclasses.replace(cfg, deflect_backoff_m=0.004, deflect_explore=True)
+    seen = h.init_state(c).replace(explored=jnp.asarray([[*ee[:2], 0.0]] * c.max_explored, jnp.float32),
+                                   explored_mask=jnp.ones(c.max_explored, bool))  # fmt: skip
+    assert int(explore(obs5, 0.004, True, seen).phase) == h.SWEEP  # an explored place is not explored again
+
+    # deflect_skip: exploring, pushed ends the probe (the timer jumps to the next probe's start), but not
+    # within DEFLECT_SKIP_STEPS of a probe's start
+    per_probe = cfg.explore_steps // cfg.probes
+
+    def timer_after(obs, into, on):
+        c = dataclasses.replace(cfg, deflect_backoff_m=0.004, deflect_skip=on)
+        s = h.init_state(c).replace(phase=jnp.int32(h.EXPLORE), timer=jnp.int32(2 * per_probe + into),
+                                    centre=jnp.asarray(ee[:2], jnp.float32))  # fmt: skip
+        return int(h.act(c, s, obs)[1].timer)
+
+    assert timer_after(obs5, 15, True) == 3 * per_probe
+    assert timer_after(obs5, 15, False) == 2 * per_probe + 16
+    assert timer_after(obs0, 15, True) == 2 * per_probe + 16
+    assert timer_after(obs5, h.DEFLECT_SKIP_STEPS - 1, True) == 2 * per_probe + h.DEFLECT_SKIP_STEPS
+    assert timer_after(obs5, h.DEFLECT_SKIP_STEPS, True) == 3 * per_probe
+    # in a sweep both knobs come from the state: the first config (all off) acts as the tuned one
+    both = dataclasses.replace(cfg, deflect_backoff_m=0.004, deflect_explore=True, deflect_skip=True)
+    first, states = h.sweep([dataclasses.replace(cfg, deflect_backoff_m=0.0), both])
+    tuned = jax.tree.map(lambda x: x[1], states)
+    assert int(h.act(first, tuned, obs5)[1].phase) == h.EXPLORE
+    exploring = tuned.replace(phase=jnp.int32(h.EXPLORE), timer=jnp.int32(2 * per_probe + 15),
+                              centre=jnp.asarray(ee[:2], jnp.float32))  # fmt: skip
+    assert int(h.act(first, exploring, obs5)[1].timer) == 3 * per_probe
+    for name in ("deflect_explore", "deflect_skip"):
+        with pytest.raises(ValueError, match=f"{name} reads the deflection"):
+            h.HeuristicTuning(**{name: True})
+        with pytest.raises(ValueError, match=f"{name} reads the deflection"):
+            dataclasses.replace(cfg, **{name: True})
+        with pytest.raises(ValueError, match=f"heuristic.{name} must be true or false"):
+            h.HeuristicTuning(deflect_backoff_m=0.001, **{name: 1})
