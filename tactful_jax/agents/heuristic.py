@@ -47,6 +47,9 @@ from tactful_jax.sim.scene import EE_OFFSET_M, FINGER_REACH_M
 
 SWEEP, EXPLORE = 0, 1
 DEFLECT_SKIP_STEPS = 10
+SWEEP_STILL_M = 0.02
+"""`HeuristicConfig.sweep_stall_steps`: sweeping, the hand counts as held in place while it stays
+within this of where it was when it last moved so far (a sweep moves it 2-10 mm a step)."""
 """`HeuristicConfig.deflect_skip`: a probe is not skipped within this many steps of its start (the
 back-off of the skip before takes a few steps to free the hand)."""
 
@@ -167,6 +170,15 @@ class HeuristicConfig:
     follows at once (at most one skip per probe: not within `DEFLECT_SKIP_STEPS` of a probe's start).
     Without it the hand backs off and descends on the same blocked pose until the probe's time runs
     out. Needs `deflect_backoff_m`."""
+    sweep_stall_steps: int = 0
+    """Sweeping, a hand held within `SWEEP_STILL_M` of one place for this many steps gives up its
+    waypoint and heads for the next (0: off). A static object under a waypoint (the raster's row
+    ends lie on the placement grid's outer columns, x 0.5 and 0.9) or in the way of one holds the
+    hand off it for good: it comes down onto the object, is pushed off (or presses) and backs off,
+    the same five steps to the end of the episode. Traced on this CPU (seed 21, scenes 58 and 100
+    of `raw_heuristic_h200_4f8ca08_static_sweep_seed21/`, the reflex on): both hands held over a
+    distractor at the first waypoint from step ~300 to 2000, the target never touched.
+    `HeuristicTuning.sweep_stall_steps`."""
     open_hand_max: float = 0.1
     """The hand counts as open while every observed actuated angle is below this fraction of its range."""
     kinematics: HandKinematics | None = None
@@ -186,6 +198,8 @@ class HeuristicConfig:
             raise ValueError(f"HeuristicConfig.explore_steps must be >= 1, got {self.explore_steps}")
         if self.probes < 1:
             raise ValueError(f"HeuristicConfig.probes must be >= 1, got {self.probes}")
+        if self.sweep_stall_steps < 0:
+            raise ValueError(f"HeuristicConfig.sweep_stall_steps must be >= 0 (0: off), got {self.sweep_stall_steps}")
         if not self.deflect_backoff_m >= 0:
             raise ValueError(f"HeuristicConfig.deflect_backoff_m must be >= 0 (0: off), got {self.deflect_backoff_m}")
         for name in ("deflect_explore", "deflect_skip"):
@@ -220,6 +234,8 @@ class HeuristicState:
     objects: jax.Array  # [] int32 explorations started
     explored: jax.Array  # [max_explored, 3]
     explored_mask: jax.Array  # [max_explored] bool
+    anchor: jax.Array  # [3] where the sweeping hand last moved SWEEP_STILL_M from (m)
+    still: jax.Array  # [] int32 steps sweeping within SWEEP_STILL_M of anchor
     # the tuning knobs (SWEEP_KNOBS), from the config: in the state so that scenes of one batch may
     # differ in them (`sweep`: several tunings in one compiled rollout)
     explore_steps: jax.Array  # [] int32
@@ -230,10 +246,11 @@ class HeuristicState:
     deflect_backoff_m: jax.Array  # [] float32 (0: off)
     deflect_explore: jax.Array  # [] bool
     deflect_skip: jax.Array  # [] bool
+    sweep_stall_steps: jax.Array  # [] int32 (0: off)
 
 
 SWEEP_KNOBS = ("explore_steps", "stall_steps", "low_speed", "open_speed", "probes", "deflect_backoff_m",
-               "deflect_explore", "deflect_skip")  # fmt: skip
+               "deflect_explore", "deflect_skip", "sweep_stall_steps")  # fmt: skip
 """The config's fields its state carries, and act reads from the state: tunings that differ only in
 these run as one compiled policy (`sweep`)."""
 
@@ -281,6 +298,8 @@ def init_state(config: HeuristicConfig) -> HeuristicState:
         objects=jnp.int32(0),
         explored=jnp.zeros((config.max_explored, 3)),
         explored_mask=jnp.zeros(config.max_explored, bool),
+        anchor=jnp.full(3, jnp.inf),
+        still=jnp.int32(0),
         explore_steps=jnp.int32(config.explore_steps),
         stall_steps=jnp.int32(config.stall_steps),
         low_speed=jnp.float32(config.low_speed),
@@ -289,6 +308,7 @@ def init_state(config: HeuristicConfig) -> HeuristicState:
         deflect_backoff_m=jnp.float32(config.deflect_backoff_m),
         deflect_explore=jnp.bool_(config.deflect_explore),
         deflect_skip=jnp.bool_(config.deflect_skip),
+        sweep_stall_steps=jnp.int32(config.sweep_stall_steps),
     )
 
 
@@ -420,11 +440,18 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     if config.history >= 2:  # counted whether or not state.stall_steps ends explorations (0: off)
         stall = jnp.where(start | (phase != EXPLORE) | cloud_grew(config, policy_obs), 0, stall + 1)
 
-    # Sweep target: the current waypoint; advance when reached.
+    # Sweep target: the current waypoint; advance when reached, or (sweep_stall_steps) once the hand
+    # has been held in one place that long: something stands on or before the waypoint.
     wp = waypoints[state.waypoint % n_wp]
     reached = jnp.linalg.norm(ee - wp) < 0.015
-    waypoint = jnp.where((phase == SWEEP) & reached, (state.waypoint + 1) % n_wp, state.waypoint)
-    forget = config.revisit & (phase == SWEEP) & reached & (state.waypoint + 1 >= n_wp)
+    moved = (phase != SWEEP) | (jnp.linalg.norm(ee - state.anchor) > SWEEP_STILL_M)
+    still = jnp.where(moved, 0, state.still + 1)
+    held = (state.sweep_stall_steps > 0) & (phase == SWEEP) & (still >= state.sweep_stall_steps)
+    advance = (phase == SWEEP) & (reached | held)
+    anchor = jnp.where(moved, ee, state.anchor)
+    still = jnp.where(advance, 0, still)
+    waypoint = jnp.where(advance, (state.waypoint + 1) % n_wp, state.waypoint)
+    forget = config.revisit & advance & (state.waypoint + 1 >= n_wp)
 
     # Explore target: probe i on a ring around the object, descending within each probe; the ring
     # is cycled (each cycle turned by half a probe and alternately at 0.6 of the radius).
@@ -521,7 +548,7 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     new = state.replace(phase=phase.astype(jnp.int32), waypoint=waypoint.astype(jnp.int32),
                         timer=timer.astype(jnp.int32), contact=contact, centre=centre, touches=touches,
                         stall=stall.astype(jnp.int32), objects=objects, explored=explored,
-                        explored_mask=explored_mask)  # fmt: skip
+                        explored_mask=explored_mask, anchor=anchor, still=still.astype(jnp.int32))  # fmt: skip
     return jnp.clip(action, -1.0, 1.0), new
 
 
@@ -611,6 +638,14 @@ class HeuristicTuning:
     (needs deflect_backoff_m > 0). Off: on 144 static-object scenes (seed 21, H200, 4f8ca08) it cut the
     force stops from 22 % to 19 % on top of the reflex but the saved scenes timed out (30 successes to
     the reflex's 33); with `deflect_explore` too (seed 19) 34 to the reflex's 43."""
+    sweep_stall_steps: int = 0
+    """`HeuristicConfig.sweep_stall_steps`: a sweeping hand held in one place this many steps heads for
+    the next waypoint (0: off). Off by default so that every committed run folder rebuilds the teacher
+    it had (their `experiment.json` predate the knob); not yet measured on the GPU. On static objects
+    a distractor under or before a waypoint held the hand there to the episode's end
+    (`HeuristicConfig.sweep_stall_steps`); over the three static seeds' 432 episodes with the reflex a
+    target with both distractors in earlier raster rows was never touched in 74 % of them, one with
+    none in 10 % (CPU reconstruction of the scenes' resets against the committed episodes, README)."""
 
     def __post_init__(self):  # refused when the experiment is loaded, before anything runs
         for name in ("low_speed", "open_speed"):
@@ -623,8 +658,10 @@ class HeuristicTuning:
             raise ValueError(
                 f"heuristic.explore_steps must be >= 1 (or null: the default before 240), got {self.explore_steps}"
             )
-        if self.stall_steps < 0:
-            raise ValueError(f"heuristic.stall_steps must be >= 0 (0: off), got {self.stall_steps}")
+        for name in ("stall_steps", "sweep_stall_steps"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 0:
+                raise ValueError(f"heuristic.{name} must be a whole number of steps >= 0 (0: off), got {v!r}")
         if not isinstance(self.probes, int) or self.probes < 1:
             raise ValueError(f"heuristic.probes must be a whole number of ring poses >= 1, got {self.probes!r}")
         if not isinstance(self.deflect_backoff_m, (int, float)) or not self.deflect_backoff_m >= 0:
@@ -691,5 +728,6 @@ def make_heuristic(env, tuning: HeuristicTuning | None = None) -> HeuristicConfi
         deflect_backoff_m=float(tuning.deflect_backoff_m),
         deflect_explore=tuning.deflect_explore,
         deflect_skip=tuning.deflect_skip,
+        sweep_stall_steps=tuning.sweep_stall_steps,
         kinematics=make_hand_kinematics(env.scene.mj_model),
     )

@@ -550,7 +550,9 @@ def test_make_heuristic_explores_every_object_when_scored_per_object():
                          h.HeuristicTuning(sweep_height_m=0.2))  # fmt: skip
     with pytest.raises(ValueError, match="unknown config key heuristic.'stall'"):
         load_config("experiment_smoke", {"heuristic": {"stall": 1}}, cls=ExperimentConfig)
-    for bad, why in (({"stall_steps": -5}, "heuristic.stall_steps must be >= 0"),
+    for bad, why in (({"stall_steps": -5}, "heuristic.stall_steps must be a whole number of steps >= 0"),
+                     ({"sweep_stall_steps": 2.5}, "heuristic.sweep_stall_steps must be a whole number"),
+                     ({"sweep_stall_steps": -1}, "heuristic.sweep_stall_steps must be a whole number"),
                      ({"explore_steps": 0}, "heuristic.explore_steps must be >= 1"),
                      ({"probes": 0}, "heuristic.probes must be a whole number"),
                      ({"probes": 2.5}, "heuristic.probes must be a whole number"),
@@ -729,7 +731,7 @@ def test_a_sweep_state_makes_one_config_act_as_each_tuning_and_refuses_other_dif
     base = dataclasses.replace(CFG, low_speed=0.25, open_speed=1.0)
     tuned = [
         base,
-        dataclasses.replace(base, explore_steps=100, stall_steps=7, low_speed=0.6, open_speed=0.3),
+        dataclasses.replace(base, explore_steps=100, stall_steps=7, low_speed=0.6, open_speed=0.3, sweep_stall_steps=3),
         dataclasses.replace(base, explore_steps=60, probes=3),
     ]  # 20 steps a probe as the first, 3 a ring
     cfg, states = h.sweep(tuned)
@@ -754,7 +756,7 @@ def test_a_sweep_state_makes_one_config_act_as_each_tuning_and_refuses_other_dif
             np.testing.assert_array_equal(a, b, err_msg=f"tuning {i}, step {t}")
             if ended is None and int(s_own.phase) == h.SWEEP:
                 ended = t
-        for name in ("phase", "timer", "stall", "objects", "explored_mask"):
+        for name in ("phase", "timer", "stall", "objects", "explored_mask", "waypoint", "still"):
             np.testing.assert_array_equal(getattr(s_sweep, name), getattr(s_own, name), err_msg=name)
         # the exploration ended after explore_steps (120, 60), or 7 steps after the cloud last grew (at step 40)
         assert ended == [119, 47, 59][i], ended
@@ -857,3 +859,44 @@ def test_backs_off_when_the_hand_is_pushed_off_its_commanded_pose():
             dataclasses.replace(cfg, **{name: True})
         with pytest.raises(ValueError, match=f"heuristic.{name} must be true or false"):
             h.HeuristicTuning(deflect_backoff_m=0.001, **{name: 1})
+
+
+def test_a_sweeping_hand_held_in_one_place_gives_up_its_waypoint():
+    """`sweep_stall_steps`: a static object under the first waypoint holds the hand 3 cm above it
+    (descending onto it, backing off, the 5-step cycle traced on the CPU); after that many steps
+    within `SWEEP_STILL_M` the sweep heads for the next waypoint, and not before, not when off, and
+    never while the hand moves as commanded."""
+    import dataclasses
+
+    import jax
+
+    cfg = dataclasses.replace(CFG, low_speed=0.25, sweep_stall_steps=12)
+    wp = h.raster(cfg)
+    act = jax.jit(lambda c, s, o: h.act(c, s, o), static_argnums=0)
+    cycle = [0.03, 0.0275, 0.025, 0.0225, 0.02]  # metres above the waypoint, over and over
+
+    def held(c, steps):
+        s, waypoints = h.init_state(c), []
+        for t in range(steps):
+            _, s = act(c, s, _obs(wp[0] + np.array([0.002, -0.001, cycle[t % 5]])))
+            waypoints.append(int(s.waypoint))
+        return s, waypoints
+
+    s, waypoints = held(cfg, 30)
+    # step 0 anchors the place, steps 1..12 count it: the 13th call (index 12) moves on; held on (this
+    # hand does not move), the count starts again there
+    assert waypoints == [0] * 12 + [1] * 12 + [2] * 6, waypoints
+    assert int(s.still) == 5
+    _, off = held(dataclasses.replace(cfg, sweep_stall_steps=0), 60)
+    assert off == [0] * 60
+    # moving as commanded along the raster (a kinematic hand): the same actions, knob on or off
+    start = wp[0] + np.array([0.0, 0.0, 0.2])
+    _, path_on, a_on = _follow(cfg, h.init_state(cfg), start, 400)
+    _, path_off, a_off = _follow(dataclasses.replace(cfg, sweep_stall_steps=0), h.init_state(cfg), start, 400)
+    np.testing.assert_array_equal(a_on, a_off)
+    assert np.linalg.norm(path_on[-1] - start) > 0.1
+    # a hand creeping 2.5 mm a step is not held: 30 steps from the waypoint's row start, still heading for it
+    s = h.init_state(cfg)
+    for t in range(30):
+        _, s = act(cfg, s, _obs(wp[0] + np.array([0.3 - 0.0025 * t, 0.0, 0.0])))
+    assert int(s.waypoint) == 0 and int(s.still) < 8
