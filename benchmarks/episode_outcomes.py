@@ -40,6 +40,8 @@ def outcome(episode: dict) -> str:
         if k not in episode:
             raise ValueError(f"episode {episode.get('episode', '?')} has no {k!r} (evaluated before that field "
                              "existed): its time-outs cannot be split")  # fmt: skip
+    if len(episode["ended"]) != 1:
+        raise ValueError(f"episode {episode.get('episode', '?')} ended {episode['ended']!r}: one ending expected")
     (ended,) = episode["ended"]
     if ended == "timeout":
         return "timeout_untouched" if episode["first_target_point_step"] is None else "timeout_touched"

@@ -47,11 +47,11 @@ from tactful_jax.sim.scene import EE_OFFSET_M, FINGER_REACH_M
 
 SWEEP, EXPLORE = 0, 1
 DEFLECT_SKIP_STEPS = 10
+"""`HeuristicConfig.deflect_skip`: a probe is not skipped within this many steps of its start (the
+back-off of the skip before takes a few steps to free the hand)."""
 SWEEP_STILL_M = 0.02
 """`HeuristicConfig.sweep_stall_steps`: sweeping, the hand counts as held in place while it stays
 within this of where it was when it last moved so far (a sweep moves it 2-10 mm a step)."""
-"""`HeuristicConfig.deflect_skip`: a probe is not skipped within this many steps of its start (the
-back-off of the skip before takes a few steps to free the hand)."""
 
 
 @dataclasses.dataclass(frozen=True)

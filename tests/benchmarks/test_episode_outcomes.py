@@ -102,5 +102,7 @@ def test_episodes_without_the_touch_fields_and_bad_arguments_are_refused(tmp_pat
     for bad in (["--near", "0"], ["--commit", "c", "d"]):
         with pytest.raises(SystemExit):
             episode_outcomes.main(["--dir", str(b), "--device", "gpu:X", "--commit", "c", *bad])
+    with pytest.raises(ValueError, match="one ending expected"):
+        episode_outcomes.outcome({**_ep(0, "cube", "timeout"), "ended": ["timeout", "safety"]})
     with pytest.raises(ValueError, match="ended 'crashed'"):
         episode_outcomes.outcome(_ep(0, "cube", "crashed"))
