@@ -179,6 +179,13 @@ class HeuristicConfig:
     of `raw_heuristic_h200_4f8ca08_static_sweep_seed21/`, the reflex on): both hands held over a
     distractor at the first waypoint from step ~300 to 2000, the target never touched.
     `HeuristicTuning.sweep_stall_steps`."""
+    wall_touch_m: float = 0.0
+    """Sweeping or exploring, a taxel within this of a bin wall's inner plane (x or y, below the
+    walls' top) is the wall, not an object (0: off): its reading starts no exploration and moves no
+    explored centre, and the contact is located at the other active taxels only (it still slows the
+    hand and still backs it off when pressing). The open sweep's fingers reach past the palm's
+    `open_wall_clearance_m` to the walls: a CPU trace (seed 21, the reflex on) started two explorations
+    of the +y wall at the last row's start, ~480 steps. Needs `bin_lower_m`. `HeuristicTuning.wall_touch_m`."""
     open_hand_max: float = 0.1
     """The hand counts as open while every observed actuated angle is below this fraction of its range."""
     kinematics: HandKinematics | None = None
@@ -198,6 +205,10 @@ class HeuristicConfig:
             raise ValueError(f"HeuristicConfig.explore_steps must be >= 1, got {self.explore_steps}")
         if self.probes < 1:
             raise ValueError(f"HeuristicConfig.probes must be >= 1, got {self.probes}")
+        if not self.wall_touch_m >= 0:
+            raise ValueError(f"HeuristicConfig.wall_touch_m must be >= 0 (m; 0: off), got {self.wall_touch_m}")
+        if self.wall_touch_m > 0 and self.bin_lower_m is None:
+            raise ValueError("HeuristicConfig.wall_touch_m needs the bin's walls (bin_lower_m, bin_upper_m)")
         if self.sweep_stall_steps < 0:
             raise ValueError(f"HeuristicConfig.sweep_stall_steps must be >= 0 (0: off), got {self.sweep_stall_steps}")
         if not self.deflect_backoff_m >= 0:
@@ -247,10 +258,11 @@ class HeuristicState:
     deflect_explore: jax.Array  # [] bool
     deflect_skip: jax.Array  # [] bool
     sweep_stall_steps: jax.Array  # [] int32 (0: off)
+    wall_touch_m: jax.Array  # [] float32 (0: off)
 
 
 SWEEP_KNOBS = ("explore_steps", "stall_steps", "low_speed", "open_speed", "probes", "deflect_backoff_m",
-               "deflect_explore", "deflect_skip", "sweep_stall_steps")  # fmt: skip
+               "deflect_explore", "deflect_skip", "sweep_stall_steps", "wall_touch_m")  # fmt: skip
 """The config's fields its state carries, and act reads from the state: tunings that differ only in
 these run as one compiled policy (`sweep`)."""
 
@@ -309,6 +321,7 @@ def init_state(config: HeuristicConfig) -> HeuristicState:
         deflect_explore=jnp.bool_(config.deflect_explore),
         deflect_skip=jnp.bool_(config.deflect_skip),
         sweep_stall_steps=jnp.int32(config.sweep_stall_steps),
+        wall_touch_m=jnp.float32(config.wall_touch_m),
     )
 
 
@@ -338,10 +351,11 @@ def _newest_ee(config: HeuristicConfig, policy_obs: jax.Array):
 
 
 def _newest(config: HeuristicConfig, policy_obs: jax.Array):
+    """(ee [3], taxels [N], palm direction [2], taxel positions [N, 3] or None, hand angles h_t [6])."""
     o, ee = _newest_ee(config, policy_obs)
     taxels = o[config.taxel_offset : config.taxel_offset + config.num_taxels]
     hand = o[config.taxel_offset - len(config.hand_ranges) : config.taxel_offset]  # h_t, just before f_t
-    return ee, taxels, palm_direction(o[3:9]), _contact_point(config, o, ee, taxels, hand), hand
+    return ee, taxels, palm_direction(o[3:9]), _taxel_world(config, o, ee, hand), hand
 
 
 def weld_deflection(config: HeuristicConfig, policy_obs: jax.Array) -> jax.Array:
@@ -363,19 +377,36 @@ def cloud_grew(config: HeuristicConfig, policy_obs: jax.Array) -> jax.Array:
     return jnp.any(new != old) | (policy_obs[k * d + k - 2] <= 0)
 
 
-def _contact_point(config: HeuristicConfig, o: jax.Array, ee: jax.Array, taxels: jax.Array, h: jax.Array) -> jax.Array:
-    """Where the hand touches: the reading-weighted mean of the active taxels' positions (forward
-    kinematics of the observed hand pose and angles), or the end-effector centre without
-    kinematics or contact."""
+def _taxel_world(config: HeuristicConfig, o: jax.Array, ee: jax.Array, h: jax.Array) -> jax.Array | None:
+    """[N, 3] the taxels' positions (forward kinematics of the observed hand pose and angles), or None
+    without kinematics."""
     if config.kinematics is None:
-        return ee
+        return None
     r = jnp.asarray(config.hand_ranges)
     actuated = r[:, 0] + h * (r[:, 1] - r[:, 0])
     rot = euler_matrix(o[3:9])
     pos, _ = taxel_positions(config.kinematics, palm_from_ee(config.kinematics, ee, rot), mat_to_quat(rot), actuated)
+    return pos
+
+
+def _contact_point(config: HeuristicConfig, ee: jax.Array, taxels: jax.Array, pos: jax.Array | None) -> jax.Array:
+    """Where the hand touches: the reading-weighted mean of the active taxels' positions `pos`, or the
+    end-effector centre without kinematics or contact."""
+    if pos is None:
+        return ee
     w = jnp.where(taxels > config.contact_threshold, taxels, 0.0)
     total = jnp.sum(w)
     return jnp.where(total > 0, w @ pos / jnp.where(total > 0, total, 1.0), ee)
+
+
+def on_walls(config: HeuristicConfig, wall_touch_m: jax.Array, points: jax.Array) -> jax.Array:
+    """[...] bool: `points` [..., 3] within `wall_touch_m` of (or past) a bin wall's inner plane in x or
+    y, below the walls' top (`HeuristicConfig.wall_touch_m`; all False when it is 0 or there is no bin)."""
+    if config.bin_lower_m is None:
+        return jnp.zeros(points.shape[:-1], bool)
+    lo, hi = jnp.asarray(config.bin_lower_m[:2]), jnp.asarray(config.bin_upper_m[:2])
+    gap = jnp.min(jnp.concatenate([points[..., :2] - lo, hi - points[..., :2]], axis=-1), axis=-1)
+    return (wall_touch_m > 0) & (gap < wall_touch_m) & (points[..., 2] < config.wall_height_m)
 
 
 def euler_matrix(sin_cos: jax.Array) -> jax.Array:
@@ -413,8 +444,12 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     """One step: (memory, obs["state"] [k*D + k]) -> (action [12] in [-1, 1], memory)."""
     waypoints = jnp.asarray(raster(config))
     n_wp = waypoints.shape[0]
-    ee, taxels, palm, touch, hand_angles = _newest(config, policy_obs)
-    touching = jnp.max(taxels) > config.contact_threshold
+    ee, taxels, palm, pos, hand_angles = _newest(config, policy_obs)
+    touching = jnp.max(taxels) > config.contact_threshold  # anything: the hand slows
+    # an object (wall_touch_m: the taxels on the walls left out): what explorations start on and learn from
+    found = taxels if pos is None else jnp.where(on_walls(config, state.wall_touch_m, pos), 0.0, taxels)
+    touch = _contact_point(config, ee, found, pos)
+    found = jnp.max(found) > config.contact_threshold
     near_explored = jnp.any(
         state.explored_mask
         & (jnp.linalg.norm(state.explored[:, :2] - touch[None, :2], axis=-1) < config.explored_radius_m)
@@ -424,13 +459,13 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     low = ee[2] < config.wall_height_m + config.tip_offset_m
     pushed = (state.deflect_backoff_m > 0) & (weld_deflection(config, policy_obs) > state.deflect_backoff_m) & low
     bumped = state.deflect_explore & pushed  # met, where a taxel reads or not: explore there too
-    start = (state.phase == SWEEP) & (touching | bumped) & ~near_explored & ~last
+    start = (state.phase == SWEEP) & (found | bumped) & ~near_explored & ~last
     phase = jnp.where(start, EXPLORE, state.phase)
     contact = jnp.where(start, touch, state.contact)
     timer = jnp.where(start, 0, state.timer)
     objects = state.objects + start.astype(jnp.int32)
     # The object's x, y: the running mean of the contact's while touching it.
-    learn = (phase == EXPLORE) & touching & ~start
+    learn = (phase == EXPLORE) & found & ~start
     touches = jnp.where(start, 1, state.touches + learn.astype(jnp.int32))
     centre = jnp.where(start, touch[:2],
                        jnp.where(learn, state.centre + (touch[:2] - state.centre) / touches, state.centre))  # fmt: skip
@@ -646,6 +681,9 @@ class HeuristicTuning:
     (`HeuristicConfig.sweep_stall_steps`); over the three static seeds' 432 episodes with the reflex a
     target with both distractors in earlier raster rows was never touched in 74 % of them, one with
     none in 10 % (CPU reconstruction of the scenes' resets against the committed episodes, README)."""
+    wall_touch_m: float = 0.0
+    """`HeuristicConfig.wall_touch_m`: taxels within this of a bin wall's inner plane read the wall, not
+    an object (0: off): no exploration starts on them. Not yet measured on the GPU."""
 
     def __post_init__(self):  # refused when the experiment is loaded, before anything runs
         for name in ("low_speed", "open_speed"):
@@ -664,9 +702,10 @@ class HeuristicTuning:
                 raise ValueError(f"heuristic.{name} must be a whole number of steps >= 0 (0: off), got {v!r}")
         if not isinstance(self.probes, int) or self.probes < 1:
             raise ValueError(f"heuristic.probes must be a whole number of ring poses >= 1, got {self.probes!r}")
-        if not isinstance(self.deflect_backoff_m, (int, float)) or not self.deflect_backoff_m >= 0:
-            raise ValueError(f"heuristic.deflect_backoff_m must be a distance >= 0 (m; 0: off), got "
-                             f"{self.deflect_backoff_m!r}")  # fmt: skip
+        for name in ("deflect_backoff_m", "wall_touch_m"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not v >= 0:
+                raise ValueError(f"heuristic.{name} must be a distance >= 0 (m; 0: off), got {v!r}")
         for name in ("deflect_explore", "deflect_skip"):
             v = getattr(self, name)
             if not isinstance(v, bool):
@@ -729,5 +768,6 @@ def make_heuristic(env, tuning: HeuristicTuning | None = None) -> HeuristicConfi
         deflect_explore=tuning.deflect_explore,
         deflect_skip=tuning.deflect_skip,
         sweep_stall_steps=tuning.sweep_stall_steps,
+        wall_touch_m=float(tuning.wall_touch_m),
         kinematics=make_hand_kinematics(env.scene.mj_model),
     )
