@@ -553,6 +553,8 @@ def test_make_heuristic_explores_every_object_when_scored_per_object():
     for bad, why in (({"stall_steps": -5}, "heuristic.stall_steps must be a whole number of steps >= 0"),
                      ({"sweep_stall_steps": 2.5}, "heuristic.sweep_stall_steps must be a whole number"),
                      ({"sweep_stall_steps": -1}, "heuristic.sweep_stall_steps must be a whole number"),
+                     ({"wall_touch_m": -0.01}, "heuristic.wall_touch_m must be a distance >= 0"),
+                     ({"wall_touch_m": True}, "heuristic.wall_touch_m must be a distance >= 0"),
                      ({"explore_steps": 0}, "heuristic.explore_steps must be >= 1"),
                      ({"probes": 0}, "heuristic.probes must be a whole number"),
                      ({"probes": 2.5}, "heuristic.probes must be a whole number"),
@@ -900,3 +902,61 @@ def test_a_sweeping_hand_held_in_one_place_gives_up_its_waypoint():
     for t in range(30):
         _, s = act(cfg, s, _obs(wp[0] + np.array([0.3 - 0.0025 * t, 0.0, 0.0])))
     assert int(s.waypoint) == 0 and int(s.still) < 8
+
+
+def test_taxels_on_a_bin_wall_start_no_exploration_and_move_no_centre(hand_kinematics):
+    """`wall_touch_m`: a taxel within it of a wall's inner plane (below the walls' top) reads the wall:
+    alone it starts no exploration (it does with the knob off, or above the walls' top), beside an
+    object's taxel the contact is that taxel's position alone, and exploring it leaves the centre be;
+    pressing the wall still backs the hand off."""
+    import dataclasses
+
+    import jax
+
+    ee = np.array([0.7, 0.0, 0.1])
+    base = dataclasses.replace(CFG, kinematics=hand_kinematics, backoff_threshold=0.8)
+    obs0 = np.array(_obs(ee))
+    o = obs0[OBS_SIZE : 2 * OBS_SIZE]
+    o[3:9] = [0, 0, 1, 1, 1, 0]  # sin, cos of the Euler angles: turned 90 degrees about z, fingers along +y
+    pos = np.asarray(h._taxel_world(base, jnp.asarray(o), jnp.asarray(ee, jnp.float32), jnp.asarray(o[15:21])))
+    low = pos[:, 2] < base.wall_height_m
+    i = int(np.flatnonzero(low)[np.argmax(pos[low, 1])])  # the taxel nearest the +y wall
+    j = int(np.flatnonzero(low & (pos[:, 1] < pos[i, 1] - 0.03))[0])  # one 3 cm or more inside it
+    wall_y = pos[i, 1] + 0.008
+    cfg = dataclasses.replace(base, bin_lower_m=(0.2, -0.4), bin_upper_m=(1.2, float(wall_y)), wall_touch_m=0.01)
+    off = dataclasses.replace(cfg, wall_touch_m=0.0)
+    act = jax.jit(lambda c, s, x: h.act(c, s, x), static_argnums=0)
+
+    def obs(readings, dz=0.0):
+        x = obs0.copy()
+        x[OBS_SIZE : 2 * OBS_SIZE] = o
+        x[OBS_SIZE : OBS_SIZE + 3] = 2 * (ee + [0, 0, dz] - np.array(LO)) / (np.array(HI) - np.array(LO)) - 1
+        t = OBS_SIZE + cfg.taxel_offset
+        x[t : t + cfg.num_taxels] = 0
+        for k, v in readings.items():
+            x[t + k] = v
+        return jnp.asarray(x)
+
+    _, s = act(cfg, h.init_state(cfg), obs({i: 0.5}))
+    assert int(s.phase) == h.SWEEP and int(s.objects) == 0
+    _, s = act(off, h.init_state(off), obs({i: 0.5}))
+    assert int(s.phase) == h.EXPLORE
+    np.testing.assert_allclose(s.contact, pos[i], atol=1e-5)
+    _, s = act(cfg, h.init_state(cfg), obs({i: 0.5}, dz=0.25))  # above the walls' top: not the wall
+    assert int(s.phase) == h.EXPLORE
+    np.testing.assert_allclose(s.contact, pos[i] + [0, 0, 0.25], atol=1e-5)
+    _, s = act(off, h.init_state(off), obs({i: 0.5, j: 0.25}))
+    np.testing.assert_allclose(s.contact, (0.5 * pos[i] + 0.25 * pos[j]) / 0.75, atol=1e-5)
+    _, s = act(cfg, h.init_state(cfg), obs({i: 0.5, j: 0.25}))
+    assert int(s.phase) == h.EXPLORE
+    np.testing.assert_allclose(s.contact, pos[j], atol=1e-5)
+    a, s2 = act(cfg, s, obs({i: 0.9}))  # exploring, the wall pressed past backoff_threshold
+    np.testing.assert_allclose(s2.centre, s.centre, atol=1e-7)
+    assert int(s2.touches) == int(s.touches) and float(a[2]) == 1.0
+    _, s3 = act(off, s.replace(wall_touch_m=jnp.float32(0.0)), obs({i: 0.5}))  # the knob is the state's
+    assert np.linalg.norm(s3.centre - s.centre) > 0.015 and int(s3.touches) == int(s.touches) + 1
+    far = dataclasses.replace(cfg, bin_upper_m=(1.2, float(pos[i, 1] + 0.012)))  # 12 mm from the wall: an object
+    _, s = act(far, h.init_state(far), obs({i: 0.5}))
+    assert int(s.phase) == h.EXPLORE
+    with pytest.raises(ValueError, match="wall_touch_m needs the bin's walls"):
+        dataclasses.replace(base, wall_touch_m=0.01)
