@@ -676,14 +676,19 @@ class HeuristicTuning:
     sweep_stall_steps: int = 0
     """`HeuristicConfig.sweep_stall_steps`: a sweeping hand held in one place this many steps heads for
     the next waypoint (0: off). Off by default so that every committed run folder rebuilds the teacher
-    it had (their `experiment.json` predate the knob); not yet measured on the GPU. On static objects
-    a distractor under or before a waypoint held the hand there to the episode's end
-    (`HeuristicConfig.sweep_stall_steps`); over the three static seeds' 432 episodes with the reflex a
-    target with both distractors in earlier raster rows was never touched in 74 % of them, one with
-    none in 10 % (CPU reconstruction of the scenes' resets against the committed episodes, README)."""
+    it had (their `experiment.json` predate the knob). On static objects a distractor under or before
+    a waypoint held the hand there to the episode's end (`HeuristicConfig.sweep_stall_steps`); over the
+    three static seeds' 432 episodes with the reflex a target with both distractors in earlier raster
+    rows was never touched in 74 % of them, one with none in 10 % (CPU reconstruction of the scenes'
+    resets against the committed episodes, README). 40 with `wall_touch_m` 0.01, on 112 static scenes
+    (seed 23, H100, 3d48582, `raw_heuristic_h100_3d48582_static_stall_wall_seed23/`): 37.5 % success
+    against the reflex alone's 20.5 % (23 won / 4 lost, exact McNemar p 0.0003), never-touched targets
+    0.9 % against 28.6 %; `configs/experiment_paper_static.json` sets both. Each alone, and free
+    objects, not measured."""
     wall_touch_m: float = 0.0
     """`HeuristicConfig.wall_touch_m`: taxels within this of a bin wall's inner plane read the wall, not
-    an object (0: off): no exploration starts on them. Not yet measured on the GPU."""
+    an object (0: off): no exploration starts on them. Measured only together with `sweep_stall_steps`
+    (see there)."""
 
     def __post_init__(self):  # refused when the experiment is loaded, before anything runs
         for name in ("low_speed", "open_speed"):

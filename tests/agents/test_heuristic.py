@@ -942,6 +942,8 @@ def test_taxels_on_a_bin_wall_start_no_exploration_and_move_no_centre(hand_kinem
     _, s = act(off, h.init_state(off), obs({i: 0.5}))
     assert int(s.phase) == h.EXPLORE
     np.testing.assert_allclose(s.contact, pos[i], atol=1e-5)
+    _, s = act(off, h.init_state(off).replace(wall_touch_m=jnp.float32(0.01)), obs({i: 0.5}))
+    assert int(s.phase) == h.SWEEP  # the state's knob, not the config's (a sweep's tunings differ in it)
     _, s = act(cfg, h.init_state(cfg), obs({i: 0.5}, dz=0.25))  # above the walls' top: not the wall
     assert int(s.phase) == h.EXPLORE
     np.testing.assert_allclose(s.contact, pos[i] + [0, 0, 0.25], atol=1e-5)
