@@ -185,7 +185,8 @@ class HeuristicConfig:
     explored centre, and the contact is located at the other active taxels only (it still slows the
     hand and still backs it off when pressing). The open sweep's fingers reach past the palm's
     `open_wall_clearance_m` to the walls: a CPU trace (seed 21, the reflex on) started two explorations
-    of the +y wall at the last row's start, ~480 steps. Needs `bin_lower_m`. `HeuristicTuning.wall_touch_m`."""
+    of the +y wall at the last row's start, ~480 steps. Needs `bin_lower_m` and `kinematics`.
+    `HeuristicTuning.wall_touch_m`."""
     open_hand_max: float = 0.1
     """The hand counts as open while every observed actuated angle is below this fraction of its range."""
     kinematics: HandKinematics | None = None
@@ -209,6 +210,8 @@ class HeuristicConfig:
             raise ValueError(f"HeuristicConfig.wall_touch_m must be >= 0 (m; 0: off), got {self.wall_touch_m}")
         if self.wall_touch_m > 0 and self.bin_lower_m is None:
             raise ValueError("HeuristicConfig.wall_touch_m needs the bin's walls (bin_lower_m, bin_upper_m)")
+        if self.wall_touch_m > 0 and self.kinematics is None:
+            raise ValueError("HeuristicConfig.wall_touch_m needs the hand's kinematics (where each taxel is)")
         if self.sweep_stall_steps < 0:
             raise ValueError(f"HeuristicConfig.sweep_stall_steps must be >= 0 (0: off), got {self.sweep_stall_steps}")
         if not self.deflect_backoff_m >= 0:
@@ -447,9 +450,9 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     ee, taxels, palm, pos, hand_angles = _newest(config, policy_obs)
     touching = jnp.max(taxels) > config.contact_threshold  # anything: the hand slows
     # an object (wall_touch_m: the taxels on the walls left out): what explorations start on and learn from
-    found = taxels if pos is None else jnp.where(on_walls(config, state.wall_touch_m, pos), 0.0, taxels)
-    touch = _contact_point(config, ee, found, pos)
-    found = jnp.max(found) > config.contact_threshold
+    on_object = taxels if pos is None else jnp.where(on_walls(config, state.wall_touch_m, pos), 0.0, taxels)
+    touch = _contact_point(config, ee, on_object, pos)
+    found = jnp.max(on_object) > config.contact_threshold
     near_explored = jnp.any(
         state.explored_mask
         & (jnp.linalg.norm(state.explored[:, :2] - touch[None, :2], axis=-1) < config.explored_radius_m)

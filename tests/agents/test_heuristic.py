@@ -962,3 +962,5 @@ def test_taxels_on_a_bin_wall_start_no_exploration_and_move_no_centre(hand_kinem
     assert int(s.phase) == h.EXPLORE
     with pytest.raises(ValueError, match="wall_touch_m needs the bin's walls"):
         dataclasses.replace(base, wall_touch_m=0.01)
+    with pytest.raises(ValueError, match="wall_touch_m needs the hand's kinematics"):
+        dataclasses.replace(cfg, kinematics=None)
