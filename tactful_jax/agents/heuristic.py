@@ -99,6 +99,13 @@ class HeuristicConfig:
     taxel reading can trigger the retreat. `make_heuristic` sets 0.25."""
     touch_speed: float = 1.0
     """Fraction of the largest step while a taxel reads contact. `make_heuristic` sets 0.2."""
+    low_turn_speed: float = 1.0
+    """Fraction of the largest wrist turn (about world z: aiming the palm, the odd probes' wrist
+    motion) used below the walls' top (1: uncapped). `low_speed` caps the translation only: at the
+    full 0.05 rad a step a fingertip ~0.15 m from the axis moves ~7.5 mm a step, three times the
+    capped translation. All three force stops of a 4-scene CPU trace of the static experiment (seed 23,
+    `safety_stops.jsonl`, 6068860) came in one step (to 50-75 N) while the wrist turned at full rate,
+    distal links into the cup. Not yet measured on the GPU. `HeuristicTuning.low_turn_speed`."""
     open_speed: float = 1.0
     """Fraction of the hand's largest opening step used to open it while exploring (closing is
     guarded instead: `guarded_grasp`). A finger swinging open at full rate met a cup's wall with 54.5 N
@@ -206,6 +213,8 @@ class HeuristicConfig:
             raise ValueError(f"HeuristicConfig.explore_steps must be >= 1, got {self.explore_steps}")
         if self.probes < 1:
             raise ValueError(f"HeuristicConfig.probes must be >= 1, got {self.probes}")
+        if not 0 < self.low_turn_speed <= 1:
+            raise ValueError(f"HeuristicConfig.low_turn_speed must be a fraction in (0, 1], got {self.low_turn_speed}")
         if not self.wall_touch_m >= 0:
             raise ValueError(f"HeuristicConfig.wall_touch_m must be >= 0 (m; 0: off), got {self.wall_touch_m}")
         if self.wall_touch_m > 0 and self.bin_lower_m is None:
@@ -262,10 +271,11 @@ class HeuristicState:
     deflect_skip: jax.Array  # [] bool
     sweep_stall_steps: jax.Array  # [] int32 (0: off)
     wall_touch_m: jax.Array  # [] float32 (0: off)
+    low_turn_speed: jax.Array  # [] float32 (1: uncapped)
 
 
 SWEEP_KNOBS = ("explore_steps", "stall_steps", "low_speed", "open_speed", "probes", "deflect_backoff_m",
-               "deflect_explore", "deflect_skip", "sweep_stall_steps", "wall_touch_m")  # fmt: skip
+               "deflect_explore", "deflect_skip", "sweep_stall_steps", "wall_touch_m", "low_turn_speed")  # fmt: skip
 """The config's fields its state carries, and act reads from the state: tunings that differ only in
 these run as one compiled policy (`sweep`)."""
 
@@ -325,6 +335,7 @@ def init_state(config: HeuristicConfig) -> HeuristicState:
         deflect_skip=jnp.bool_(config.deflect_skip),
         sweep_stall_steps=jnp.int32(config.sweep_stall_steps),
         wall_touch_m=jnp.float32(config.wall_touch_m),
+        low_turn_speed=jnp.float32(config.low_turn_speed),
     )
 
 
@@ -565,7 +576,8 @@ def act(config: HeuristicConfig, state: HeuristicState, policy_obs: jax.Array):
     err = jnp.arctan2(palm[0] * want[1] - palm[1] * want[0], palm @ want)
     aim = jnp.clip(jnp.clip(err / config.max_rotation_rad, -1.0, 1.0) + 0.3 * wrist, -1.0, 1.0)
     aiming = config.aim_palm & (((phase == EXPLORE) & (jnp.linalg.norm(to_obj) > 0.01)) | sweep_aim)
-    rotate = jnp.array([0.0, 0.0, 1.0]) * jnp.where(aiming, aim, wrist)
+    turn = jnp.where(low, state.low_turn_speed, 1.0)
+    rotate = jnp.array([0.0, 0.0, 1.0]) * jnp.clip(jnp.where(aiming, aim, wrist), -turn, turn)
     action = jnp.concatenate([translate, rotate, hand])
 
     # Pushed off while exploring (deflect_skip): this probe's pose is blocked, on to the next one.
@@ -648,6 +660,10 @@ class HeuristicTuning:
     with 42.8 N in one step from none (`benchmarks/safety_stops.py`, seed 7, episode 2)."""
     open_speed: float = 1.0
     """`HeuristicConfig.open_speed`: the fraction of the largest opening step while exploring."""
+    low_turn_speed: float = 1.0
+    """`HeuristicConfig.low_turn_speed`: the fraction of the largest wrist turn used below the walls'
+    top (1: uncapped, the default: every committed run folder rebuilds its teacher so). Not yet measured
+    on the GPU."""
     probes: int = 6
     """`HeuristicConfig.probes`: poses on the ring an exploration visits in turn, explore_steps /
     probes steps each (a descent and a grasp). Halving explore_steps at 6 probes halved each probe
@@ -694,7 +710,7 @@ class HeuristicTuning:
     (see there)."""
 
     def __post_init__(self):  # refused when the experiment is loaded, before anything runs
-        for name in ("low_speed", "open_speed"):
+        for name in ("low_speed", "open_speed", "low_turn_speed"):
             v = getattr(self, name)
             if not isinstance(v, (int, float)) or not 0 < v <= 1:
                 raise ValueError(f"heuristic.{name} must be a fraction of the largest step in (0, 1], got {v!r}")
@@ -777,5 +793,6 @@ def make_heuristic(env, tuning: HeuristicTuning | None = None) -> HeuristicConfi
         deflect_skip=tuning.deflect_skip,
         sweep_stall_steps=tuning.sweep_stall_steps,
         wall_touch_m=float(tuning.wall_touch_m),
+        low_turn_speed=float(tuning.low_turn_speed),
         kinematics=make_hand_kinematics(env.scene.mj_model),
     )

@@ -312,7 +312,13 @@ def test_grasps_open_on_the_way_in_and_close_once_settled():
 def test_tuning_speeds_are_fractions_and_name_the_method():
     assert h.label(h.HeuristicTuning(open_speed=0.5, low_speed=0.15)) == "heuristic_low_speed_0.15_open_speed_0.5"
     assert h.label(h.HeuristicTuning()) == "heuristic"
-    for bad in ({"low_speed": 0.0}, {"open_speed": 1.5}, {"open_speed": "fast"}):
+    for bad in (
+        {"low_speed": 0.0},
+        {"open_speed": 1.5},
+        {"open_speed": "fast"},
+        {"low_turn_speed": 0.0},
+        {"low_turn_speed": 1.2},
+    ):
         with pytest.raises(ValueError, match=f"heuristic.{next(iter(bad))} must be a fraction"):
             h.HeuristicTuning(**bad)
 
@@ -396,6 +402,39 @@ def test_exploring_turns_the_palm_to_face_the_object():
         s = s.replace(timer=jnp.int32(1))  # stay in the first (even, no wrist motion) probe
     palm = np.asarray(quat_rotate(q, jnp.array([0.0, 1.0, 0.0]))[:2])
     np.testing.assert_allclose(palm / np.linalg.norm(palm), [0.0, 1.0], atol=0.05)  # facing +y: the object
+
+
+def test_below_the_walls_top_the_wrist_turns_at_most_low_turn_speed():
+    """`low_turn_speed`: inside the bin the aiming turn is clipped to that fraction of the largest
+    turn (read from the state), above the walls' top it is not, and a turn already below it passes."""
+    import dataclasses
+
+    import jax
+
+    from tactful_jax.geometry.transforms import axis_angle_to_quat, quat_mul, quat_rotate
+    from tactful_jax.sim.scene import TOOL_DOWN_QUAT
+
+    full = dataclasses.replace(CFG, aim_palm=True, max_rotation_rad=0.05)
+    capped = dataclasses.replace(full, low_turn_speed=0.3)
+    act = jax.jit(lambda c, s, o: h.act(c, s, o), static_argnums=0)
+    contact = np.array([0.6, 0.0, 0.05])
+
+    def turn(c, yaw, dz=0.0, state=None):
+        _, s = act(c, h.init_state(c) if state is None else state, _obs(contact, touch=0.5))  # explore here
+        q = quat_mul(axis_angle_to_quat(jnp.array([0.0, 0.0, yaw])), jnp.asarray(TOOL_DOWN_QUAT, jnp.float32))
+        a, _ = act(c, s.replace(timer=jnp.int32(1)), _orientation_obs(contact + [0.0, -0.05, dz], q))
+        return float(a[5])
+
+    away = turn(full, 2.5)
+    assert abs(away) == 1.0  # palm facing away: the largest turn
+    assert turn(capped, 2.5) == pytest.approx(0.3 * np.sign(away))
+    assert turn(full, 2.5, state=h.init_state(full).replace(low_turn_speed=jnp.float32(0.3))) == pytest.approx(
+        0.3 * np.sign(away))  # fmt: skip
+    assert turn(capped, 2.5, dz=0.2) == away  # above the walls' top: uncapped
+    p0 = np.asarray(quat_rotate(jnp.asarray(TOOL_DOWN_QUAT, jnp.float32), jnp.array([0.0, 1.0, 0.0])))
+    facing = np.pi / 2 - np.arctan2(p0[1], p0[0]) + 0.005  # the palm 5 mrad off facing the object (+y)
+    near = turn(full, facing)  # a small turn
+    assert 0 < abs(near) < 0.3 and turn(capped, facing) == near
 
 
 def test_one_way_rows_sweep_towards_plus_x_and_return_above_the_walls():
