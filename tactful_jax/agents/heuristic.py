@@ -102,10 +102,11 @@ class HeuristicConfig:
     low_turn_speed: float = 1.0
     """Fraction of the largest wrist turn (about world z: aiming the palm, the odd probes' wrist
     motion) used below the walls' top (1: uncapped). `low_speed` caps the translation only: at the
-    full 0.05 rad a step a fingertip ~0.15 m from the axis moves ~7.5 mm a step, three times the
-    capped translation. All three force stops of a 4-scene CPU trace of the static experiment (seed 23,
-    `safety_stops.jsonl`, 6068860) came in one step (to 50-75 N) while the wrist turned at full rate,
-    distal links into the cup. Not yet measured on the GPU. `HeuristicTuning.low_turn_speed`."""
+    full 0.05 rad a step an open hand's fingertip taxels, 0.10-0.12 m from the turn's axis (forward
+    kinematics, tool down), move 5-6 mm a step, twice the capped translation (2.5 mm). All three force
+    stops of a 4-scene CPU trace of the static experiment (seed 23, `safety_stops.jsonl`, 6068860) came
+    in one step (to 50-75 N) while the wrist turned at full rate, distal links into the cup. Not yet
+    measured on the GPU. `HeuristicTuning.low_turn_speed`."""
     open_speed: float = 1.0
     """Fraction of the hand's largest opening step used to open it while exploring (closing is
     guarded instead: `guarded_grasp`). A finger swinging open at full rate met a cup's wall with 54.5 N
