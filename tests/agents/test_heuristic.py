@@ -953,7 +953,7 @@ def test_taxels_on_a_bin_wall_start_no_exploration_and_move_no_centre(hand_kinem
     import jax
 
     ee = np.array([0.7, 0.0, 0.1])
-    base = dataclasses.replace(CFG, kinematics=hand_kinematics, backoff_threshold=0.8)
+    base = dataclasses.replace(CFG, kinematics=hand_kinematics, backoff_threshold=0.8, touch_speed=0.2)
     obs0 = np.array(_obs(ee))
     o = obs0[OBS_SIZE : 2 * OBS_SIZE]
     o[3:9] = [0, 0, 1, 1, 1, 0]  # sin, cos of the Euler angles: turned 90 degrees about z, fingers along +y
@@ -976,8 +976,10 @@ def test_taxels_on_a_bin_wall_start_no_exploration_and_move_no_centre(hand_kinem
             x[t + k] = v
         return jnp.asarray(x)
 
-    _, s = act(cfg, h.init_state(cfg), obs({i: 0.5}))
+    a, s = act(cfg, h.init_state(cfg), obs({i: 0.5}))
     assert int(s.phase) == h.SWEEP and int(s.objects) == 0
+    free, _ = act(cfg, h.init_state(cfg), obs({}))  # nothing read: the sweep's full step
+    assert np.max(np.abs(a[:3])) <= 0.2 + 1e-6 < np.max(np.abs(free[:3]))  # the wall still slows the hand
     _, s = act(off, h.init_state(off), obs({i: 0.5}))
     assert int(s.phase) == h.EXPLORE
     np.testing.assert_allclose(s.contact, pos[i], atol=1e-5)
