@@ -27,6 +27,7 @@ like a folder's. Its rows carry the baseline's device and commit (--against-devi
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
 import math
 from pathlib import Path
@@ -47,11 +48,18 @@ def mcnemar_exact(won: int, lost: int) -> float:
 
 
 def load_folder(folder: Path) -> dict[str, list[dict]]:
-    """{method: episodes} of an evaluation folder, checked to be the same scenes in the same order."""
-    files = sorted(folder.glob("episodes_*.jsonl"))
+    """{method: episodes} of an evaluation folder (`episodes_<method>.jsonl`, or gzipped as committed:
+    `.jsonl.gz`), checked to be the same scenes in the same order."""
+    files = sorted([*folder.glob("episodes_*.jsonl"), *folder.glob("episodes_*.jsonl.gz")])
     if not files:
         raise ValueError(f"{folder}: no episodes_<method>.jsonl (an evaluation folder: tactful eval --eval-out)")
-    out = {f.name[len("episodes_") : -len(".jsonl")]: [json.loads(line) for line in f.open()] for f in files}
+    out = {}
+    for f in files:
+        method = f.name[len("episodes_") :].removesuffix(".gz").removesuffix(".jsonl")
+        if method in out:
+            raise ValueError(f"{folder}: episodes of {method} twice (.jsonl and .jsonl.gz)")
+        with gzip.open(f, "rt") if f.suffix == ".gz" else f.open() as fh:
+            out[method] = [json.loads(line) for line in fh]
     first, ref = next(iter(out.items()))
     for method, eps in out.items():
         if len(eps) != len(ref):

@@ -70,3 +70,21 @@ def test_distill_goes_on_from_a_run_folder_in_the_tree(tmp_path):
         assert not run.exists() and len([c for c in log.read_text().splitlines() if "distill_quality" in c]) == 1
     finally:
         shutil.rmtree(run, ignore_errors=True)
+
+
+def test_gpu_deterministic_adds_xla_s_deterministic_ops_and_a_bad_value_is_refused(tmp_path):
+    path, log = _stand_ins(tmp_path)
+    (tmp_path / "bin" / "python3").write_text(f'#!/bin/sh\necho "python3 XLA_FLAGS=[$XLA_FLAGS] $*" >> "{log}"\n')
+    env = {**os.environ, **path, "OUT": str(tmp_path / "out"), "XLA_FLAGS": "--xla_cpu_x=1"}
+    for value, want in (("1", "[--xla_cpu_x=1 --xla_gpu_deterministic_ops=true]"), ("0", "[--xla_cpu_x=1]")):
+        log.unlink(missing_ok=True)
+        r = subprocess.run(["bash", str(SCRIPT), "fitspeed"], cwd=tmp_path, capture_output=True, text=True,
+                           env={**env, "GPU_DETERMINISTIC": value})  # fmt: skip
+        assert r.returncode == 0, r.stderr
+        fit = [c for c in log.read_text().splitlines() if "distill_fit_speed.py" in c]
+        assert len(fit) == 1 and f"XLA_FLAGS={want} " in fit[0], fit
+    log.unlink()
+    r = subprocess.run(["bash", str(SCRIPT), "fitspeed"], cwd=tmp_path, capture_output=True, text=True,
+                       env={**env, "GPU_DETERMINISTIC": "yes"})  # fmt: skip
+    assert r.returncode == 2 and "GPU_DETERMINISTIC must be 0 or 1, not 'yes'" in r.stderr, r.stderr
+    assert not log.exists()

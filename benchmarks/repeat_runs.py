@@ -1,0 +1,106 @@
+"""How much one evaluation's success moves when the same method runs again on the same scenes: the
+noise floor under every paired comparison (paired_episodes.py). Each (--dir folder, --method) present
+is one run; every run must hold the same scenes in the same order (checked like paired_episodes.py).
+Over the runs: the success rate's mean, standard deviation (n - 1), lowest and highest; over every
+pair of runs, the mean fraction of scenes whose success agrees (`pair_agreement`), the mean fraction
+of episodes that came out identical (the same outcome, steps and cloud points: `identical_episodes`)
+and the smallest exact McNemar p between two runs (`min_pair_mcnemar_p`: how decisive a difference
+pure repetition can look); over the scenes, the fractions every run won, no run won, and some but not
+all won (`scenes_always_won`, `scenes_never_won`, `scenes_mixed`).
+
+    python benchmarks/repeat_runs.py --dir benchmarks/results/raw_heuristic_h200_aec0572_repeats/call1 \\
+        --dir benchmarks/results/raw_heuristic_h200_aec0572_repeats/call3 \\
+        --method heuristic_deflect_backoff_m_0.0012_sweep_stall_steps_40_wall_touch_m_0.01 \\
+        --device "gpu:NVIDIA H200" --commit aec0572 --out benchmarks/results/repeat_runs.jsonl
+
+Several --method names pool runs of tunings taken as the same (e.g. one that differs by a knob's
+last digit). The episodes were measured elsewhere (--device, --commit); `analysed_commit` names
+this script's code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import statistics
+from pathlib import Path
+
+from _common import commit as analysed
+from paired_episodes import check_same_scenes, compare, load_folder
+
+BENCH = "repeat_runs"
+
+
+def won(episodes: list[dict]) -> list[bool]:
+    return [("success" in e["ended"]) for e in episodes]
+
+
+def identical(a: dict, b: dict) -> bool:
+    """The same outcome, length and cloud: the two runs of the scene did not diverge in anything scored."""
+    return a["ended"] == b["ended"] and a["steps"] == b["steps"] and a["points"] == b["points"]
+
+
+def spread(runs: list[list[dict]]) -> dict:
+    """The statistics above for runs of the same scenes (at least two)."""
+    if len(runs) < 2:
+        raise ValueError(f"repeat runs: {len(runs)} run(s) given; the spread needs at least 2")
+    wins = [won(r) for r in runs]
+    rates = [sum(w) / len(w) for w in wins]
+    pairs = list(itertools.combinations(range(len(runs)), 2))
+    agree = [sum(x == y for x, y in zip(wins[i], wins[j], strict=True)) / len(wins[i]) for i, j in pairs]
+    same = [sum(identical(x, y) for x, y in zip(runs[i], runs[j], strict=True)) / len(runs[i]) for i, j in pairs]
+    ps = [compare(runs[i], runs[j])["p"] for i, j in pairs]
+    per_scene = [sum(col) for col in zip(*wins, strict=True)]
+    n = len(per_scene)
+    return {"success_mean": statistics.fmean(rates), "success_std": statistics.stdev(rates),
+            "success_min": min(rates), "success_max": max(rates), "pair_agreement": statistics.fmean(agree),
+            "identical_episodes": statistics.fmean(same), "min_pair_mcnemar_p": min(ps),
+            "scenes_always_won": sum(c == len(runs) for c in per_scene) / n,
+            "scenes_never_won": sum(c == 0 for c in per_scene) / n,
+            "scenes_mixed": sum(0 < c < len(runs) for c in per_scene) / n, "scenes": n}  # fmt: skip
+
+
+UNITS = {"success_mean": "fraction", "success_std": "fraction", "success_min": "fraction", "success_max": "fraction",
+         "pair_agreement": "fraction", "identical_episodes": "fraction", "min_pair_mcnemar_p": "probability",
+         "scenes_always_won": "fraction", "scenes_never_won": "fraction", "scenes_mixed": "fraction"}  # fmt: skip
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--dir", action="append", required=True, help="an evaluation folder (repeat)")
+    p.add_argument("--method", action="append", required=True, help="a method whose runs count (repeat: pooled)")
+    p.add_argument("--device", required=True, help="the device that ran the episodes")
+    p.add_argument("--commit", required=True, help="the code that ran them")
+    p.add_argument("--out", help="append the rows to this JSON-lines file")
+    args = p.parse_args(argv)
+    runs, names = [], []
+    for d in args.dir:
+        folder = load_folder(Path(d))
+        if not any(m in folder for m in args.method):
+            p.error(f"{d}: none of the methods {args.method} (methods: {sorted(folder)})")
+        for m in (m for m in args.method if m in folder):
+            eps = folder[m]
+            if runs and len(eps) != len(runs[0]):
+                p.error(f"{d}: {m} has {len(eps)} episodes, {names[0]} {len(runs[0])}: not the same scenes")
+            if runs:
+                check_same_scenes(eps, runs[0], f"{d}: episode {{i}} of {m} is another scene than {names[0]}'s")
+            runs.append(eps)
+            names.append(f"{d}:{m}")
+    if len(runs) < 2:
+        p.error(f"{len(runs)} run found ({names}); the spread needs at least 2")
+    stats = spread(runs)
+    for metric, unit in UNITS.items():
+        row = {"benchmark": BENCH, "metric": metric, "value": stats[metric], "unit": unit, "device": args.device,
+               "batch": stats["scenes"], "commit": args.commit, "analysed_commit": analysed(),
+               "method": args.method[0], "methods": args.method, "runs": names}  # fmt: skip
+        line = json.dumps(row)
+        print(line, flush=True)
+        if args.out:
+            with open(args.out, "a") as fh:
+                fh.write(line + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

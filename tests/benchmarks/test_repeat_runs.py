@@ -1,0 +1,80 @@
+"""benchmarks/repeat_runs.py: the run-to-run spread by hand on three runs of four scenes (one folder
+gzipped, as committed), runs of other scenes and too few runs refused."""
+
+import gzip
+import json
+import os
+import sys
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "..", "benchmarks"))
+
+import repeat_runs  # noqa: E402
+
+S, T = "success", "timeout"
+TARGETS = ["cube", "deformed_cup", "cube", "deformed_cylinder"]
+# (ended, steps, points) of each scene: run 1 and 2 in folder a (methods h, h_x), run 3 in folder b (h)
+R1 = [(S, 10, 1), (S, 20, 2), (T, 30, 3), (T, 40, 4)]
+R2 = [(S, 10, 1), (T, 25, 2), (T, 30, 3), (T, 40, 4)]
+R3 = [(S, 10, 9), (S, 20, 2), (S, 35, 3), (T, 41, 4)]
+
+
+def _lines(run, targets=TARGETS):
+    return [json.dumps({"episode": i, "target": targets[i], "ended": [e], "steps": n, "points": k,
+                        "init_distance_m": 0.4 + 0.01 * i}) + "\n" for i, (e, n, k) in enumerate(run)]  # fmt: skip
+
+
+def _folders(tmp_path, r3_targets=TARGETS):
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.mkdir(), b.mkdir()
+    (a / "episodes_h.jsonl").write_text("".join(_lines(R1)))
+    (a / "episodes_h_x.jsonl").write_text("".join(_lines(R2)))
+    with gzip.open(b / "episodes_h.jsonl.gz", "wt") as f:
+        f.writelines(_lines(R3, r3_targets))
+    return a, b
+
+
+def test_the_spread_of_three_runs_matches_the_hand_count(tmp_path):
+    a, b = _folders(tmp_path)
+    out = tmp_path / "rows.jsonl"
+    argv = ["--dir", str(a), "--dir", str(b), "--method", "h", "--method", "h_x", "--device", "gpu:X", "--commit", "c"]
+    assert repeat_runs.main([*argv, "--out", str(out)]) == 0
+    rows = {r["metric"]: r for r in map(json.loads, out.open())}
+    assert rows["success_mean"]["runs"] == [f"{a}:h", f"{a}:h_x", f"{b}:h"]
+    assert all(r["batch"] == 4 and r["device"] == "gpu:X" and r["commit"] == "c" for r in rows.values())
+    want = {
+        "success_mean": 0.5, "success_std": 0.25, "success_min": 0.25, "success_max": 0.75,  # rates 2/4, 1/4, 3/4
+        # success agrees on scenes 0, 2, 3 (runs 1, 2), 0, 1, 3 (1, 3) and 0, 3 (2, 3)
+        "pair_agreement": (3 / 4 + 3 / 4 + 2 / 4) / 3,
+        # identical: scenes 0, 2, 3 (1, 2); 1 only (1, 3: scene 0's points, 2's outcome, 3's steps differ); none (2, 3)
+        "identical_episodes": (3 / 4 + 1 / 4 + 0) / 3,
+        # run 3 won scenes 1 and 2 from run 2 and lost none: p = 2 / 2**2; the other pairs split 1 / 0
+        "min_pair_mcnemar_p": 0.5,
+        "scenes_always_won": 1 / 4, "scenes_never_won": 1 / 4, "scenes_mixed": 2 / 4,  # wins per scene 3, 2, 1, 0
+    }  # fmt: skip
+    assert set(rows) == set(want)
+    for metric, value in want.items():
+        np.testing.assert_allclose(rows[metric]["value"], value, rtol=1e-12, err_msg=metric)
+
+
+def test_runs_of_other_scenes_or_too_few_runs_are_refused(tmp_path):
+    a, b = _folders(tmp_path, r3_targets=["cube", "deformed_cup", "deformed_cup", "deformed_cylinder"])
+    common = ["--device", "gpu:X", "--commit", "c"]
+    with pytest.raises(ValueError, match="episode 2 of h is another scene"):
+        repeat_runs.main(["--dir", str(a), "--dir", str(b), "--method", "h", *common])
+    with pytest.raises(SystemExit):  # one run of h_x alone
+        repeat_runs.main(["--dir", str(a), "--method", "h_x", *common])
+    with pytest.raises(SystemExit):  # b has no h_x
+        repeat_runs.main(["--dir", str(a), "--dir", str(b), "--method", "h_x", *common])
+    with pytest.raises(ValueError, match="at least 2"):
+        repeat_runs.spread([[]])
+
+
+def test_a_method_both_plain_and_gzipped_in_one_folder_is_refused(tmp_path):
+    a, _ = _folders(tmp_path)
+    with gzip.open(a / "episodes_h.jsonl.gz", "wt") as f:
+        f.writelines(_lines(R3))
+    with pytest.raises(ValueError, match="episodes of h twice"):
+        repeat_runs.main(["--dir", str(a), "--method", "h", "--method", "h_x", "--device", "gpu:X", "--commit", "c"])
