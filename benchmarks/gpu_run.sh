@@ -81,12 +81,14 @@ for what in "$@"; do
     # HEURISTIC_SWEEP='[{"explore_steps": 480}, {"stall_steps": 80}]': those tunings too, each on the same
     # HEURISTIC_ENVS scenes, in one compiled rollout of HEURISTIC_ENVS x (1 + tunings) scenes (ae67612, H200:
     # 5 x 128 scenes in 6.4 min with the compile). Back: $OUT/task_quality.jsonl and $OUT/heuristic_eval.tar.
+    # HEURISTIC_REPEATS=R: every method R times over on the same scenes in that rollout (<method>_repeat_<r>;
+    # benchmarks/repeat_runs.py reads their spread), R x (1 + tunings) x HEURISTIC_ENVS scenes in all.
     # HEURISTIC_SEED: the scenes (default 123); HEURISTIC_CONFIG: the experiment (default experiment_paper; e.g.
     # experiment_paper_static: static objects, the deflection reflex on). Set TACTFUL_COMMIT from this machine's git (the device's copy of .git names an older commit)
     heuristic) E=$(mktemp -d /tmp/eval_XXXX)
         timeout ${HEURISTIC_S:-420} python3 benchmarks/task_quality.py --run heuristic --config ${HEURISTIC_CONFIG:-experiment_paper} --envs ${HEURISTIC_ENVS:-768} \
         --steps 2000 ${HEURISTIC_OBJECTS:+--objects $HEURISTIC_OBJECTS} ${HEURISTIC_SET:+--set "$HEURISTIC_SET"} \
-        ${HEURISTIC_SWEEP:+--sweep "$HEURISTIC_SWEEP"} --seed ${HEURISTIC_SEED:-123} \
+        ${HEURISTIC_SWEEP:+--sweep "$HEURISTIC_SWEEP"} ${HEURISTIC_REPEATS:+--repeats $HEURISTIC_REPEATS} --seed ${HEURISTIC_SEED:-123} \
         --eval-out "$E" --out "$OUT/task_quality.jsonl"
         # one tar (a call returns at most 8 files: ae67612's sweep of five methods lost its task_quality.jsonl)
         (cd "$E" && tar -cf "$OUT/heuristic_eval.tar" eval_heuristic*.json episodes_heuristic*.jsonl chamfer_heuristic*.png) ;;

@@ -6,6 +6,8 @@ method (the heuristic, a BC folder or a PPO run), from `tactful eval`.
   python benchmarks/task_quality.py --run heuristic --config experiment_paper --objects sphere bottle torus ...
   python benchmarks/task_quality.py --run heuristic --config experiment_paper --envs 128 --steps 2000 \
       --sweep '[{"explore_steps": 480}, {"stall_steps": 80}]' --out r.jsonl   # three tunings, the same scenes
+  python benchmarks/task_quality.py --run heuristic --config experiment_paper_static --envs 112 --steps 2000 \
+      --repeats 3 --eval-out D --out r.jsonl   # the heuristic three times over (benchmarks/repeat_runs.py --dir D)
 
 Rows name the bin's objects (`bin`), whether the target is a held-out object (`held_out`) and whether
 the policy acted through the contact guard (`guard`: the evaluated experiment's `guard.enabled`; rows
@@ -52,6 +54,8 @@ def main() -> None:
     ap.add_argument("--objects", nargs="+", default=None, help="the bin's objects (default: the run's task's)")
     ap.add_argument("--sweep", default="", help="heuristic tunings besides the experiment's, on the same scenes in "
                     "one rollout (tactful eval --sweep): a JSON list of heuristic overrides")  # fmt: skip
+    ap.add_argument("--repeats", type=int, default=1, help="each method this many times over on the same scenes in "
+                    "that rollout (tactful eval --repeats)")  # fmt: skip
     ap.add_argument("--eval-out", default="", help="keep eval's tables and plots here (default: a temporary folder)")
     ap.add_argument("--out", default=None)
     args = ap.parse_args()
@@ -67,19 +71,21 @@ def main() -> None:
         cmd += ["--objects", *args.objects]
     if args.sweep:
         cmd += ["--sweep", args.sweep]
+    if args.repeats != 1:
+        cmd += ["--repeats", str(args.repeats)]
     t0 = time.perf_counter()
     if tactful(cmd) != 0:
         raise SystemExit("eval failed")
     minutes = round((time.perf_counter() - t0) / 60, 2)
     paths = sorted(p for p in os.listdir(folder) if p.startswith("eval_") and p.endswith(".json"))
-    want = 1 + (len(json.loads(args.sweep)) if args.sweep else 0)
+    want = (1 + (len(json.loads(args.sweep)) if args.sweep else 0)) * args.repeats
     if len(paths) != want:
         raise SystemExit(f"{folder} holds {len(paths)} evaluation tables ({paths}), this evaluation made {want}: "
                          "give --eval-out a fresh folder")  # fmt: skip
     exp, task = _experiment(args)
     scoring = "per_object" if task.per_object else "whole_cloud"
     # a sweep's methods were evaluated together: each row names them all (the same scenes, one rollout)
-    sweep = {"sweep": [p[len("eval_") : -len(".json")] for p in paths]} if args.sweep else {}
+    sweep = {"sweep": [p[len("eval_") : -len(".json")] for p in paths]} if len(paths) > 1 else {}
     for r in [r for p in paths for r in json.load(open(os.path.join(folder, p)))]:
         fields = dict(method=r["method"], object=r["object"], batch=r["episodes"], config=args.config,
                       steps=args.steps or None, seed=args.seed, eval_minutes=minutes, set=args.set or None,

@@ -550,10 +550,21 @@ def sweep_tunings(base, sweep: str) -> list:
     return tunings
 
 
+def repeated_methods(tunings: list, repeats: int) -> list[tuple[str, object]]:
+    """[(method, tuning)] of `eval --repeats`: every tuning `repeats` times over, the first time under
+    its own label, the r-th time after under `<label>_repeat_<r>` (r from 1)."""
+    from tactful_jax.agents import heuristic
+
+    if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
+        raise ValueError(f"--repeats must be an integer >= 1 (1: each method once), got {repeats!r}")
+    return [(heuristic.label(t) + (f"_repeat_{r}" if r else ""), t) for r in range(repeats) for t in tunings]
+
+
 def evaluate_sweep(args, envs: int, steps: int, seed: int) -> tuple:
     """(env, [(method, episode results)], experiment): the experiment's heuristic and each tuning of
     `args.sweep` on the same `envs` scenes each, in one compiled rollout (`heuristic.sweep`: they may
-    differ only in its SWEEP_KNOBS)."""
+    differ only in its SWEEP_KNOBS); with `args.repeats` R, every one of them R times over on those
+    scenes (`repeated_methods`): one run's spread (benchmarks/repeat_runs.py) in the same rollout."""
     import jax
     import jax.numpy as jnp
 
@@ -562,9 +573,13 @@ def evaluate_sweep(args, envs: int, steps: int, seed: int) -> tuple:
 
     if envs < 0 or steps < 0:
         raise ValueError("--envs and --steps must be >= 0 (0: the config's)")
+    repeats = getattr(args, "repeats", 1)
     if args.run != HEURISTIC:
-        raise ValueError(f"--sweep evaluates tunings of the heuristic (--run heuristic), not {args.run!r}")
-    tunings = sweep_tunings(run_experiment(HEURISTIC, args)[0].heuristic, args.sweep)  # refused before any env
+        what = "--sweep" if args.sweep else "--repeats"
+        raise ValueError(f"{what} evaluates tunings of the heuristic (--run heuristic), not {args.run!r}")
+    base = run_experiment(HEURISTIC, args)[0].heuristic
+    methods = repeated_methods(sweep_tunings(base, args.sweep) if args.sweep else [base], repeats)  # before any env
+    tunings = [t for _, t in methods]
     exp, env, *_ = load_policy(HEURISTIC, args)
     hcfg, states = heuristic.sweep([heuristic.make_heuristic(env, t) for t in tunings])
     n, steps = envs or exp.eval_envs, steps or exp.eval_steps
@@ -574,13 +589,13 @@ def evaluate_sweep(args, envs: int, steps: int, seed: int) -> tuple:
                                   steps, jax.random.PRNGKey(seed), mesh=_mesh(args), on_progress=_advance(bar),
                                   batched_state=True, scene_repeats=len(tunings))  # fmt: skip
     part = lambda i: jax.tree.map(lambda x: x[i * n : (i + 1) * n], results)  # noqa: E731
-    return env, [(heuristic.label(t), part(i)) for i, t in enumerate(tunings)], exp
+    return env, [(method, part(i)) for i, (method, _) in enumerate(methods)], exp
 
 
 def cmd_eval(args) -> int:
     from tactful_jax.agents import heuristic
 
-    if getattr(args, "sweep", None):
+    if getattr(args, "sweep", None) or getattr(args, "repeats", 1) != 1:
         env, evaluated, _ = evaluate_sweep(args, args.envs, args.steps, args.seed)
     else:
         env, results, exp, kind = evaluate(args.run, args, args.envs, args.steps, args.seed)
@@ -665,4 +680,8 @@ def add_parsers(sub, cache_arg) -> None:
                    help="with --run heuristic: also these tunings (a JSON list of heuristic overrides, e.g. "
                         "'[{\"explore_steps\": 480}, {\"stall_steps\": 80}]'), each on the same --envs scenes, "
                         "in one compiled rollout (they may differ only in heuristic.SWEEP_KNOBS)")  # fmt: skip
+    e.add_argument("--repeats", type=int, default=1,
+                   help="with --run heuristic: evaluate it (and each --sweep tuning) this many times over on the "
+                        "same scenes in that rollout, the repeats named <method>_repeat_<r>: GPU runs of the same "
+                        "scenes differ (benchmarks/repeat_runs.py reads the spread)")  # fmt: skip
     e.set_defaults(fn=cmd_eval)

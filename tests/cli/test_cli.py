@@ -27,6 +27,8 @@ def test_help_lists_the_commands(capsys):
         (["eval", "--sweep", "[{}]"], "tunings repeat"),
         (["eval", "--run", "runs/x", "--sweep", '[{"stall_steps": 80}]'], "--sweep evaluates tunings of the heuristic"),
         (["eval", "--sweep", '[{"sweep_height_m": 0.05}]'], "differs from the first in ['sweep_height_m']"),
+        (["eval", "--repeats", "0"], "--repeats must be an integer >= 1"),
+        (["eval", "--run", "runs/x", "--repeats", "2"], "--repeats evaluates tunings of the heuristic"),
         (["train", "--max-minutes", "-1"], "--max-minutes must be >= 0"),
         (["ablate", "--max-minutes", "-5"], "--max-minutes must be >= 0"),
     ],
@@ -86,3 +88,19 @@ def test_every_shipped_config_builds_and_names_what_exists():
             assert cfg.perception is None or cfg.perception in available(), name
         if cls is PerceptionConfig and cfg.init_from:
             assert cfg.init_from in available(), name
+
+
+def test_repeats_name_each_run_of_a_tuning_apart_and_keep_its_tuning():
+    from tactful_jax.agents import heuristic
+    from tactful_jax.cli.learn import repeated_methods, sweep_tunings
+
+    tunings = sweep_tunings(heuristic.HeuristicTuning(), '[{"low_speed": 0.5}]')
+    got = repeated_methods(tunings, 3)
+    assert [m for m, _ in got] == ["heuristic", "heuristic_low_speed_0.5", "heuristic_repeat_1",
+                                   "heuristic_low_speed_0.5_repeat_1", "heuristic_repeat_2",
+                                   "heuristic_low_speed_0.5_repeat_2"]  # fmt: skip
+    assert [t for _, t in got] == tunings * 3
+    assert repeated_methods(tunings, 1) == [(heuristic.label(t), t) for t in tunings]
+    for bad in (0, -2, True, 1.5):
+        with pytest.raises(ValueError, match="--repeats must be an integer >= 1"):
+            repeated_methods(tunings, bad)

@@ -99,12 +99,19 @@ def test_demos_bc_ppo_resume_eval(tmp_path, capsys):
         assert [e["episode"] for e in episodes] == [0, 1] and all(e["target"] in PAPER_OBJECTS for e in episodes)
         assert sorted(e["target"] for e in episodes) == sorted(r["object"] for r in rows for _ in range(r["episodes"]))
         assert all(1 <= e["steps"] <= 6 and math.isfinite(e["link_force_max_n"]) for e in episodes)
-    # The heuristic and a tuning of it on the same 2 scenes, in one rollout (eval --sweep): the experiment's own
-    # part is the plain evaluation above, episode by episode, and the tuning's episodes are of the same scenes.
-    assert main(["eval", "--run", "heuristic", "--set", SMALL, "--sweep", '[{"low_speed": 0.5}]',
+    # The heuristic and a tuning of it on the same 2 scenes, each twice over, in one rollout (eval --sweep
+    # --repeats 2): the experiment's own part is the plain evaluation above, episode by episode, the tuning's
+    # episodes are of the same scenes, and on this CPU each repeat is its first run to the bit.
+    assert main(["eval", "--run", "heuristic", "--set", SMALL, "--sweep", '[{"low_speed": 0.5}]', "--repeats", "2",
                  "--out", f"{out}/sweep"]) == 0  # fmt: skip
-    assert {r["method"] for r in json.loads(capsys.readouterr().out)} == {"heuristic", "heuristic_low_speed_0.5"}
+    swept_methods = ("heuristic", "heuristic_low_speed_0.5", "heuristic_repeat_1", "heuristic_low_speed_0.5_repeat_1")
+    assert {r["method"] for r in json.loads(capsys.readouterr().out)} == set(swept_methods)
     plain = [json.loads(x) for x in open(f"{out}/episodes_heuristic.jsonl")]
+    for first in swept_methods[:2]:
+        again = open(f"{out}/sweep/episodes_{first}_repeat_1.jsonl").read()
+        assert again == open(f"{out}/sweep/episodes_{first}.jsonl").read(), first
+        np.testing.assert_array_equal(np.load(f"{out}/sweep/chamfer_{first}_repeat_1.npy"),
+                                      np.load(f"{out}/sweep/chamfer_{first}.npy"))  # fmt: skip
     for method in ("heuristic", "heuristic_low_speed_0.5"):
         swept = [json.loads(x) for x in open(f"{out}/sweep/episodes_{method}.jsonl")]
         assert [e["target"] for e in swept] == [e["target"] for e in plain], method
