@@ -13,7 +13,8 @@ all won (`scenes_always_won`, `scenes_never_won`, `scenes_mixed`).
         --method heuristic_deflect_backoff_m_0.0012_sweep_stall_steps_40_wall_touch_m_0.01 \\
         --device "gpu:NVIDIA H200" --commit aec0572 --out benchmarks/results/repeat_runs.jsonl
 
-Several --method names pool runs of tunings taken as the same (e.g. one that differs by a knob's
+A method's repeats in a folder (`tactful eval --repeats`: `<method>_repeat_<r>`) are its runs too;
+several --method names pool runs of tunings taken as the same (e.g. one that differs by a knob's
 last digit). The episodes were measured elsewhere (--device, --commit); `analysed_commit` names
 this script's code.
 """
@@ -23,6 +24,7 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
+import re
 import statistics
 from pathlib import Path
 
@@ -30,6 +32,17 @@ from _common import commit as analysed
 from paired_episodes import check_same_scenes, compare, load_folder
 
 BENCH = "repeat_runs"
+
+
+def repeats_of(methods: list[str], folder: dict) -> list[str]:
+    """Each of `methods`, followed by its repeats in `folder` (`tactful eval --repeats`:
+    `<method>_repeat_<r>`, in order of r)."""
+    out = []
+    for m in methods:
+        pattern = re.compile(re.escape(m) + r"_repeat_(\d+)")
+        found = {int(hit.group(1)): k for k in folder if (hit := pattern.fullmatch(k))}
+        out += [m, *(found[r] for r in sorted(found))]
+    return out
 
 
 def won(episodes: list[dict]) -> list[bool]:
@@ -77,9 +90,9 @@ def main(argv=None) -> int:
     runs, names = [], []
     for d in args.dir:
         folder = load_folder(Path(d))
-        if not any(m in folder for m in args.method):
+        if not any(m in folder for m in repeats_of(args.method, folder)):
             p.error(f"{d}: none of the methods {args.method} (methods: {sorted(folder)})")
-        for m in (m for m in args.method if m in folder):
+        for m in (m for m in repeats_of(args.method, folder) if m in folder):
             eps = folder[m]
             if runs and len(eps) != len(runs[0]):
                 p.error(f"{d}: {m} has {len(eps)} episodes, {names[0]} {len(runs[0])}: not the same scenes")

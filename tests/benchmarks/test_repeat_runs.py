@@ -78,3 +78,19 @@ def test_a_method_both_plain_and_gzipped_in_one_folder_is_refused(tmp_path):
         f.writelines(_lines(R3))
     with pytest.raises(ValueError, match="episodes of h twice"):
         repeat_runs.main(["--dir", str(a), "--method", "h", "--method", "h_x", "--device", "gpu:X", "--commit", "c"])
+
+
+def test_a_methods_repeats_in_a_folder_are_its_runs_in_order(tmp_path):
+    # tactful eval --repeats: h, h_repeat_1 and h_repeat_2 in one folder (h_repeat_10 would come after 2)
+    a = tmp_path / "a"
+    a.mkdir()
+    for name, run in (("h", R1), ("h_repeat_2", R3), ("h_repeat_1", R2), ("hx_repeat_1", R3)):
+        (a / f"episodes_{name}.jsonl").write_text("".join(_lines(run)))
+    out = tmp_path / "rows.jsonl"
+    argv = ["--dir", str(a), "--method", "h", "--device", "gpu:X", "--commit", "c", "--out", str(out)]
+    assert repeat_runs.main(argv) == 0
+    rows = {r["metric"]: r for r in map(json.loads, out.open())}
+    assert rows["success_mean"]["runs"] == [f"{a}:h", f"{a}:h_repeat_1", f"{a}:h_repeat_2"]
+    np.testing.assert_allclose(rows["identical_episodes"]["value"], (3 / 4 + 1 / 4 + 0) / 3, rtol=1e-12)
+    assert repeat_runs.repeats_of(["h"], {"h_repeat_10": 0, "h_repeat_2": 0, "h_repeat_x": 0}) == [
+        "h", "h_repeat_2", "h_repeat_10"]  # fmt: skip
