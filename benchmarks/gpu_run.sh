@@ -75,7 +75,8 @@ for what in "$@"; do
     # 128 scenes did not finish their 2000 steps in HEURISTIC_S=165 on an H200 (b37b641, twice, the
     # compile cold after a distill call): give 128 or 256 scenes at least 280 s. On an H100 (3d48582) the
     # static experiment's 4 x 144 = 576 scenes did not finish in HEURISTIC_S=565 (nothing came back);
-    # 2 x 112 took 6.4 min with the compile: on an H100 keep a static sweep to about 300 scenes a call.
+    # 2 x 112 took 6.4 min with the compile: on an H100 keep a static sweep to about 300 scenes a call. On an
+    # H200 (aec0572) 2 x 112 static scenes took 360 s a call cold and 216-220 s warm (the compile cached).
     # HEURISTIC_OBJECTS="sphere bottle torus": in a bin of held-out objects; HEURISTIC_SET: experiment
     # overrides, e.g. '{"heuristic": {"stall_steps": 160}}' (eval names the method heuristic_stall_steps_160);
     # HEURISTIC_SWEEP='[{"explore_steps": 480}, {"stall_steps": 80}]': those tunings too, each on the same
