@@ -24,12 +24,11 @@ from __future__ import annotations
 import argparse
 import itertools
 import json
-import re
 import statistics
 from pathlib import Path
 
 from _common import commit as analysed
-from paired_episodes import check_same_scenes, compare, load_folder
+from paired_episodes import check_same_scenes, compare, load_folder, repeats
 
 BENCH = "repeat_runs"
 
@@ -37,12 +36,7 @@ BENCH = "repeat_runs"
 def repeats_of(methods: list[str], folder: dict) -> list[str]:
     """Each of `methods`, followed by its repeats in `folder` (`tactful eval --repeats`:
     `<method>_repeat_<r>`, in order of r)."""
-    out = []
-    for m in methods:
-        pattern = re.compile(re.escape(m) + r"_repeat_(\d+)")
-        found = {int(hit.group(1)): k for k in folder if (hit := pattern.fullmatch(k))}
-        out += [m, *(found[r] for r in sorted(found))]
-    return out
+    return [k for m in methods for k in (m, *repeats(m, folder))]
 
 
 def won(episodes: list[dict]) -> list[bool]:

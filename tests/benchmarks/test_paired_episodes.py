@@ -1,5 +1,7 @@
-"""benchmarks/paired_episodes.py: won/lost by hand, the exact McNemar p against SciPy, unpaired folders refused."""
+"""benchmarks/paired_episodes.py: won/lost by hand, the exact McNemar p against SciPy, the stratified exact p
+against every assignment of runs counted (and Fisher's on one scene), repeats as runs, unpaired folders refused."""
 
+import itertools
 import json
 import os
 import sys
@@ -86,3 +88,92 @@ def test_against_pairs_a_smaller_evaluation_with_the_first_scenes_of_another(tmp
                               "--against-device", "gpu:B", "--against-commit", "c1"])  # fmt: skip
     with pytest.raises(SystemExit):  # the baseline's device and commit are required
         paired_episodes.main(["--dir", str(new), "--device", "gpu:A", "--commit", "c2", "--against", str(ref)])
+
+
+def _brute_stratified_p(tables):
+    """Every choice, scene by scene, of which n of its n + m runs are the method's (all equally likely
+    under no difference), counted: the doubled smaller tail of the method's total wins at the observed."""
+    scenes = []
+    for x, n, y, m in tables:
+        outcomes = [1] * (x + y) + [0] * (n + m - x - y)
+        scenes.append([sum(outcomes[i] for i in pick) for pick in itertools.combinations(range(n + m), n)])
+    totals = [sum(c) for c in itertools.product(*scenes)]
+    t = sum(x for x, _, _, _ in tables)
+    return min(1.0, 2 * min(sum(v <= t for v in totals), sum(v >= t for v in totals)) / len(totals))
+
+
+def test_the_stratified_exact_p_counts_every_assignment_of_runs_and_is_mcnemar_with_one_run_each():
+    rng = np.random.default_rng(0)
+    for _ in range(40):  # one run each: McNemar's exact p, to the bit
+        tables = [(int(a), 1, int(b), 1) for a, b in rng.integers(0, 2, size=(int(rng.integers(1, 30)), 2))]
+        won = sum(x > y for x, _, y, _ in tables)
+        lost = sum(x < y for x, _, y, _ in tables)
+        assert paired_episodes.stratified_exact(tables) == paired_episodes.mcnemar_exact(won, lost), tables
+    for tables in ([(2, 2, 0, 2), (1, 2, 0, 2), (2, 2, 1, 2)], [(1, 1, 0, 3), (1, 1, 1, 3), (0, 1, 3, 3), (1, 1, 0, 3)],
+                   [(0, 2, 1, 1), (2, 2, 0, 1), (1, 2, 1, 1), (2, 2, 1, 1)], [(3, 3, 3, 3), (0, 3, 0, 3)],
+                   [(3, 3, 0, 3), (2, 3, 0, 2)]):  # fmt: skip
+        np.testing.assert_allclose(paired_episodes.stratified_exact(tables), _brute_stratified_p(tables), rtol=1e-12)
+    for x, n, y, m in [(3, 4, 0, 4), (1, 3, 2, 2), (0, 5, 4, 6), (2, 4, 2, 4)]:  # one scene: Fisher's exact test
+        one_sided = [stats.fisher_exact([[x, n - x], [y, m - y]], alternative=a).pvalue for a in ("less", "greater")]
+        np.testing.assert_allclose(paired_episodes.stratified_exact([(x, n, y, m)]), min(1, 2 * min(one_sided)))
+    with pytest.raises(ValueError, match="3 of 2"):
+        paired_episodes.stratified_exact([(3, 2, 0, 2)])
+
+
+def test_repeats_are_runs_of_their_method_compared_over_all_runs_of_each_scene(tmp_path):
+    s, t = "success", "timeout"
+    # the baseline h twice (h, h_repeat_1); x twice; y once; on four scenes
+    a = _folder(tmp_path / "a", {"h": [s, t, t, s], "h_repeat_1": [s, s, t, t], "x": [s, s, s, t],
+                                 "x_repeat_1": [t, s, s, t], "y": [s, s, s, t]})  # fmt: skip
+    b = _folder(tmp_path / "b", {"h": [t, t], "x": [s, t]})  # another seed: one run each
+    out = tmp_path / "rows.jsonl"
+    argv = ["--dir", str(a), "--dir", str(b), "--baseline", "h", "--device", "gpu:X", "--commit", "c"]
+    assert paired_episodes.main([*argv, "--out", str(out)]) == 0
+    got = {(r["episodes"], r["method"], r["metric"]): r for r in map(json.loads, out.open())}
+    assert {m for _, m, _ in got} == {"x", "y"}  # repeats are no methods of their own
+    # x per scene 1/2, 2/2, 2/2, 0/2 against h's 2/2, 1/2, 0/2, 1/2: won scenes 1, 2, lost 0, 3
+    assert [got[(str(a), "x", m)]["value"] for m in ("won", "lost")] == [2, 2]
+    np.testing.assert_allclose(got[(str(a), "x", "success_rate")]["value"], 5 / 8)
+    np.testing.assert_allclose(got[(str(a), "x", "baseline_success_rate")]["value"], 4 / 8)
+    x_tables = [(1, 2, 2, 2), (2, 2, 1, 2), (2, 2, 0, 2), (0, 2, 1, 2)]
+    np.testing.assert_allclose(got[(str(a), "x", "stratified_p")]["value"], _brute_stratified_p(x_tables))
+    assert (str(a), "x", "mcnemar_p") not in got
+    assert (got[(str(a), "x", "won")]["runs"], got[(str(a), "x", "won")]["baseline_runs"]) == (2, 2)
+    # y, one run, against h's two: 1/1 vs 2/2, 1/1 vs 1/2, 1/1 vs 0/2, 0/1 vs 1/2: won 1, 2, lost 3
+    assert [got[(str(a), "y", m)]["value"] for m in ("won", "lost")] == [2, 1]
+    y_tables = [(1, 1, 2, 2), (1, 1, 1, 2), (1, 1, 0, 2), (0, 1, 1, 2)]
+    np.testing.assert_allclose(got[(str(a), "y", "stratified_p")]["value"], _brute_stratified_p(y_tables))
+    assert (got[(str(a), "y", "won")]["runs"], got[(str(a), "y", "won")]["baseline_runs"]) == (1, 2)
+    assert got[(str(b), "x", "mcnemar_p")]["value"] == 1.0 and "runs" not in got[(str(b), "x", "won")]
+    pooled = f"{a} + {b}"  # the scenes of both: b's scene 0 won, 1 a tie
+    assert [got[(pooled, "x", m)]["value"] for m in ("won", "lost")] == [3, 2]
+    assert got[(pooled, "x", "won")]["batch"] == 6 and got[(pooled, "x", "won")]["runs"] == [1, 2]
+    np.testing.assert_allclose(got[(pooled, "x", "stratified_p")]["value"],
+                               _brute_stratified_p([*x_tables, (1, 1, 0, 1), (0, 1, 0, 1)]))  # fmt: skip
+    np.testing.assert_allclose(got[(pooled, "x", "success_rate")]["value"], (5 / 2 + 1) / 6)
+
+
+def test_same_scenes_pools_the_runs_of_separate_calls_and_refuses_other_scenes(tmp_path):
+    s, t = "success", "timeout"
+    a = _folder(tmp_path / "a", {"h": [s, t, t], "x": [s, s, t]})  # two calls of the same three scenes
+    b = _folder(tmp_path / "b", {"h": [s, s, t], "h_repeat_1": [t, t, t], "x": [s, s, s]})
+    out = tmp_path / "rows.jsonl"
+    argv = ["--same-scenes", "--baseline", "h", "--device", "gpu:X", "--commit", "c1", "c2"]
+    assert paired_episodes.main([*argv, "--dir", str(a), "--dir", str(b), "--out", str(out)]) == 0
+    got = {r["metric"]: r for r in map(json.loads, out.open())}
+    # x 2/2, 2/2, 1/2 against h's 2/3, 1/3, 0/3: won every scene
+    assert (got["won"]["value"], got["lost"]["value"], got["won"]["batch"]) == (3, 0, 3)
+    assert (got["won"]["runs"], got["won"]["baseline_runs"], got["won"]["same_scenes"]) == (2, 3, True)
+    assert (got["won"]["commit"], got["won"]["episodes"], got["won"]["method"]) == ("c1,c2", f"{a} + {b}", "x")
+    np.testing.assert_allclose(got["success_rate"]["value"], 5 / 6)
+    np.testing.assert_allclose(got["baseline_success_rate"]["value"], 3 / 9)
+    np.testing.assert_allclose(
+        got["stratified_p"]["value"], _brute_stratified_p([(2, 2, 2, 3), (2, 2, 1, 3), (1, 2, 0, 3)])
+    )
+    other = _folder(tmp_path / "other", {"h": [s, t, t]}, targets=["deformed_cup", "cube"])
+    with pytest.raises(ValueError, match="episode 0 of h is another scene"):
+        paired_episodes.main([*argv, "--dir", str(a), "--dir", str(other)])
+    with pytest.raises(SystemExit):  # one folder: nothing to pool
+        paired_episodes.main(
+            ["--same-scenes", "--baseline", "h", "--device", "gpu:X", "--commit", "c", "--dir", str(a)]
+        )
