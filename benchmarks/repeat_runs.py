@@ -8,6 +8,14 @@ and the smallest exact McNemar p between two runs (`min_pair_mcnemar_p`: how dec
 pure repetition can look); over the scenes, the fractions every run won, no run won, and some but not
 all won (`scenes_always_won`, `scenes_never_won`, `scenes_mixed`).
 
+`--outcomes` says what the scenes of each kind lost to: for the scenes every run won, none won and
+some won (`scenes` always_won / never_won / mixed), over all targets and per target object, the
+fraction of their episodes (over all runs) that ended in each of episode_outcomes.py's outcomes
+(metric `outcome_fraction`, with `outcome` and `object`; `batch` is the number of those scenes), and
+the fraction of those scenes whose every run ended the same way (`same_outcome_fraction`, with
+`outcome` all): whether a never-won scene fails one way every time (a hole in the method) or
+differently each run.
+
     python benchmarks/repeat_runs.py --dir benchmarks/results/raw_heuristic_h200_aec0572_repeats/call1 \\
         --dir benchmarks/results/raw_heuristic_h200_aec0572_repeats/call3 \\
         --method heuristic_deflect_backoff_m_0.0012_sweep_stall_steps_40_wall_touch_m_0.01 \\
@@ -28,6 +36,7 @@ import statistics
 from pathlib import Path
 
 from _common import commit as analysed
+from episode_outcomes import ALL, OUTCOMES, outcome
 from paired_episodes import check_same_scenes, compare, load_folder, repeats
 
 BENCH = "repeat_runs"
@@ -68,6 +77,36 @@ def spread(runs: list[list[dict]]) -> dict:
             "scenes_mixed": sum(0 < c < len(runs) for c in per_scene) / n, "scenes": n}  # fmt: skip
 
 
+KINDS = ("always_won", "never_won", "mixed")
+
+
+def kind(wins: int, runs: int) -> str:
+    return KINDS[0] if wins == runs else KINDS[1] if wins == 0 else KINDS[2]
+
+
+def scene_outcomes(runs: list[list[dict]]) -> list[dict]:
+    """--outcomes' rows (without the run's fields): for each kind of scene present and each object
+    (ALL and every target among those scenes), each outcome's fraction of the scenes' episodes over
+    all runs, and the fraction of the scenes that ended the same way in every run."""
+    per_scene = list(zip(*runs, strict=True))
+    ends = [[outcome(e) for e in scene] for scene in per_scene]
+    rows = []
+    for k in KINDS:
+        scenes = [i for i, o in enumerate(ends) if kind(o.count("success"), len(runs)) == k]
+        objects = [ALL, *sorted({per_scene[i][0]["target"] for i in scenes})]
+        for obj in objects if scenes else ():
+            group = [i for i in scenes if obj == ALL or per_scene[i][0]["target"] == obj]
+            episodes = [o for i in group for o in ends[i]]
+            for name in OUTCOMES:
+                share = episodes.count(name) / len(episodes)
+                rows.append({"metric": "outcome_fraction", "value": share, "unit": "fraction", "scenes": k,
+                             "object": obj, "outcome": name, "batch": len(group)})  # fmt: skip
+            same = sum(len(set(ends[i])) == 1 for i in group) / len(group)
+            rows.append({"metric": "same_outcome_fraction", "value": same, "unit": "fraction", "scenes": k,
+                         "object": obj, "outcome": ALL, "batch": len(group)})  # fmt: skip
+    return rows
+
+
 UNITS = {"success_mean": "fraction", "success_std": "fraction", "success_min": "fraction", "success_max": "fraction",
          "pair_agreement": "fraction", "identical_episodes": "fraction", "min_pair_mcnemar_p": "probability",
          "scenes_always_won": "fraction", "scenes_never_won": "fraction", "scenes_mixed": "fraction"}  # fmt: skip
@@ -80,6 +119,7 @@ def main(argv=None) -> int:
     p.add_argument("--device", required=True, help="the device that ran the episodes")
     p.add_argument("--commit", required=True, help="the code that ran them")
     p.add_argument("--out", help="append the rows to this JSON-lines file")
+    p.add_argument("--outcomes", action="store_true", help="also what each kind of scene lost to (see above)")
     args = p.parse_args(argv)
     runs, names = [], []
     for d in args.dir:
@@ -97,9 +137,9 @@ def main(argv=None) -> int:
     if len(runs) < 2:
         p.error(f"{len(runs)} run found ({names}); the spread needs at least 2")
     stats = spread(runs)
-    for metric, unit in UNITS.items():
-        row = {"benchmark": BENCH, "metric": metric, "value": stats[metric], "unit": unit, "device": args.device,
-               "batch": stats["scenes"], "commit": args.commit, "analysed_commit": analysed(),
+    rows = [{"metric": m, "value": stats[m], "unit": unit, "batch": stats["scenes"]} for m, unit in UNITS.items()]
+    for r in [*rows, *(scene_outcomes(runs) if args.outcomes else ())]:
+        row = {"benchmark": BENCH, **r, "device": args.device, "commit": args.commit, "analysed_commit": analysed(),
                "method": args.method[0], "methods": args.method, "runs": names}  # fmt: skip
         line = json.dumps(row)
         print(line, flush=True)

@@ -94,3 +94,55 @@ def test_a_methods_repeats_in_a_folder_are_its_runs_in_order(tmp_path):
     np.testing.assert_allclose(rows["identical_episodes"]["value"], (3 / 4 + 1 / 4 + 0) / 3, rtol=1e-12)
     assert repeat_runs.repeats_of(["h"], {"h_repeat_10": 0, "h_repeat_2": 0, "h_repeat_x": 0}) == [
         "h", "h_repeat_2", "h_repeat_10"]  # fmt: skip
+
+
+# (ended, touched the target) of each scene in three runs: what --outcomes counts, by hand below
+O1 = [(S, True), ("safety", True), (T, True), (T, False)]
+O2 = [(S, True), (T, True), (T, True), ("misidentified", True)]
+O3 = [(S, True), (S, True), (T, True), ("safety", False)]
+
+
+def test_what_each_kind_of_scene_lost_to_matches_the_hand_count(tmp_path):
+    for name, run in (("h", O1), ("h_repeat_1", O2), ("h_repeat_2", O3)):
+        lines = [{"episode": i, "target": TARGETS[i], "ended": [e], "steps": 5, "points": 1, "init_distance_m": 0.4,
+                  "first_target_point_step": 3 if touched else None, "chamfer_min_m": 0.02}
+                 for i, (e, touched) in enumerate(run)]  # fmt: skip
+        (tmp_path / f"episodes_{name}.jsonl").write_text("".join(json.dumps(x) + "\n" for x in lines))
+    out = tmp_path / "rows.jsonl"
+    argv = ["--dir", str(tmp_path), "--method", "h", "--device", "gpu:X", "--commit", "c", "--out", str(out)]
+    assert repeat_runs.main([*argv, "--outcomes"]) == 0
+    rows = [json.loads(x) for x in out.open()]
+    got = {(r["scenes"], r["object"], r["metric"], r["outcome"]): (r["value"], r["batch"])
+           for r in rows if "scenes" in r}  # fmt: skip
+    # wins per scene 3, 1, 0, 0: scene 0 (a cube) always won, 1 (the cup) mixed, 2 (a cube) and 3 (the cylinder) never
+    want = {
+        ("always_won", "cube"): (1, {"success": 1}, 1.0),
+        ("mixed", "deformed_cup"): (1, {"success": 1 / 3, "safety": 1 / 3, "timeout_touched": 1 / 3}, 0.0),
+        # scene 2 timed out touching it every run; scene 3 untouched, misidentified, stopped
+        ("never_won", "all"): (2, {"timeout_touched": 3 / 6, "timeout_untouched": 1 / 6, "misidentified": 1 / 6,
+                                   "safety": 1 / 6}, 1 / 2),
+        ("never_won", "cube"): (1, {"timeout_touched": 1}, 1.0),
+        ("never_won", "deformed_cylinder"): (1, {"timeout_untouched": 1 / 3, "misidentified": 1 / 3,
+                                                 "safety": 1 / 3}, 0.0),
+    }  # fmt: skip
+    want[("always_won", "all")], want[("mixed", "all")] = want[("always_won", "cube")], want[("mixed", "deformed_cup")]
+    expect = {}
+    for (k, obj), (n, shares, same) in want.items():
+        for name in ("success", "safety", "misidentified", "timeout_touched", "timeout_untouched"):
+            expect[(k, obj, "outcome_fraction", name)] = (shares.get(name, 0.0), n)
+        expect[(k, obj, "same_outcome_fraction", "all")] = (same, n)
+    assert set(got) == set(expect)
+    for key, (value, n) in expect.items():
+        assert got[key][1] == n, key
+        np.testing.assert_allclose(got[key][0], value, rtol=1e-12, err_msg=str(key))
+    assert all(r["device"] == "gpu:X" and r["commit"] == "c" and r["method"] == "h" for r in rows)
+    out.unlink()
+    assert repeat_runs.main(argv) == 0  # without --outcomes: the spread's rows alone
+    assert not any("scenes" in json.loads(x) for x in out.open())
+
+
+def test_outcomes_of_episodes_without_the_touch_fields_are_refused(tmp_path):
+    a, b = _folders(tmp_path)
+    with pytest.raises(ValueError, match="has no 'first_target_point_step'"):
+        repeat_runs.main(["--dir", str(a), "--dir", str(b), "--method", "h", "--device", "gpu:X", "--commit", "c",
+                          "--outcomes"])  # fmt: skip
