@@ -136,9 +136,14 @@ def compare(base: list[dict], other: list[dict]) -> dict:
     return summarise(scene_tables([base], [other]))
 
 
+def won(episodes: list[dict]) -> list[bool]:
+    """Whether each episode succeeded."""
+    return [("success" in e["ended"]) for e in episodes]
+
+
 def scene_tables(base: list[list[dict]], other: list[list[dict]]) -> list[tuple[int, int, int, int]]:
     """Per scene `(x, n, y, m)` (`stratified_exact`) of runs of a method (`other`) and of the baseline."""
-    wins = lambda runs: [sum(col) for col in zip(*([("success" in e["ended"]) for e in r] for r in runs), strict=True)]  # noqa: E731
+    wins = lambda runs: [sum(col) for col in zip(*map(won, runs), strict=True)]  # noqa: E731
     return [(x, len(other), y, len(base)) for x, y in zip(wins(other), wins(base), strict=True)]
 
 
@@ -146,10 +151,14 @@ def summarise(tables: list[tuple[int, int, int, int]]) -> dict:
     """The rows' numbers of the scenes' tables: the scenes won and lost (the method's fraction of runs
     won above or below the baseline's), the exact p (`stratified_exact`; with one run each, McNemar's)
     and the success rates averaged over each scene's runs."""
-    won = sum(x * m > y * n for x, n, y, m in tables)
-    lost = sum(x * m < y * n for x, n, y, m in tables)
-    count = lambda i: (lambda v: v.pop() if len(v) == 1 else sorted(v))({t[i] for t in tables})  # noqa: E731
-    return {"won": won, "lost": lost, "p": stratified_exact(tables),
+    ahead = sum(x * m > y * n for x, n, y, m in tables)
+    behind = sum(x * m < y * n for x, n, y, m in tables)
+
+    def count(i):  # the runs per scene: one number, or the sorted distinct counts where scenes differ
+        v = sorted({t[i] for t in tables})
+        return v[0] if len(v) == 1 else v
+
+    return {"won": ahead, "lost": behind, "p": stratified_exact(tables),
             "success": sum(x / n for x, n, _, _ in tables) / len(tables),
             "baseline_success": sum(y / m for _, _, y, m in tables) / len(tables), "scenes": len(tables),
             "runs": count(1), "baseline_runs": count(3)}  # fmt: skip

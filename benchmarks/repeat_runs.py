@@ -37,7 +37,7 @@ from pathlib import Path
 
 from _common import commit as analysed
 from episode_outcomes import ALL, OUTCOMES, outcome
-from paired_episodes import check_same_scenes, compare, load_folder, repeats
+from paired_episodes import check_same_scenes, compare, load_folder, repeats, won
 
 BENCH = "repeat_runs"
 
@@ -46,10 +46,6 @@ def repeats_of(methods: list[str], folder: dict) -> list[str]:
     """Each of `methods`, followed by its repeats in `folder` (`tactful eval --repeats`:
     `<method>_repeat_<r>`, in order of r)."""
     return [k for m in methods for k in (m, *repeats(m, folder))]
-
-
-def won(episodes: list[dict]) -> list[bool]:
-    return [("success" in e["ended"]) for e in episodes]
 
 
 def identical(a: dict, b: dict) -> bool:
